@@ -1,0 +1,35 @@
+# One command each: `make test` sets up a fresh machine and runs the suite;
+# `make data` builds the SUMO dataset. Everything lands in .venv (ignored by git).
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: install test lint data stats bench clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required"'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
+	$(BIN)/python -m pytest
+
+data: install
+	$(BIN)/pop data build --plan full
+
+stats: install
+	$(BIN)/pop data stats --markdown docs/data_stats.md --plot docs/history_lengths.png
+
+bench: install
+	$(BIN)/python bench/data_read.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache
