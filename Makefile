@@ -26,7 +26,7 @@ data: install
 	$(BIN)/pop data build --plan full
 
 stats: install
-	$(BIN)/pop data stats --markdown docs/data_stats.md --plot docs/history_lengths.png
+	$(BIN)/pop data stats --markdown docs/data_stats.md --plot docs/history_lengths.png --av2 tests/fixtures/av2
 
 bench: install
 	$(BIN)/python bench/data_read.py
