@@ -1,8 +1,9 @@
-"""The ``pop`` command: ``pop data build|stats|show``."""
+"""The ``pop`` command: ``pop data build|stats|show``, ``pop train STAGE``, ``pop eval``."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -32,10 +33,19 @@ def main(argv: list[str] | None = None) -> int:
     stats = data_commands.add_parser("stats", help="per-split statistics and a PNG plot")
     stats.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     stats.add_argument("--splits", nargs="+", default=["train", "val", "test"])
-    stats.add_argument("--plot", type=Path, default=None,
-                       help="PNG of the history-length distribution "
-                            "(default: <data-dir>/history_lengths.png)")  # fmt: skip
+    stats.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        help="PNG of the history-length distribution (default: <data-dir>/history_lengths.png)",
+    )
     stats.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    stats.add_argument(
+        "--av2",
+        type=Path,
+        default=None,
+        help="a folder of Argoverse 2 scenario folders to add as a real reference",
+    )
     stats.set_defaults(handler=_data_stats)
 
     show = data_commands.add_parser("show", help="render one scene to PNG")
@@ -47,6 +57,61 @@ def main(argv: list[str] | None = None) -> int:
     show.add_argument("-o", "--output", type=Path, default=None, help="PNG path")
     show.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     show.set_defaults(handler=_data_show)
+
+    train = commands.add_parser("train", help="train one stage: hivt, pop-ssl or pop")
+    train.add_argument("stage", choices=["hivt", "pop-ssl", "pop"])
+    train.add_argument("--preset", choices=["shipped", "tiny"], default="shipped")
+    train.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    train.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="state and metrics (default: runs/<preset>/<stage>)",
+    )
+    train.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="exported checkpoint (default: model/checkpoints/<stage>.pt for "
+        "the shipped preset, <run-dir>/<stage>.pt otherwise)",
+    )
+    train.add_argument(
+        "--teacher",
+        type=Path,
+        default=None,
+        help="stage pop: the hivt checkpoint (default: the shipped one)",
+    )
+    train.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="stage pop: the pop-ssl checkpoint (default: the shipped one)",
+    )
+    train.add_argument("--epochs", type=int, default=None, help="override the preset")
+    train.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
+    train.add_argument("--scenes-per-epoch", type=int, default=None, help="override the preset")
+    train.set_defaults(handler=_train)
+
+    ev = commands.add_parser("eval", help="accuracy against observation length, docs/results.md")
+    ev.add_argument(
+        "--checkpoints",
+        nargs="+",
+        default=["hivt", "pop-ssl", "pop"],
+        help="shipped model names or .pt paths (default: hivt pop-ssl pop)",
+    )
+    ev.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--max-scenes", type=int, default=None, help="first N scenes of the split")
+    ev.add_argument(
+        "--av2",
+        type=Path,
+        default=Path("tests/fixtures/av2"),
+        help="folder of Argoverse 2 scenario folders",
+    )
+    ev.add_argument("--output", type=Path, default=Path("docs/results.md"))
+    ev.add_argument("--plot", type=Path, default=Path("docs/results_min_ade.png"))
+    ev.add_argument("--seed", type=int, default=0)
+    ev.set_defaults(handler=_eval)
 
     args = parser.parse_args(argv)
     return int(args.handler(args) or 0)
@@ -61,10 +126,118 @@ def _data_build(args: argparse.Namespace) -> int:
     elapsed = time.time() - started
     for split, m in manifests.items():
         per_scene = m["bytes"] / max(m["scenes"], 1)
-        print(f"{split:5s} {m['scenes']:7d} scenes  {m['bytes'] / 1e6:8.1f} MB  "
-              f"{per_scene / 1e3:6.1f} kB/scene  networks: {', '.join(m['networks'])}")  # fmt: skip
+        print(
+            f"{split:5s} {m['scenes']:7d} scenes  {m['bytes'] / 1e6:8.1f} MB  "
+            f"{per_scene / 1e3:6.1f} kB/scene  networks: {', '.join(m['networks'])}"
+        )
     print(f"built in {elapsed:.0f} s into {data_dir}")
     return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from model.checkpoint import shipped_checkpoint
+    from model.train import preset, train
+
+    config = preset(args.stage, args.preset)
+    if args.epochs is not None:
+        config = replace(config, epochs=args.epochs)
+    if args.threads is not None:
+        config = replace(config, threads=args.threads)
+    if args.scenes_per_epoch is not None:
+        config = replace(config, scenes_per_epoch=args.scenes_per_epoch)
+    run_dir = args.run_dir or Path("runs") / args.preset / args.stage
+    if args.out:
+        out = args.out
+    elif args.preset == "shipped":
+        out = shipped_checkpoint(args.stage)
+    else:
+        out = run_dir / f"{args.stage}.pt"
+    teacher = init = None
+    if args.stage == "pop":
+        teacher = args.teacher or shipped_checkpoint("hivt")
+        init = args.init or shipped_checkpoint("pop-ssl")
+    command = (
+        "pop " + " ".join(sys.argv[1:])
+        if sys.argv[0].endswith("pop")
+        else (f"pop train {args.stage} --preset {args.preset}")
+    )
+    manifest = train(
+        config,
+        args.data_dir or default_data_dir(),
+        run_dir,
+        out,
+        command,
+        teacher_path=teacher,
+        init_path=init,
+    )
+    t = manifest["training"]
+    print(
+        f"{args.stage}: {manifest['parameters']} parameters, {t['steps']} steps, "
+        f"{t['seconds']:.0f} s, {t['scenes_per_second']:.1f} scenes/s -> {out}"
+    )
+    print(f"val: {json.dumps(manifest['metrics']['val'])}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import datetime
+
+    import torch
+
+    from model.baselines import ConstantVelocityPredictor
+    from model.data.av2 import load_av2_scenario
+    from model.data.store import SplitReader
+    from model.evaluate import evaluate, plot_min_ade, results_to_dict, write_results_markdown
+    from model.predictor import NeuralPredictor
+    from model.train import dataset_fingerprint
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    data_dir = args.data_dir or default_data_dir()
+    predictors = [ConstantVelocityPredictor()]
+    predictors += [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
+    reader = SplitReader(data_dir, args.split)
+    count = min(len(reader), args.max_scenes or len(reader))
+    sumo = evaluate(
+        predictors,
+        reader,
+        total=count,
+        max_scenes=args.max_scenes,
+        seed=args.seed,
+        dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
+    )
+    folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
+    real = evaluate(
+        predictors,
+        [load_av2_scenario(p) for p in folders],
+        seed=args.seed,
+        dataset=f"Argoverse 2 (real, {len(folders)} scenes in {args.av2})",
+    )
+    header = [
+        "command: `" + " ".join(["pop", "eval", *_argv_tail()]) + "`",
+        f"date: {datetime.date.today().isoformat()}",
+        f"dataset: `{data_dir}/{args.split}` manifest sha256 "
+        f"`{dataset_fingerprint(data_dir, args.split)[:16]}`, {count} scenes",
+    ]
+    for p in predictors[1:]:
+        header.append(
+            f"checkpoint `{p.loaded.path.name}`: sha256 `{p.loaded.manifest['sha256'][:16]}`"
+            f", {p.loaded.manifest.get('parameters', '?')} parameters"
+        )
+    write_results_markdown([sumo, real], args.output, header)
+    plot_min_ade([sumo, real], args.plot)
+    (args.output.with_suffix(".json")).write_text(
+        json.dumps({"sumo": results_to_dict(sumo), "av2": results_to_dict(real)}, indent=1)
+    )
+    print(args.output.read_text())
+    print(f"plot: {args.plot}")
+    return 0
+
+
+def _argv_tail() -> list[str]:
+    argv = sys.argv[1:]
+    return argv[1:] if argv[:1] == ["eval"] else argv
 
 
 def _data_stats(args: argparse.Namespace) -> int:
@@ -72,6 +245,12 @@ def _data_stats(args: argparse.Namespace) -> int:
 
     data_dir = args.data_dir or default_data_dir()
     stats = dataset_stats(data_dir, args.splits)
+    if args.av2:
+        from model.data.av2 import load_av2_scenario
+        from model.data.stats import collect
+
+        folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
+        stats.append(collect("av2 (real)", (load_av2_scenario(p) for p in folders), len(folders)))
     table = format_table(stats)
     print(table)
     plot = args.plot or data_dir / "history_lengths.png"
@@ -88,8 +267,10 @@ def _data_show(args: argparse.Namespace) -> int:
     scene = load_scene_spec(args.scene, args.data_dir or default_data_dir())
     output = args.output or Path(f"{scene.scene_id}.png")
     render_scene(scene, output)
-    print(f"{scene.source} scene {scene.scene_id}: {len(scene.agents)} agents, "
-          f"{len(scene.lanes)} lanes -> {output}")  # fmt: skip
+    print(
+        f"{scene.source} scene {scene.scene_id}: {len(scene.agents)} agents, "
+        f"{len(scene.lanes)} lanes -> {output}"
+    )
     return 0
 
 

@@ -1,0 +1,210 @@
+"""Argoverse 2 motion-forecasting metrics on arrays, for one agent or a batch.
+
+Public API
+----------
+``MISS_THRESHOLD_M = 2.0``
+``DEFAULT_KS = (1, 6)``
+``metric_names(ks: Sequence[int] = DEFAULT_KS) -> tuple[str, ...]``
+    ``("minADE1", "minFDE1", "MR1", "brier-minFDE1", "minADE6", ...)``.
+``displacement_errors(trajectories, ground_truth, valid) -> tuple[np.ndarray, np.ndarray]``
+    Per agent and mode: ADE over the valid future steps, FDE at the last valid step.
+``top_k_modes(trajectories, probabilities, k) -> tuple[np.ndarray, np.ndarray]``
+    The ``k`` most probable modes, probabilities renormalised to sum to 1.
+``agent_metrics(trajectories, probabilities, ground_truth, valid, k,
+                miss_threshold=MISS_THRESHOLD_M) -> dict[str, np.ndarray]``
+    Per agent ``minADE``, ``minFDE``, ``MR``, ``brier-minFDE`` and ``best_mode``;
+    NaN (``best_mode`` -1) for agents without a valid future step.
+``MetricAccumulator(ks=DEFAULT_KS, miss_threshold=MISS_THRESHOLD_M)``
+    ``.add(trajectories, probabilities, ground_truth, valid) -> int``, ``.merge(other)``,
+    ``.count``, ``.means() -> dict[str, float]``.
+
+Shapes: trajectories (N, K, T, 2), probabilities (N, K), ground truth (N, T, 2), validity
+(N, T) bool; a single agent may drop the leading N. T is the future horizon (60 steps).
+
+Definitions follow the AV2 challenge: the best of the top-K modes is the one with the
+smallest FDE, and minADE/brier-minFDE are those of that same mode (not separate minima);
+brier-minFDE = FDE_best + (1 - p_best)^2; a miss is FDE_best > 2.0 m (strictly). For K=1
+the top-1 mode is the most probable one, so brier-minFDE1 == minFDE1 (its renormalised
+probability is 1). A prediction with fewer than K modes is scored on the modes it has.
+Where the ground truth is partially missing, ADE averages the valid steps only and FDE
+is taken at the last valid step, so short futures still count; agents with no valid
+future step are excluded from every metric.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+MISS_THRESHOLD_M = 2.0
+DEFAULT_KS: tuple[int, ...] = (1, 6)
+_BASE_NAMES = ("minADE", "minFDE", "MR", "brier-minFDE")
+
+
+def metric_names(ks: Sequence[int] = DEFAULT_KS) -> tuple[str, ...]:
+    return tuple(f"{name}{k}" for k in ks for name in _BASE_NAMES)
+
+
+def _as_batch(
+    trajectories: np.ndarray,
+    probabilities: np.ndarray,
+    ground_truth: np.ndarray,
+    valid: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    traj = np.asarray(trajectories, np.float64)
+    prob = np.asarray(probabilities, np.float64)
+    gt = np.asarray(ground_truth, np.float64)
+    ok = np.asarray(valid, bool)
+    single = traj.ndim == 3
+    if single:
+        traj, prob, gt, ok = traj[None], prob[None], gt[None], ok[None]
+    if traj.ndim != 4 or traj.shape[-1] != 2:
+        raise ValueError(f"trajectories must be (N, K, T, 2), got {traj.shape}")
+    n, k, t, _ = traj.shape
+    if prob.shape != (n, k):
+        raise ValueError(f"probabilities {prob.shape} do not match trajectories {traj.shape}")
+    if gt.shape != (n, t, 2):
+        raise ValueError(f"ground truth {gt.shape} does not match trajectories {traj.shape}")
+    if ok.shape != (n, t):
+        raise ValueError(f"validity {ok.shape} does not match ground truth {gt.shape}")
+    if k == 0:
+        raise ValueError("a prediction needs at least one mode")
+    return traj, prob, gt, ok, single
+
+
+def _last_valid_step(valid: np.ndarray) -> np.ndarray:
+    """(N, T) → index of the last True per row (0 where none; callers mask those out)."""
+    return valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+
+
+def displacement_errors(
+    trajectories: np.ndarray, ground_truth: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ADE, FDE), each (N, K); NaN for agents without a valid future step."""
+    traj = np.asarray(trajectories, np.float64)
+    probs = np.ones(traj.shape[:-2])
+    traj, _, gt, ok, single = _as_batch(traj, probs, ground_truth, valid)
+    err = np.linalg.norm(traj - gt[:, None], axis=-1)  # (N, K, T)
+    num_valid = ok.sum(axis=1)
+    has_future = num_valid > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ade = np.where(ok[:, None], err, 0.0).sum(axis=-1) / num_valid[:, None]
+    last = _last_valid_step(ok)
+    fde = np.take_along_axis(err, last[:, None, None], axis=-1)[..., 0]
+    ade[~has_future] = np.nan
+    fde[~has_future] = np.nan
+    if single:
+        return ade[0], fde[0]
+    return ade, fde
+
+
+def _top_k_order(probabilities: np.ndarray, k: int) -> np.ndarray:
+    return np.argsort(-np.clip(probabilities, 0.0, None), axis=-1, kind="stable")[..., :k]
+
+
+def top_k_modes(
+    trajectories: np.ndarray, probabilities: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` most probable modes (all if fewer), most probable first, renormalised.
+
+    The sort is stable, so equally probable modes keep the predictor's order.
+    """
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
+    traj = np.asarray(trajectories)
+    prob = np.clip(np.asarray(probabilities, np.float64), 0.0, None)
+    order = _top_k_order(prob, k)
+    prob = np.take_along_axis(prob, order, axis=-1)
+    traj = np.take_along_axis(traj, order[..., None, None], axis=-3)
+    total = prob.sum(axis=-1, keepdims=True)
+    # all-zero probabilities carry no ranking information: treat the kept modes as equal
+    uniform = np.full_like(prob, 1.0 / prob.shape[-1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        prob = np.where(total > 0, prob / total, uniform)
+    return traj, prob
+
+
+def agent_metrics(
+    trajectories: np.ndarray,
+    probabilities: np.ndarray,
+    ground_truth: np.ndarray,
+    valid: np.ndarray,
+    k: int,
+    miss_threshold: float = MISS_THRESHOLD_M,
+) -> dict[str, np.ndarray]:
+    """Per-agent metrics of the top-``k`` modes, keyed without the K suffix.
+
+    Returns (N,) arrays (0-d for a single agent): ``minADE``, ``minFDE``, ``MR`` (1.0 for
+    a miss), ``brier-minFDE`` (NaN where the agent has no valid future) and ``best_mode``
+    (index into the original modes, -1 where excluded).
+    """
+    traj, prob, gt, ok, single = _as_batch(trajectories, probabilities, ground_truth, valid)
+    order = _top_k_order(prob, k)
+    top_traj, top_prob = top_k_modes(traj, prob, k)
+    ade, fde = displacement_errors(top_traj, gt, ok)
+    has_future = ok.any(axis=1)
+    # argmin returns the first minimum: on an FDE tie the more probable mode wins
+    best = np.argmin(np.where(has_future[:, None], fde, 0.0), axis=1)
+    rows = np.arange(len(best))
+    min_fde = fde[rows, best]
+    out = {
+        "minADE": ade[rows, best],
+        "minFDE": min_fde,
+        "MR": np.where(has_future, (min_fde > miss_threshold).astype(np.float64), np.nan),
+        "brier-minFDE": min_fde + (1.0 - top_prob[rows, best]) ** 2,
+        "best_mode": np.where(has_future, order[rows, best], -1),
+    }
+    if single:
+        return {name: value[0] for name, value in out.items()}
+    return out
+
+
+class MetricAccumulator:
+    """Sums per-agent metrics over batches; ``means()`` averages over counted agents.
+
+    Agents without a valid future step are skipped, not counted.
+    """
+
+    def __init__(
+        self, ks: Sequence[int] = DEFAULT_KS, miss_threshold: float = MISS_THRESHOLD_M
+    ) -> None:
+        self.ks = tuple(int(k) for k in ks)
+        self.miss_threshold = float(miss_threshold)
+        self.names = metric_names(self.ks)
+        self.sums: dict[str, float] = dict.fromkeys(self.names, 0.0)
+        self.count = 0
+
+    def add(
+        self,
+        trajectories: np.ndarray,
+        probabilities: np.ndarray,
+        ground_truth: np.ndarray,
+        valid: np.ndarray,
+    ) -> int:
+        """Add one agent or a batch; returns how many agents were counted."""
+        traj, prob, gt, ok, _ = _as_batch(trajectories, probabilities, ground_truth, valid)
+        counted = ok.any(axis=1)
+        if not counted.any():
+            return 0
+        traj, prob, gt, ok = traj[counted], prob[counted], gt[counted], ok[counted]
+        for k in self.ks:
+            values = agent_metrics(traj, prob, gt, ok, k, self.miss_threshold)
+            for name in _BASE_NAMES:
+                self.sums[f"{name}{k}"] += float(values[name].sum())
+        added = int(counted.sum())
+        self.count += added
+        return added
+
+    def merge(self, other: MetricAccumulator) -> None:
+        if other.ks != self.ks or other.miss_threshold != self.miss_threshold:
+            raise ValueError("cannot merge accumulators with different K or miss threshold")
+        for name in self.names:
+            self.sums[name] += other.sums[name]
+        self.count += other.count
+
+    def means(self) -> dict[str, float]:
+        """Mean of every metric over the counted agents (NaN when none was counted)."""
+        if self.count == 0:
+            return dict.fromkeys(self.names, float("nan"))
+        return {name: total / self.count for name, total in self.sums.items()}

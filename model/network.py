@@ -1,0 +1,292 @@
+"""The HiVT-style backbone with a multimodal Laplace decoder and a reconstruction head.
+
+Plain PyTorch, dense masked attention. The layout follows HiVT (agent–agent attention per
+time step, a temporal transformer per agent, agent–lane attention, global interaction,
+an MLP decoder) with the changes that make it train on a 2-core CPU:
+
+* time is patched: 5 steps (0.5 s) form one token, so the temporal transformer sees 10
+  tokens instead of 50 and agent–agent attention runs at 10 instants instead of 50;
+* pairwise geometry enters attention as additive key/value terms linear in a handful of
+  relative features (QCNet's relative positional embedding without the Fourier MLP), so no
+  MLP runs per agent pair;
+* every agent works in its own frame at the current step, so the model is invariant to
+  translation and rotation of the scene.
+
+Missing patches are replaced by a learned padding token and masked out of attention; a
+patch that is partly visible carries per-step validity flags, never zeros posing as data.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.features import HISTORY_FEATURES, NUM_AGENT_TYPES, NUM_LANE_FLAGS, Batch
+from model.scene import NUM_FUTURE, NUM_HISTORY
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    hidden: int = 64
+    heads: int = 4
+    patch: int = 5  # history steps per temporal token
+    temporal_layers: int = 2
+    global_layers: int = 2
+    modes: int = 6
+    dropout: float = 0.1
+    local_radius_m: float = 50.0  # agent–agent and agent–lane attention range
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Output:
+    loc: torch.Tensor  # (B, A, K, 60, 2) agent frame, relative to the current position
+    scale: torch.Tensor  # (B, A, K, 60, 2) Laplace scale
+    logits: torch.Tensor  # (B, A, K)
+    h_a: torch.Tensor  # (B, A, D) agent (history + interaction) encodings
+    h_m: torch.Tensor  # (B, A, D) map encodings (agent–lane attention output)
+    h_f: torch.Tensor  # (B, A, K, D) fused mode features
+    recon_loc: torch.Tensor | None = None  # (B, A, K, 50, 2) history in the agent frame
+    recon_scale: torch.Tensor | None = None
+    recon_logits: torch.Tensor | None = None
+
+
+EDGE_FEATURES = 7  # rel x, rel y, distance, cos dθ, sin dθ, neighbour vx, vy (centre frame)
+LANE_EDGE_FEATURES = 5  # rel x, rel y, distance, lane vector x, y (agent frame)
+
+
+class RelativeAttention(nn.Module):
+    """Multi-head attention from targets to sources with additive edge terms:
+    score_ij = q_i·(k_j + W_k e_ij), message_i = Σ_j α_ij (v_j + W_v e_ij), gated into the
+    target (HiVT's update), then a feed-forward block. Pre-norm, residual.
+
+    The edge terms are linear in the few edge features, so they are applied after the
+    pairwise reduction: q_i·W_k e_ij = (W_kᵀ q_i)·e_ij and Σ_j α_ij W_v e_ij = W_v Σ_j α_ij e_ij.
+    No (N, M, D) tensor is ever built, which makes pairwise attention cost O(N·M·E), not
+    O(N·M·D). (A key bias would add the same constant to every score of a row, which
+    softmax ignores, so the edge keys have none.)
+    """
+
+    def __init__(self, hidden: int, heads: int, edge_features: int, dropout: float):
+        super().__init__()
+        self.heads, self.dim = heads, hidden // heads
+        self.norm_q = nn.LayerNorm(hidden)
+        self.norm_kv = nn.LayerNorm(hidden)
+        self.q = nn.Linear(hidden, hidden)
+        self.kv = nn.Linear(hidden, 2 * hidden)
+        self.edge_k = nn.Parameter(torch.randn(edge_features, heads, hidden // heads) * 0.1)
+        self.edge_v = nn.Linear(edge_features, hidden)
+        self.gate = nn.Linear(2 * hidden, hidden)
+        self.self_proj = nn.Linear(hidden, hidden)
+        self.out = nn.Linear(hidden, hidden)
+        self.norm_ff = nn.LayerNorm(hidden)
+        self.ff = nn.Sequential(
+            nn.Linear(hidden, 4 * hidden), nn.ReLU(), nn.Dropout(dropout),
+            nn.Linear(4 * hidden, hidden),
+        )  # fmt: skip
+        self.drop = nn.Dropout(dropout)
+
+    def forward(
+        self, target: torch.Tensor, source: torch.Tensor, edges: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """target (..., N, D), source (..., M, D), edges (..., N, M, E), mask (..., N, M) bool
+        (True = attend). Rows with no True entry get no message."""
+        *lead, n, d = target.shape
+        m = source.shape[-2]
+        h, c = self.heads, self.dim
+        e = edges.shape[-1]
+        x = self.norm_q(target)
+        q = self.q(x).view(*lead, n, h, c)
+        k, v = self.kv(self.norm_kv(source)).view(*lead, m, 2, h, c).unbind(-3)
+        q_edge = torch.einsum("...nhc,ehc->...nhe", q, self.edge_k)
+        scores = torch.einsum("...nhc,...mhc->...hnm", q, k)
+        scores = scores + torch.einsum("...nhe,...nme->...hnm", q_edge, edges)
+        scores = scores / math.sqrt(c)
+        allowed = mask.unsqueeze(-3)  # broadcast over heads
+        scores = scores.masked_fill(~allowed, float("-inf"))
+        any_source = allowed.any(-1, keepdim=True)
+        alpha = torch.softmax(scores.masked_fill(~any_source, 0.0), dim=-1)
+        alpha = alpha.masked_fill(~allowed, 0.0)
+        msg = torch.einsum("...hnm,...mhc->...nhc", alpha, v)
+        edge_sum = torch.einsum("...hnm,...nme->...nhe", alpha, edges)  # (..., N, H, E)
+        w = self.edge_v.weight.view(h, c, e)
+        msg = msg + torch.einsum("...nhe,hce->...nhc", edge_sum, w)
+        msg = msg + self.edge_v.bias.view(h, c) * alpha.sum(-1).transpose(-1, -2).unsqueeze(-1)
+        msg = msg.reshape(*lead, n, d)
+        gate = torch.sigmoid(self.gate(torch.cat([msg, x], dim=-1)))
+        update = msg + gate * (self.self_proj(x) - msg)
+        y = target + self.drop(self.out(update))
+        return y + self.drop(self.ff(self.norm_ff(y)))
+
+
+def pair_geometry(
+    pos: torch.Tensor, head: torch.Tensor, vel: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Edge features of every (centre i, neighbour j) pair in i's frame, and distances.
+
+    pos (..., N, 2), head (..., N), vel (..., N, 2) → (..., N, N, 7), (..., N, N)."""
+    rel = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [i, j] = p_j - p_i
+    cos, sin = torch.cos(head), torch.sin(head)
+    c, s = cos.unsqueeze(-1), sin.unsqueeze(-1)  # per centre i
+    rx = c * rel[..., 0] + s * rel[..., 1]
+    ry = -s * rel[..., 0] + c * rel[..., 1]
+    vx = vel[..., 0].unsqueeze(-2)
+    vy = vel[..., 1].unsqueeze(-2)
+    vrx = c * vx + s * vy
+    vry = -s * vx + c * vy
+    dtheta = head.unsqueeze(-2) - head.unsqueeze(-1)
+    dist = torch.sqrt(rx * rx + ry * ry + 1e-6)
+    feats = torch.stack(
+        [rx / 10.0, ry / 10.0, dist / 10.0, torch.cos(dtheta), torch.sin(dtheta),
+         vrx / 10.0, vry / 10.0], dim=-1,
+    )  # fmt: skip
+    return feats, dist
+
+
+class ModeDecoder(nn.Module):
+    """K modes of ``steps`` 2-D Laplace outputs (location, scale) plus mode logits."""
+
+    def __init__(self, hidden: int, modes: int, steps: int):
+        super().__init__()
+        self.modes, self.steps = modes, steps
+        self.mode_embed = nn.Parameter(torch.randn(modes, hidden) * 0.1)
+        self.fuse = nn.Sequential(
+            nn.Linear(2 * hidden, hidden), nn.LayerNorm(hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden),
+        )  # fmt: skip
+        self.loc = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, steps * 2))
+        self.scale = nn.Sequential(
+            nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, steps * 2)
+        )
+        self.logit = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        *lead, d = h.shape
+        modes = self.mode_embed.expand(*lead, self.modes, d)
+        fused = self.fuse(torch.cat([h.unsqueeze(-2).expand_as(modes), modes], dim=-1))
+        loc = self.loc(fused).view(*lead, self.modes, self.steps, 2)
+        scale = F.elu(self.scale(fused).view(*lead, self.modes, self.steps, 2)) + 1.0 + 1e-3
+        return loc, scale, self.logit(fused).squeeze(-1), fused
+
+
+class TrajectoryNetwork(nn.Module):
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        if NUM_HISTORY % config.patch:
+            raise ValueError(f"patch {config.patch} must divide {NUM_HISTORY} history steps")
+        self.config = config
+        d, p = config.hidden, config.patch
+        self.num_patches = NUM_HISTORY // p
+        self.patch_embed = nn.Sequential(
+            nn.Linear(p * HISTORY_FEATURES, d), nn.LayerNorm(d), nn.ReLU(), nn.Linear(d, d),
+            nn.LayerNorm(d),
+        )  # fmt: skip
+        self.type_embed = nn.Embedding(NUM_AGENT_TYPES, d)
+        self.padding_token = nn.Parameter(torch.randn(self.num_patches, d) * 0.1)
+        self.time_embed = nn.Parameter(torch.randn(self.num_patches + 1, d) * 0.1)
+        self.cls_token = nn.Parameter(torch.randn(d) * 0.1)
+        self.agent_agent = RelativeAttention(d, config.heads, EDGE_FEATURES, config.dropout)
+        layer = nn.TransformerEncoderLayer(
+            d, config.heads, 4 * d, config.dropout, batch_first=True, norm_first=True
+        )
+        self.temporal = nn.TransformerEncoder(
+            layer, config.temporal_layers, enable_nested_tensor=False
+        )
+        self.temporal_norm = nn.LayerNorm(d)
+        self.lane_embed = nn.Embedding(NUM_LANE_FLAGS, d)
+        self.null_lane = nn.Parameter(torch.randn(d) * 0.1)
+        self.agent_lane = RelativeAttention(d, config.heads, LANE_EDGE_FEATURES, config.dropout)
+        self.global_layers = nn.ModuleList(
+            RelativeAttention(d, config.heads, EDGE_FEATURES, config.dropout)
+            for _ in range(config.global_layers)
+        )
+        self.global_norm = nn.LayerNorm(d)
+        self.decoder = ModeDecoder(d, config.modes, NUM_FUTURE)
+        self.recon_decoder = ModeDecoder(d, config.modes, NUM_HISTORY)
+
+    def forward(self, batch: Batch, reconstruct: bool = False) -> Output:
+        h_a = self.encode_agents(batch)
+        h_m = self.encode_map(batch, h_a)
+        local = h_a + h_m
+        h_g = self.interact(batch, local)
+        loc, scale, logits, h_f = self.decoder(h_g)
+        out = Output(loc=loc, scale=scale, logits=logits, h_a=h_a, h_m=h_m, h_f=h_f)
+        if reconstruct:
+            out.recon_loc, out.recon_scale, out.recon_logits, _ = self.recon_decoder(h_g)
+        return out
+
+    def encode_agents(self, batch: Batch) -> torch.Tensor:
+        """Patch tokens → per-patch agent–agent attention → temporal transformer → (B, A, D)."""
+        b, a, t, f = batch.history.shape
+        p, n = self.config.patch, self.num_patches
+        valid = batch.history_valid & batch.agent_mask.unsqueeze(-1)
+        patch_valid = valid.view(b, a, n, p).any(-1)  # (B, A, n)
+        tokens = self.patch_embed(batch.history.view(b, a, n, p * f))
+        tokens = tokens + self.type_embed(batch.agent_type).unsqueeze(2)
+        tokens = torch.where(patch_valid.unsqueeze(-1), tokens, self.padding_token)
+
+        # interaction at the last step of each patch, between agents visible then
+        last = torch.arange(p - 1, t, p, device=valid.device)
+        pos = batch.position[:, :, last].transpose(1, 2)  # (B, n, A, 2)
+        head = batch.heading[:, :, last].transpose(1, 2)
+        vel = batch.velocity[:, :, last].transpose(1, 2)
+        seen = valid[:, :, last].transpose(1, 2)  # (B, n, A)
+        # relative geometry is measured in each centre agent's own frame at that instant
+        edges, dist = pair_geometry(pos, head, vel)
+        near = dist <= self.config.local_radius_m
+        pair_ok = seen.unsqueeze(-1) & seen.unsqueeze(-2) & near
+        pair_ok = pair_ok & ~torch.eye(a, dtype=torch.bool, device=valid.device)
+        x = tokens.transpose(1, 2)  # (B, n, A, D)
+        x = self.agent_agent(x, x, edges, pair_ok)
+        x = x.transpose(1, 2)  # (B, A, n, D)
+        tokens = torch.where(patch_valid.unsqueeze(-1), x, tokens)
+
+        seq = torch.cat([tokens, self.cls_token.expand(b, a, 1, -1)], dim=2) + self.time_embed
+        pad = torch.cat([~patch_valid, torch.zeros(b, a, 1, dtype=torch.bool)], dim=2)
+        # padded agents have no visible patch; let their rows attend to the CLS token only
+        out = self.temporal(seq.view(b * a, n + 1, -1), src_key_padding_mask=pad.view(b * a, -1))
+        return self.temporal_norm(out[:, -1].view(b, a, -1))
+
+    def encode_map(self, batch: Batch, h_a: torch.Tensor) -> torch.Tensor:
+        """Each agent attends to lane vectors within range, in its frame → (B, A, D)."""
+        b, a, _ = h_a.shape
+        pos_now = batch.position[:, :, -1]  # (B, A, 2)
+        head_now = batch.heading[:, :, -1]
+        c, s = torch.cos(head_now).unsqueeze(-1), torch.sin(head_now).unsqueeze(-1)
+        rel = batch.lane_start.unsqueeze(1) - pos_now.unsqueeze(2)  # (B, A, L, 2)
+        rx = c * rel[..., 0] + s * rel[..., 1]
+        ry = -s * rel[..., 0] + c * rel[..., 1]
+        lv = batch.lane_vector.unsqueeze(1)
+        lx = c * lv[..., 0] + s * lv[..., 1]
+        ly = -s * lv[..., 0] + c * lv[..., 1]
+        dist = torch.sqrt(rx * rx + ry * ry + 1e-6)
+        edges = torch.stack([rx / 10.0, ry / 10.0, dist / 10.0, lx / 5.0, ly / 5.0], dim=-1)
+        mask = batch.lane_mask.unsqueeze(1) & (dist <= self.config.local_radius_m)
+        lanes = self.lane_embed(batch.lane_flags)  # (B, L, D)
+        # a learned "no lane" source keeps agents without lanes nearby well defined
+        lanes = torch.cat([self.null_lane.expand(b, 1, -1), lanes], dim=1)
+        edges = torch.cat([edges.new_zeros(b, a, 1, edges.shape[-1]), edges], dim=2)
+        mask = torch.cat([mask.new_ones(b, a, 1), mask], dim=2)
+        return self.agent_lane(h_a, lanes, edges, mask) - h_a
+
+    def interact(self, batch: Batch, local: torch.Tensor) -> torch.Tensor:
+        """Global interaction among the agents present now (all of them, no radius)."""
+        present = batch.history_valid[:, :, -1] & batch.agent_mask
+        edges, _ = pair_geometry(
+            batch.position[:, :, -1], batch.heading[:, :, -1], batch.velocity[:, :, -1]
+        )
+        mask = present.unsqueeze(-1) & present.unsqueeze(-2)  # includes self: never empty
+        x = local
+        for layer in self.global_layers:
+            x = layer(x, x, edges, mask)
+        return self.global_norm(x)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

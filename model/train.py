@@ -1,0 +1,371 @@
+"""The training module: the three POP stages, resumable, with progress and JSONL metrics.
+
+    pop train hivt    --preset shipped   # 1. teacher on complete histories
+    pop train pop-ssl --preset shipped   # 2. mask + reconstruction of hidden steps, from scratch
+    pop train pop     --preset shipped   # 3. distillation from the frozen teacher, from stage 2
+
+Each run keeps its state in ``runs/<stage>/`` (``state.pt`` every few hundred steps and at
+each epoch end, ``metrics.jsonl``), so an interrupted run continues where it stopped when the
+same command is given again. The final weights are exported as a checkpoint with its
+manifest (``model/checkpoints/<stage>.pt`` for the shipped preset).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from model.checkpoint import load_checkpoint, save_checkpoint
+from model.data.store import Shard, SplitReader
+from model.features import (
+    FeatureConfig,
+    build_features,
+    collate,
+    reconstruction_targets,
+    select_agents,
+)
+from model.losses import (
+    LossWeights,
+    distillation_loss,
+    motion_forecasting_loss,
+    reconstruction_loss,
+)
+from model.network import NetworkConfig, TrajectoryNetwork, count_parameters
+from model.observation import MaskConfig, random_observation
+from model.scene import Scene
+
+STAGES = ("hivt", "pop-ssl", "pop")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str
+    epochs: int = 2
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    seed: int = 2024
+    scenes_per_epoch: int | None = None  # None = the whole train split
+    val_scenes: int = 600
+    checkpoint_every: int = 200  # steps
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    threads: int = 2
+
+    @property
+    def masked(self) -> bool:
+        return self.stage != "hivt"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def preset(stage: str, name: str) -> TrainConfig:
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; choose from {STAGES}")
+    if name == "tiny":
+        return TrainConfig(
+            stage=stage,
+            epochs=2,
+            batch_size=8,
+            scenes_per_epoch=48,
+            val_scenes=16,
+            checkpoint_every=4,
+            network=NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1),
+        )
+    if name == "shipped":
+        return TrainConfig(stage=stage, epochs=2, scenes_per_epoch=None)
+    raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
+
+
+def param_groups(net: nn.Module, weight_decay: float) -> list[dict]:
+    """Decay on the weights of linear layers only (HiVT's split): no decay on biases, norms,
+    embeddings or the free tokens."""
+    decay, no_decay = [], []
+    for module in net.modules():
+        for pname, p in module.named_parameters(recurse=False):
+            if isinstance(module, nn.Linear) and pname == "weight":
+                decay.append(p)
+            else:
+                no_decay.append(p)
+    return [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+
+
+class ScenePlan:
+    """A deterministic, shuffled visit order over a split, read shard group by shard group
+    (random access across shards would reload a shard per scene)."""
+
+    GROUP = 6  # shards mixed together at a time
+
+    def __init__(self, reader: SplitReader, seed: int, epoch: int, limit: int | None):
+        rng = np.random.default_rng([seed, epoch])
+        shard_order = rng.permutation(len(reader.shard_names))
+        self.items: list[tuple[int, int]] = []
+        for g in range(0, len(shard_order), self.GROUP):
+            group = shard_order[g : g + self.GROUP]
+            items = [(int(k), i) for k in group for i in range(int(reader.counts[k]))]
+            self.items += [items[j] for j in rng.permutation(len(items))]
+        if limit is not None:
+            self.items = self.items[:limit]
+        self.reader = reader
+        self._cache: dict[int, Shard] = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def scenes(self, start: int, stop: int) -> list[Scene]:
+        out = []
+        for k, i in self.items[start:stop]:
+            if k not in self._cache:
+                if len(self._cache) >= self.GROUP * 2:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[k] = self.reader.shard(k)
+            out.append(self._cache[k][i])
+        return out
+
+
+def prepare_batch(
+    scenes: list[Scene], config: TrainConfig, rng: np.random.Generator, teacher_view: bool
+):  # noqa: ANN201
+    """(student batch, teacher batch or None). Every agent present now is a target."""
+    student_feats, teacher_feats, recon = [], [], []
+    for scene in scenes:
+        # the focal and the nearest others present now, up to max_agents: all are targets
+        targets = select_agents(scene, np.array([scene.focal_index]), config.features)
+        observed = random_observation(scene, config.mask, rng) if config.masked else scene
+        f = build_features(observed, targets, config.features)
+        student_feats.append(f)
+        if config.stage == "pop-ssl":
+            recon.append(reconstruction_targets(scene, observed, f))
+        if teacher_view:
+            t = build_features(scene, targets, config.features)
+            # the mask never hides the current step, so both see the same agents and lanes
+            assert np.array_equal(t.agent_rows, f.agent_rows)
+            teacher_feats.append(t)
+    student = collate(student_feats, recon if config.stage == "pop-ssl" else None)
+    return student, collate(teacher_feats) if teacher_view else None
+
+
+def compute_losses(net, batch, config: TrainConfig, teacher=None, teacher_batch=None) -> dict:  # noqa: ANN001
+    out = net(batch, reconstruct=config.stage == "pop-ssl")
+    losses = motion_forecasting_loss(
+        out, batch.future, batch.future_valid, batch.agent_mask, config.weights
+    )
+    total = losses["mf"]
+    if config.stage == "pop-ssl":
+        losses["recon"] = reconstruction_loss(
+            out, batch.recon_target, batch.recon_mask, batch.agent_mask
+        )
+        total = total + config.weights.beta * losses["recon"]
+    if config.stage == "pop":
+        with torch.no_grad():
+            teacher_out = teacher(teacher_batch)
+        losses["distill"] = distillation_loss(out, teacher_out, batch.agent_mask)
+        total = total + config.weights.lam * losses["distill"]
+    losses["total"] = total
+    return losses
+
+
+@torch.no_grad()
+def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> dict:
+    """Focal-agent minADE6 / minFDE6 on validation scenes, complete and randomly masked."""
+    from model.metrics import MetricAccumulator
+
+    net.eval()
+    results = {}
+    views = {"complete": False, "random": True}
+    for view, masked in views.items():
+        rng = np.random.default_rng(config.seed + 1)
+        acc = MetricAccumulator()
+        mask = replace(config.mask, complete_share=0.0)
+        for start in range(0, len(scenes), 64):
+            chunk = scenes[start : start + 64]
+            feats = []
+            for s in chunk:
+                obs = random_observation(s, mask, rng) if masked else s
+                feats.append(build_features(obs, np.array([s.focal_index]), config.features))
+            batch = collate(feats)
+            out = net(batch)
+            # the agent frame keeps distances, so metrics need no transform back
+            acc.add(
+                out.loc[:, 0].numpy(),
+                torch.softmax(out.logits[:, 0], -1).numpy(),
+                batch.future[:, 0].numpy(),
+                batch.future_valid[:, 0].numpy(),
+            )
+        summary = acc.means()
+        results[view] = {k: round(float(summary[k]), 4) for k in ("minADE6", "minFDE6", "MR6")}
+    net.train()
+    return results
+
+
+def dataset_fingerprint(data_dir: Path, split: str) -> str:
+    return hashlib.sha256((Path(data_dir) / split / "manifest.json").read_bytes()).hexdigest()
+
+
+def train(
+    config: TrainConfig,
+    data_dir: Path,
+    run_dir: Path,
+    export_path: Path,
+    command: str,
+    teacher_path: Path | None = None,
+    init_path: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) one stage and export its checkpoint; returns the manifest."""
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    reader = SplitReader(data_dir, "train")
+    val_reader = SplitReader(data_dir, "val")
+    stride = max(1, len(val_reader) // max(config.val_scenes, 1))
+    val_scenes = [val_reader[i] for i in range(0, len(val_reader), stride)][: config.val_scenes]
+
+    net = TrajectoryNetwork(config.network)
+    teacher = None
+    if config.stage == "pop":
+        if teacher_path is None or init_path is None:
+            raise ValueError(
+                "stage pop needs the teacher (hivt) and the stage-2 (pop-ssl) checkpoints"
+            )
+        init = load_checkpoint(init_path)
+        net.load_state_dict(init.network.state_dict())
+        teacher = load_checkpoint(teacher_path).network
+        teacher.eval()  # no dropout in the teacher
+        for p in teacher.parameters():
+            p.requires_grad_(False)
+    net.train()
+    opt = torch.optim.AdamW(param_groups(net, config.weight_decay), lr=config.lr)
+    steps_per_epoch = math.ceil(
+        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch)) / config.batch_size
+    )
+    total_steps = steps_per_epoch * config.epochs
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, total_steps) / total_steps))
+    )
+    state_file = run_dir / "state.pt"
+    step, elapsed = 0, 0.0
+    if state_file.exists():
+        state = torch.load(state_file, map_location="cpu", weights_only=True)
+        if state["config"] != json.loads(json.dumps(config.to_dict())):
+            raise ValueError(
+                f"{state_file} was written by another configuration; "
+                "remove the run directory to start over"
+            )
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        step, elapsed = int(state["step"]), float(state["elapsed"])
+
+    def save_state() -> None:
+        tmp = state_file.with_name(f".state.{os.getpid()}.tmp")
+        torch.save(
+            {
+                "config": json.loads(json.dumps(config.to_dict())),
+                "model": net.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "step": step,
+                "elapsed": elapsed,
+            },
+            tmp,
+        )
+        tmp.replace(state_file)
+
+    metrics_file = run_dir / "metrics.jsonl"
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        disable=not progress,
+        unit="step",
+        desc=f"pop train {config.stage}",
+    )
+    last_val: dict = {}
+    while step < total_steps:
+        epoch = step // steps_per_epoch
+        plan = ScenePlan(reader, config.seed, epoch, config.scenes_per_epoch)
+        sums: dict[str, float] = {}
+        count = 0
+        epoch_start = time.time()
+        while step < (epoch + 1) * steps_per_epoch:
+            t0 = time.time()
+            i = step - epoch * steps_per_epoch
+            scenes = plan.scenes(i * config.batch_size, (i + 1) * config.batch_size)
+            rng = np.random.default_rng([config.seed, epoch, i])
+            batch, teacher_batch = prepare_batch(scenes, config, rng, teacher is not None)
+            losses = compute_losses(net, batch, config, teacher, teacher_batch)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            step += 1
+            elapsed += time.time() - t0
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            count += 1
+            bar.update(1)
+            bar.set_postfix(
+                loss=f"{float(losses['total']):.3f}",
+                scenes_s=f"{len(scenes) / (time.time() - t0):.1f}",
+            )
+            if step % config.checkpoint_every == 0:
+                save_state()
+        last_val = validate(net, val_scenes, config)
+        record = {
+            "epoch": epoch,
+            "step": step,
+            "lr": sched.get_last_lr()[0],
+            "train": {k: round(v / max(count, 1), 4) for k, v in sums.items()},
+            "val": last_val,
+            "scenes_per_s": round(count * config.batch_size / (time.time() - epoch_start), 2),
+            "elapsed_s": round(elapsed, 1),
+        }
+        with open(metrics_file, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        save_state()
+    bar.close()
+    if not last_val:
+        last_val = validate(net, val_scenes, config)
+    manifest = {
+        "stage": config.stage,
+        "command": command,
+        "train_config": config.to_dict(),
+        "parameters": count_parameters(net),
+        "training": {
+            "data": "SUMO dataset (pop data build --plan full)",
+            "split": "train (Berlin + generated networks); validation on val",
+            "train_manifest_sha256": dataset_fingerprint(data_dir, "train"),
+            "train_scenes_available": len(reader),
+            "scenes_seen": total_steps * config.batch_size,
+            "steps": total_steps,
+            "seconds": round(elapsed, 1),
+            "scenes_per_second": round(total_steps * config.batch_size / max(elapsed, 1e-9), 2),
+            "teacher": str(teacher_path) if teacher_path else None,
+            "init": str(init_path) if init_path else None,
+        },
+        "metrics": {"val": last_val},
+    }
+    return save_checkpoint(export_path, config.stage, net, config.features, manifest)
+
+
+def iterate_batches(items: list, size: int) -> Iterator[list]:
+    for start in range(0, len(items), size):
+        yield items[start : start + size]

@@ -1,0 +1,287 @@
+"""Masking, features, network, losses, the three training stages and checkpoints."""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, sha256_of
+from model.data.store import SplitReader
+from model.data.sumo.build import build_dataset, tiny_plan
+from model.features import FeatureConfig, build_features, collate, reconstruction_targets
+from model.losses import (
+    distillation_loss,
+    laplace_wta,
+    reconstruction_loss,
+)
+from model.network import NetworkConfig, TrajectoryNetwork, count_parameters
+from model.observation import (
+    MaskConfig,
+    hidden_history,
+    observe,
+    random_observation,
+)
+from model.predictor import NeuralPredictor
+from model.scene import CURRENT_STEP, NUM_FUTURE, NUM_HISTORY
+from model.train import compute_losses, param_groups, prepare_batch, preset, train
+
+torch.set_num_threads(2)
+SMALL = NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1, dropout=0.0)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    build_dataset(root, tiny_plan(), workers=1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def scenes(data_dir: Path) -> list:
+    # the test split (Ingolstadt) is the busiest of the tiny plan: several agents per scene
+    return [s for s in SplitReader(data_dir, "test")][:12]
+
+
+def _targets(scene) -> np.ndarray:
+    return np.flatnonzero(scene.agents.valid[:, scene.current_step])
+
+
+def test_mask_never_hides_the_current_step(scenes) -> None:
+    rng = np.random.default_rng(0)
+    config = MaskConfig(scatter_drop_prob=0.3, complete_share=0.0)
+    for scene in scenes:
+        present = scene.agents.valid[:, CURRENT_STEP]
+        for _ in range(20):
+            observed = random_observation(scene, config, rng)
+            assert (observed.agents.valid[:, CURRENT_STEP] == present).all()
+            # the future is a target, never masked
+            assert (observed.agents.valid[:, CURRENT_STEP + 1 :]
+                    == scene.agents.valid[:, CURRENT_STEP + 1 :]).all()  # fmt: skip
+
+
+def test_observe_keeps_exactly_the_last_k_steps(scenes) -> None:
+    scene = scenes[0]
+    for k in (1, 2, 10, 50):
+        observed = observe(scene, k)
+        history = observed.agents.valid[:, : CURRENT_STEP + 1]
+        lengths = history.sum(axis=1)
+        full = scene.agents.valid[:, : CURRENT_STEP + 1].sum(axis=1)
+        assert (lengths == np.minimum(full, k)).all()
+        assert not history[:, : CURRENT_STEP + 1 - k].any()
+        hidden = hidden_history(scene, observed)
+        assert (hidden.sum(axis=1) == full - np.minimum(full, k)).all()
+
+
+def test_hidden_steps_do_not_influence_the_output(scenes) -> None:
+    torch.manual_seed(0)
+    net = TrajectoryNetwork(NetworkConfig()).eval()
+    config = FeatureConfig()
+    for scene in scenes[:4]:
+        targets = _targets(scene)
+        perturbed = copy.deepcopy(scene)
+        hidden = slice(0, CURRENT_STEP - 6)  # k = 7 hides these
+        perturbed.agents.position[:, hidden] += np.float32(25.0)
+        perturbed.agents.heading[:, hidden] += np.float32(1.3)
+        perturbed.agents.velocity[:, hidden] *= np.float32(-2.0)
+        with torch.no_grad():
+            a = net(collate([build_features(observe(scene, 7), targets, config)]))
+            b = net(collate([build_features(observe(perturbed, 7), targets, config)]))
+        assert torch.equal(a.loc, b.loc) and torch.equal(a.logits, b.logits)
+        # and the perturbation is real: with everything visible the output changes
+        with torch.no_grad():
+            c = net(collate([build_features(perturbed, targets, config)]))
+        assert not torch.allclose(a.loc, c.loc)
+
+
+def test_outputs_are_invariant_to_rotating_and_shifting_the_scene(scenes) -> None:
+    torch.manual_seed(1)
+    net = TrajectoryNetwork(NetworkConfig()).eval()
+    scene = scenes[1]
+    turned = copy.deepcopy(scene)
+    theta = 0.9
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    turned.agents.position = (scene.agents.position @ rot.T + [250.0, -80.0]).astype(np.float32)
+    turned.agents.velocity = (scene.agents.velocity @ rot.T).astype(np.float32)
+    turned.agents.heading = (scene.agents.heading + theta).astype(np.float32)
+    turned.lanes.points = (scene.lanes.points @ rot.T + [250.0, -80.0]).astype(np.float32)
+    targets = _targets(scene)
+    with torch.no_grad():
+        a = net(collate([build_features(scene, targets, FeatureConfig())]))
+        b = net(collate([build_features(turned, targets, FeatureConfig())]))
+    torch.testing.assert_close(a.loc, b.loc, atol=1e-3, rtol=1e-4)
+
+
+def test_single_visible_step_gives_finite_predictions(scenes) -> None:
+    net = TrajectoryNetwork(SMALL).eval()
+    scene = observe(scenes[2], 1)
+    with torch.no_grad():
+        out = net(collate([build_features(scene, _targets(scene), FeatureConfig())]))
+    assert torch.isfinite(out.loc).all() and torch.isfinite(out.logits).all()
+
+
+def test_parameter_counts() -> None:
+    assert 300_000 < count_parameters(TrajectoryNetwork(NetworkConfig(hidden=64))) < 700_000
+    assert count_parameters(TrajectoryNetwork(NetworkConfig(hidden=128))) > 1_200_000
+
+
+def test_laplace_loss_scores_a_perfect_prediction_lower() -> None:
+    target = torch.cumsum(torch.ones(1, NUM_FUTURE, 2), dim=1)
+    mask = torch.ones(1, NUM_FUTURE, dtype=torch.bool)
+    scale = torch.full((1, 2, NUM_FUTURE, 2), 0.5)
+    logits = torch.zeros(1, 2)
+    perfect = torch.stack([target[0], target[0] + 3.0]).unsqueeze(0)
+    wrong = torch.stack([target[0] + 2.0, target[0] + 3.0]).unsqueeze(0)
+    reg_p, cls_p = laplace_wta(perfect, scale, logits, target, mask)
+    reg_w, cls_w = laplace_wta(wrong, scale, logits, target, mask)
+    assert reg_p < reg_w
+    # NLL of a perfect Laplace fit with b = 0.5 is log(2 b) = 0 per coordinate
+    assert float(reg_p) == pytest.approx(0.0, abs=1e-6)
+    # the classifier is pushed to the better mode: logits favouring it score lower
+    reg, cls_good = laplace_wta(perfect, scale, torch.tensor([[3.0, 0.0]]), target, mask)
+    _, cls_bad = laplace_wta(perfect, scale, torch.tensor([[0.0, 3.0]]), target, mask)
+    assert cls_good < cls_bad
+
+
+def test_reconstruction_loss_ignores_visible_steps() -> None:
+    b, a, k = 1, 2, 6
+    truth = torch.randn(b, a, NUM_HISTORY, 2)
+    hidden = torch.zeros(b, a, NUM_HISTORY, dtype=torch.bool)
+    hidden[:, :, :20] = True  # only the oldest 20 steps were hidden
+    agent_mask = torch.ones(b, a, dtype=torch.bool)
+
+    def loss_for(loc: torch.Tensor) -> float:
+        out = _fake_output(b, a, k)
+        out.recon_loc = loc
+        out.recon_scale = torch.ones(b, a, k, NUM_HISTORY, 2)
+        out.recon_logits = torch.zeros(b, a, k)
+        return float(reconstruction_loss(out, truth, hidden, agent_mask))
+
+    base = truth.unsqueeze(2).repeat(1, 1, k, 1, 1).clone()
+    visible_garbage = base.clone()
+    visible_garbage[..., 20:, :] += 100.0  # wrong only where the input was visible
+    hidden_garbage = base.clone()
+    hidden_garbage[..., :20, :] += 100.0
+    assert loss_for(visible_garbage) == pytest.approx(loss_for(base))
+    assert loss_for(hidden_garbage) > loss_for(base) + 10
+
+
+def _fake_output(b: int, a: int, k: int):
+    from model.network import Output
+
+    d = 8
+    return Output(
+        loc=torch.zeros(b, a, k, NUM_FUTURE, 2), scale=torch.ones(b, a, k, NUM_FUTURE, 2),
+        logits=torch.zeros(b, a, k), h_a=torch.zeros(b, a, d), h_m=torch.zeros(b, a, d),
+        h_f=torch.zeros(b, a, k, d),
+    )  # fmt: skip
+
+
+def test_distillation_loss_averages_over_real_agents_only() -> None:
+    student, teacher = _fake_output(1, 3, 2), _fake_output(1, 3, 2)
+    student.h_a[0, 0] = 1.0  # a real agent off by 1 in every h_a dimension
+    student.h_a[0, 2] = 50.0  # a padding row: must not count
+    mask = torch.tensor([[True, True, False]])
+    assert float(distillation_loss(student, teacher, mask)) == pytest.approx(0.5)
+
+
+def test_reconstruction_targets_come_from_the_unmasked_scene(scenes) -> None:
+    scene = scenes[0]
+    observed = observe(scene, 5)
+    feats = build_features(observed, _targets(scene), FeatureConfig())
+    target, hidden = reconstruction_targets(scene, observed, feats)
+    assert hidden.any() and not hidden[:, -5:].any()  # the visible 5 steps are never targets
+    assert (target[~hidden] == 0).all() and np.abs(target[hidden]).max() > 1.0
+
+
+@pytest.mark.parametrize("stage", ["hivt", "pop-ssl", "pop"])
+def test_a_few_steps_reduce_the_loss(stage: str, scenes) -> None:
+    torch.manual_seed(0)
+    config = replace(preset(stage, "tiny"), network=SMALL)
+    net = TrajectoryNetwork(SMALL).train()
+    teacher = TrajectoryNetwork(SMALL).eval() if stage == "pop" else None
+    if teacher is not None:
+        for p in teacher.parameters():
+            p.requires_grad_(False)
+        before_teacher = {k: v.clone() for k, v in teacher.state_dict().items()}
+    batch, teacher_batch = prepare_batch(scenes[:6], config, np.random.default_rng(0),
+                                         teacher is not None)  # fmt: skip
+    opt = torch.optim.AdamW(param_groups(net, 1e-4), lr=3e-3)
+    first = None
+    for _ in range(25):
+        losses = compute_losses(net, batch, config, teacher, teacher_batch)
+        first = float(losses["total"].detach()) if first is None else first
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+    last = float(compute_losses(net, batch, config, teacher, teacher_batch)["total"])
+    assert last < 0.8 * first
+    if teacher is not None:
+        for k, v in teacher.state_dict().items():
+            assert torch.equal(v, before_teacher[k]), f"teacher parameter {k} changed"
+        assert all(p.grad is None for p in teacher.parameters())
+
+
+def test_three_stage_training_resume_and_checkpoints(data_dir: Path, tmp_path: Path) -> None:
+    paths = {}
+    for stage in ("hivt", "pop-ssl", "pop"):
+        run = tmp_path / stage
+        out = run / f"{stage}.pt"
+        manifest = train(
+            preset(stage, "tiny"), data_dir, run, out, f"pop train {stage} --preset tiny",
+            teacher_path=paths.get("hivt"), init_path=paths.get("pop-ssl"), progress=False,
+        )  # fmt: skip
+        paths[stage] = out
+        lines = (run / "metrics.jsonl").read_text().splitlines()
+        assert len(lines) == 2  # one record per epoch
+        # the tiny train split has 40 scenes: 5 batches of 8 per epoch, 2 epochs
+        assert manifest["stage"] == stage and manifest["training"]["steps"] == 10
+        assert set(manifest["metrics"]["val"]) == {"complete", "random"}
+        # the same command again finds the finished state and only re-exports
+        again = train(
+            preset(stage, "tiny"), data_dir, run, out, "again",
+            teacher_path=paths.get("hivt"), init_path=paths.get("pop-ssl"), progress=False,
+        )  # fmt: skip
+        assert (run / "metrics.jsonl").read_text().splitlines() == lines
+        assert again["sha256"] == manifest["sha256"]
+    # stage 3 started from stage 2's weights, not from scratch
+    assert load_checkpoint(paths["pop"]).manifest["training"]["init"] == str(paths["pop-ssl"])
+
+
+def test_checkpoint_round_trip_and_tamper_detection(tmp_path: Path, scenes) -> None:
+    torch.manual_seed(0)
+    net = TrajectoryNetwork(SMALL).eval()
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, "m", net, FeatureConfig(), {"note": "x"})
+    loaded = load_checkpoint(path)
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, loaded.network.state_dict()[k])
+    predictor = NeuralPredictor(loaded)
+    scene = scenes[3]
+    first = predictor.predict([scene], [_targets(scene)])[0]
+    again = predictor.predict([scene], [_targets(scene)])[0]
+    np.testing.assert_array_equal(first.trajectories, again.trajectories)  # deterministic
+    assert first.trajectories.shape == (len(_targets(scene)), 6, NUM_FUTURE, 2)
+    np.testing.assert_allclose(first.probabilities.sum(axis=1), 1.0, rtol=1e-5)
+    assert (np.diff(first.probabilities, axis=1) <= 1e-7).all()  # sorted by probability
+
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(path)
+    # a truncated file whose manifest was updated to match: torch itself must refuse it
+    path.write_bytes(bytes(data[: len(data) // 2]))
+    manifest = json.loads(path.with_suffix(".json").read_text())
+    manifest["sha256"] = sha256_of(path)
+    path.with_suffix(".json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        load_checkpoint(path)
+    path.with_suffix(".json").unlink()
+    with pytest.raises(CheckpointError, match="manifest"):
+        load_checkpoint(path)
