@@ -8,6 +8,10 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from model.scene import Scene
 
 DEFAULT_DATA_DIR = "data"  # relative to the working directory; ignored by git
 
@@ -274,7 +278,7 @@ def _data_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def load_scene_spec(spec: str, data_dir: Path):  # noqa: ANN201 (a Scene; imported lazily)
+def load_scene_spec(spec: str, data_dir: Path) -> Scene:
     """A scene from a path (AV2 folder/parquet, CommonRoad XML) or ``SPLIT:INDEX``."""
     path = Path(spec)
     if path.exists():

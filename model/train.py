@@ -17,7 +17,6 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -142,7 +141,7 @@ class ScenePlan:
 
 def prepare_batch(
     scenes: list[Scene], config: TrainConfig, rng: np.random.Generator, teacher_view: bool
-):  # noqa: ANN201
+):
     """(student batch, teacher batch or None). Every agent present now is a target."""
     student_feats, teacher_feats, recon = [], [], []
     for scene in scenes:
@@ -162,7 +161,7 @@ def prepare_batch(
     return student, collate(teacher_feats) if teacher_view else None
 
 
-def compute_losses(net, batch, config: TrainConfig, teacher=None, teacher_batch=None) -> dict:  # noqa: ANN001
+def compute_losses(net, batch, config: TrainConfig, teacher=None, teacher_batch=None) -> dict:
     out = net(batch, reconstruct=config.stage == "pop-ssl")
     losses = motion_forecasting_loss(
         out, batch.future, batch.future_valid, batch.agent_mask, config.weights
@@ -364,8 +363,3 @@ def train(
         "metrics": {"val": last_val},
     }
     return save_checkpoint(export_path, config.stage, net, config.features, manifest)
-
-
-def iterate_batches(items: list, size: int) -> Iterator[list]:
-    for start in range(0, len(items), size):
-        yield items[start : start + size]

@@ -10,11 +10,15 @@ import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from model.data.polyline import offset_polyline
 from model.scene import LaneGraph, LaneType
+
+if TYPE_CHECKING:
+    import sumolib
 
 
 def sumo_home() -> Path:
@@ -191,7 +195,7 @@ def load_lane_graph(net_file: Path) -> LaneGraph:
     )
 
 
-def lane_type_of(lane) -> LaneType | None:  # noqa: ANN001 (a sumolib lane)
+def lane_type_of(lane: sumolib.net.lane.Lane) -> LaneType | None:
     """Drivable lanes only: car lanes, and bus lanes that are not shared foot/bike paths.
     OSM networks also hold sidewalks, bike paths and tram tracks, which scenes leave out."""
     if lane.allows("passenger"):
