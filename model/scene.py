@@ -41,10 +41,7 @@ class ObjectType(IntEnum):
 
     @classmethod
     def parse(cls, name: str) -> ObjectType:
-        try:
-            return cls[name.strip().upper()]
-        except KeyError:
-            return cls.UNKNOWN
+        return _parse_name(cls, name)
 
 
 class TrackCategory(IntEnum):
@@ -64,10 +61,15 @@ class LaneType(IntEnum):
 
     @classmethod
     def parse(cls, name: str) -> LaneType:
-        try:
-            return cls[name.strip().upper()]
-        except KeyError:
-            return cls.UNKNOWN
+        return _parse_name(cls, name)
+
+
+def _parse_name(cls: type[IntEnum], name: str) -> IntEnum:
+    """A member by its (case-insensitive) name; ``UNKNOWN`` for names outside the enum."""
+    try:
+        return cls[name.strip().upper()]
+    except KeyError:
+        return cls["UNKNOWN"]
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:

@@ -219,7 +219,7 @@ def test_a_few_steps_reduce_the_loss(stage: str, scenes) -> None:
         opt.zero_grad()
         losses["total"].backward()
         opt.step()
-    last = float(compute_losses(net, batch, config, teacher, teacher_batch)["total"])
+    last = float(compute_losses(net, batch, config, teacher, teacher_batch)["total"].detach())
     assert last < 0.8 * first
     if teacher is not None:
         for k, v in teacher.state_dict().items():
