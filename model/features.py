@@ -150,9 +150,10 @@ def _history_features(
     pos_now: np.ndarray,
     head_now: np.ndarray,
 ) -> np.ndarray:
-    """Per step, in the agent's frame: position (2), motion vector from the previous step
-    (2, zero unless both steps are visible), velocity (2), heading as cos/sin (2), visible
-    flag, motion-valid flag."""
+    """Per step, in the agent's frame: position (2, in units of 10 m), motion vector from the
+    previous step (2, metres; zero unless both steps are visible), velocity (2, units of
+    10 m/s), heading as cos/sin (2), visible flag, motion-valid flag. The units keep every
+    input near 1 in magnitude."""
     local = to_agent_frame(position, pos_now, head_now)
     motion_valid = np.zeros_like(valid)
     motion_valid[:, 1:] = valid[:, 1:] & valid[:, :-1]
@@ -162,7 +163,8 @@ def _history_features(
     vel = rotate(velocity, -head_now[:, None])
     rel_heading = heading - head_now[:, None]
     feats = np.concatenate(
-        [local, motion, vel, np.cos(rel_heading)[..., None], np.sin(rel_heading)[..., None],
+        [local / 10.0, motion, vel / 10.0, np.cos(rel_heading)[..., None],
+         np.sin(rel_heading)[..., None],
          valid[..., None], motion_valid[..., None]],
         axis=-1,
     ).astype(np.float32)  # fmt: skip

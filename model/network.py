@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.features import HISTORY_FEATURES, NUM_AGENT_TYPES, NUM_LANE_FLAGS, Batch
-from model.scene import NUM_FUTURE, NUM_HISTORY
+from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP
 
 
 @dataclass(frozen=True)
@@ -150,11 +150,19 @@ def pair_geometry(
 
 
 class ModeDecoder(nn.Module):
-    """K modes of ``steps`` 2-D Laplace outputs (location, scale) plus mode logits."""
+    """K modes of ``steps`` 2-D Laplace outputs (location, scale) plus mode logits.
 
-    def __init__(self, hidden: int, modes: int, steps: int):
+    Locations are a kinematic prior (constant velocity from the current step, the same for
+    every mode) plus a learned residual accumulated over time from per-step increments. The
+    prior gives an agent seen for a single step a sensible answer from its velocity alone,
+    and the increments keep the regression targets at the scale of one step (about a metre)
+    instead of the tens of metres of a 6 s displacement. ``reverse`` accumulates from the
+    last step backwards (the reconstruction head: the current position is known exactly).
+    """
+
+    def __init__(self, hidden: int, modes: int, steps: int, reverse: bool = False):
         super().__init__()
-        self.modes, self.steps = modes, steps
+        self.modes, self.steps, self.reverse = modes, steps, reverse
         self.mode_embed = nn.Parameter(torch.randn(modes, hidden) * 0.1)
         self.fuse = nn.Sequential(
             nn.Linear(2 * hidden, hidden), nn.LayerNorm(hidden), nn.ReLU(),
@@ -166,11 +174,18 @@ class ModeDecoder(nn.Module):
         )
         self.logit = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
-    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def forward(self, h: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """h (..., D), prior (..., steps, 2) → loc, scale (..., K, steps, 2), logits (..., K),
+        fused mode features (..., K, D)."""
         *lead, d = h.shape
         modes = self.mode_embed.expand(*lead, self.modes, d)
         fused = self.fuse(torch.cat([h.unsqueeze(-2).expand_as(modes), modes], dim=-1))
-        loc = self.loc(fused).view(*lead, self.modes, self.steps, 2)
+        steps = self.loc(fused).view(*lead, self.modes, self.steps, 2)
+        if self.reverse:
+            residual = torch.flip(torch.cumsum(torch.flip(steps, [-2]), dim=-2), [-2])
+        else:
+            residual = torch.cumsum(steps, dim=-2)
+        loc = prior.unsqueeze(-3) + residual
         scale = F.elu(self.scale(fused).view(*lead, self.modes, self.steps, 2)) + 1.0 + 1e-3
         return loc, scale, self.logit(fused).squeeze(-1), fused
 
@@ -208,17 +223,32 @@ class TrajectoryNetwork(nn.Module):
         )
         self.global_norm = nn.LayerNorm(d)
         self.decoder = ModeDecoder(d, config.modes, NUM_FUTURE)
-        self.recon_decoder = ModeDecoder(d, config.modes, NUM_HISTORY)
+        self.recon_decoder = ModeDecoder(d, config.modes, NUM_HISTORY, reverse=True)
+        # time offsets of the future and history steps from "now", for the kinematic prior
+        self.register_buffer(
+            "future_time", torch.arange(1, NUM_FUTURE + 1, dtype=torch.float32) * TIME_STEP,
+            persistent=False,
+        )  # fmt: skip
+        self.register_buffer(
+            "history_time",
+            torch.arange(-NUM_HISTORY + 1, 1, dtype=torch.float32) * TIME_STEP,
+            persistent=False,
+        )
 
     def forward(self, batch: Batch, reconstruct: bool = False) -> Output:
         h_a = self.encode_agents(batch)
         h_m = self.encode_map(batch, h_a)
         local = h_a + h_m
         h_g = self.interact(batch, local)
-        loc, scale, logits, h_f = self.decoder(h_g)
+        velocity = current_velocity(batch)  # (B, A, 2) agent frame
+        prior = velocity.unsqueeze(-2) * self.future_time.view(-1, 1)
+        loc, scale, logits, h_f = self.decoder(h_g, prior)
         out = Output(loc=loc, scale=scale, logits=logits, h_a=h_a, h_m=h_m, h_f=h_f)
         if reconstruct:
-            out.recon_loc, out.recon_scale, out.recon_logits, _ = self.recon_decoder(h_g)
+            recon_prior = velocity.unsqueeze(-2) * self.history_time.view(-1, 1)
+            out.recon_loc, out.recon_scale, out.recon_logits, _ = self.recon_decoder(
+                h_g, recon_prior
+            )
         return out
 
     def encode_agents(self, batch: Batch) -> torch.Tensor:
@@ -286,6 +316,14 @@ class TrajectoryNetwork(nn.Module):
         for layer in self.global_layers:
             x = layer(x, x, edges, mask)
         return self.global_norm(x)
+
+
+def current_velocity(batch: Batch) -> torch.Tensor:
+    """Each agent's velocity at the current step in its own frame, (B, A, 2)."""
+    v = batch.velocity[:, :, -1]
+    heading = batch.heading[:, :, -1]
+    c, s = torch.cos(heading), torch.sin(heading)
+    return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], dim=-1)
 
 
 def count_parameters(module: nn.Module) -> int:

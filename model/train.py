@@ -86,7 +86,7 @@ def preset(stage: str, name: str) -> TrainConfig:
             network=NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1),
         )
     if name == "shipped":
-        return TrainConfig(stage=stage, epochs=2, scenes_per_epoch=None)
+        return TrainConfig(stage=stage, epochs=2, scenes_per_epoch=48_000)
     raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
 
 
@@ -322,7 +322,7 @@ def train(
             count += 1
             bar.update(1)
             bar.set_postfix(
-                loss=f"{float(losses['total']):.3f}",
+                loss=f"{float(losses['total'].detach()):.3f}",
                 scenes_s=f"{len(scenes) / (time.time() - t0):.1f}",
             )
             if step % config.checkpoint_every == 0:
