@@ -1,10 +1,11 @@
 # One command each: `make test` sets up a fresh machine and runs the suite;
-# `make data` builds the SUMO dataset. Everything lands in .venv (ignored by git).
+# `make serve` sets it up and serves the shipped models; `make data` builds the SUMO
+# dataset. Everything lands in .venv (ignored by git).
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install test lint data stats bench clean
+.PHONY: install test lint serve data stats bench clean
 
 install: $(VENV)/.installed
 
@@ -21,6 +22,9 @@ lint: install
 
 test: lint
 	$(BIN)/python -m pytest
+
+serve: install
+	$(BIN)/pop serve
 
 data: install
 	$(BIN)/pop data build --plan full

@@ -105,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ev.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     ev.add_argument("--split", default="test")
-    ev.add_argument("--max-scenes", type=int, default=None, help="first N scenes of the split")
+    ev.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        help="score every N-th scene of the split (spread over all its runs)",
+    )
     ev.add_argument(
         "--av2",
         type=Path,
@@ -116,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--plot", type=Path, default=Path("docs/results_min_ade.png"))
     ev.add_argument("--seed", type=int, default=0)
     ev.set_defaults(handler=_eval)
+
+    from service.cli import add_serve_command  # lazy: model/ stays importable without it
+
+    add_serve_command(commands)
 
     args = parser.parse_args(argv)
     return int(args.handler(args) or 0)
@@ -202,12 +211,12 @@ def _eval(args: argparse.Namespace) -> int:
     predictors = [ConstantVelocityPredictor()]
     predictors += [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
     reader = SplitReader(data_dir, args.split)
-    count = min(len(reader), args.max_scenes or len(reader))
+    count = len(range(0, len(reader), args.every))
+    subset = (scene for i, scene in enumerate(reader) if i % args.every == 0)
     sumo = evaluate(
         predictors,
-        reader,
+        subset,
         total=count,
-        max_scenes=args.max_scenes,
         seed=args.seed,
         dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
     )
@@ -222,7 +231,7 @@ def _eval(args: argparse.Namespace) -> int:
         "command: `" + " ".join(["pop", "eval", *_argv_tail()]) + "`",
         f"date: {datetime.date.today().isoformat()}",
         f"dataset: `{data_dir}/{args.split}` manifest sha256 "
-        f"`{dataset_fingerprint(data_dir, args.split)[:16]}`, {count} scenes",
+        f"`{dataset_fingerprint(data_dir, args.split)[:16]}`, {count} scenes (every {args.every})",
     ]
     for p in predictors[1:]:
         header.append(

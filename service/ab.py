@@ -1,0 +1,241 @@
+"""A/B routing and online scoring.
+
+Routing: weighted, sticky per session (the session's hash picks the arm, so every request
+of a session meets the same model and a weight change only moves the sessions at the
+boundary), random per request without a session.
+
+Online scoring: each prediction served for a session is kept (bounded, with a TTL). Every
+later request of the session fills in the future steps its tracks now cover (the same
+resampling as the request core, without extrapolation), and once the session's time has
+passed the end of the prediction's horizon (or the prediction expires or is evicted), it is
+scored on the observed steps with ``model.metrics``: ADE/FDE of the best mode (the AV2
+minADE/minFDE, best by FDE) and of the most likely one. A prediction with no observed
+future step is counted as unscorable. Scores live in this process; Prometheus sums the
+histograms across replicas.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import random
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from model.metrics import agent_metrics
+from service.metrics import Metrics
+from service.resample import TIME_TOL_S, future_times, resample
+from service.schemas import ABReport, ArmReport, LatencyMs
+
+LATENCY_WINDOW = 10_000  # latencies kept per arm for the percentiles
+
+
+class Router:
+    def __init__(self, weights: Mapping[str, float], rng: random.Random | None = None) -> None:
+        total = sum(weights.values())
+        self.weights = {name: w / total for name, w in sorted(weights.items())}
+        self._arms = [name for name, w in self.weights.items() if w > 0]
+        self._bounds = np.cumsum([self.weights[name] for name in self._arms])
+        self._rng = rng or random.Random()
+
+    def choose(self, tenant: str, session_id: str | None) -> str:
+        if session_id is None:
+            u = self._rng.random()
+        else:
+            digest = hashlib.sha256(f"{tenant}\x00{session_id}".encode()).digest()
+            u = int.from_bytes(digest[:8], "big") / 2.0**64
+        return self._arms[
+            min(int(np.searchsorted(self._bounds, u, side="right")), len(self._arms) - 1)
+        ]
+
+
+@dataclass
+class _Pending:
+    session: tuple[str, str]
+    agent_id: str
+    model: str
+    end: float  # session time at which the horizon has passed
+    created: float  # clock()
+    times: np.ndarray  # (T,) future grid times
+    trajectories: np.ndarray  # (K, T, 2)
+    probabilities: np.ndarray  # (K,)
+    truth: np.ndarray  # (T, 2)
+    seen: np.ndarray  # (T,) bool
+
+
+@dataclass
+class _Arm:
+    requests: int = 0
+    scored: int = 0
+    unscorable: int = 0
+    sums: dict[str, float] = field(
+        default_factory=lambda: dict.fromkeys(("min_ade", "min_fde", "top_ade", "top_fde"), 0.0)
+    )
+    latencies: deque = field(default_factory=lambda: deque(maxlen=LATENCY_WINDOW))
+
+
+class OnlineScorer:
+    """Thread-safe: called from the inference worker, read by the report endpoint."""
+
+    def __init__(
+        self,
+        metrics: Metrics,
+        ttl_s: float,
+        max_pending: int,
+        max_gap_s: float,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.metrics = metrics
+        self.ttl_s = ttl_s
+        self.max_pending = max_pending
+        self.max_gap_s = max_gap_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._next_id = 0
+        self._pending: OrderedDict[int, _Pending] = OrderedDict()  # oldest first
+        self._by_agent: dict[tuple[str, str], dict[str, list[int]]] = {}
+        self._arms: dict[str, _Arm] = {}
+
+    def record_request(self, model: str, latency_s: float) -> None:
+        with self._lock:
+            arm = self._arms.setdefault(model, _Arm())
+            arm.requests += 1
+            arm.latencies.append(latency_s)
+
+    def record(
+        self,
+        tenant: str,
+        session: str,
+        model: str,
+        now: float,
+        agent_ids: list[str],
+        trajectories: np.ndarray,  # (N, K, T, 2)
+        probabilities: np.ndarray,  # (N, K)
+    ) -> None:
+        key = (tenant, session)
+        times = future_times(now)
+        with self._lock:
+            for i, agent_id in enumerate(agent_ids):
+                pending = _Pending(
+                    session=key,
+                    agent_id=agent_id,
+                    model=model,
+                    end=float(times[-1]),
+                    created=self._clock(),
+                    times=times,
+                    trajectories=np.asarray(trajectories[i], np.float64),
+                    probabilities=np.asarray(probabilities[i], np.float64),
+                    truth=np.zeros((len(times), 2)),
+                    seen=np.zeros(len(times), bool),
+                )
+                self._pending[self._next_id] = pending
+                self._by_agent.setdefault(key, {}).setdefault(agent_id, []).append(self._next_id)
+                self._next_id += 1
+            while len(self._pending) > self.max_pending:
+                self._finish(next(iter(self._pending)))
+
+    def observe(
+        self, tenant: str, session: str, session_time: float, tracks: Mapping[str, np.ndarray]
+    ) -> None:
+        """Fill the pending predictions of a session from its tracks; score the finished."""
+        key = (tenant, session)
+        with self._lock:
+            self._expire()
+            agents = self._by_agent.get(key, {})
+            finished: list[int] = []
+            for agent_id, ids in agents.items():
+                track = tracks.get(agent_id)
+                if track is not None and len(track):
+                    pending = [self._pending[i] for i in ids]
+                    got = resample(
+                        track, np.concatenate([p.times for p in pending]), self.max_gap_s, 0.0
+                    )
+                    for j, p in enumerate(pending):
+                        part = slice(j * len(p.times), (j + 1) * len(p.times))
+                        new = got.valid[part] & ~p.seen
+                        p.truth[new] = got.position[part][new]
+                        p.seen |= new
+                finished += [i for i in ids if self._pending[i].end <= session_time + TIME_TOL_S]
+            for i in finished:
+                self._finish(i)
+
+    def pending_count(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def report(self, weights: Mapping[str, float], versions: Mapping[str, str | None]) -> ABReport:
+        with self._lock:
+            pending_by_model: dict[str, int] = {}
+            for p in self._pending.values():
+                pending_by_model[p.model] = pending_by_model.get(p.model, 0) + 1
+            arms = []
+            for name in sorted(set(weights) | set(self._arms)):
+                arm = self._arms.get(name, _Arm())
+                lat = np.asarray(arm.latencies, np.float64) * 1000
+
+                def mean(metric: str, arm: _Arm = arm) -> float | None:
+                    return arm.sums[metric] / arm.scored if arm.scored else None
+
+                def pct(q: float, lat: np.ndarray = lat) -> float | None:
+                    return float(np.percentile(lat, q)) if len(lat) else None
+
+                arms.append(
+                    ArmReport(
+                        model=name,
+                        model_version=versions.get(name),
+                        weight=float(weights.get(name, 0.0)),
+                        requests=arm.requests,
+                        scored_predictions=arm.scored,
+                        pending_predictions=pending_by_model.get(name, 0),
+                        unscorable_predictions=arm.unscorable,
+                        mean_min_ade=mean("min_ade"),
+                        mean_min_fde=mean("min_fde"),
+                        mean_top_ade=mean("top_ade"),
+                        mean_top_fde=mean("top_fde"),
+                        latency_ms=LatencyMs(p50=pct(50), p90=pct(90), p99=pct(99)),
+                    )
+                )
+        return ABReport(weights=dict(weights), arms=arms)
+
+    def _expire(self) -> None:
+        now = self._clock()
+        while self._pending:
+            oldest_id, oldest = next(iter(self._pending.items()))
+            if now - oldest.created < self.ttl_s:
+                return
+            self._finish(oldest_id)
+
+    def _finish(self, pending_id: int) -> None:
+        """Score (or count as unscorable) and forget one pending prediction; lock held."""
+        p = self._pending.pop(pending_id)
+        agents = self._by_agent[p.session]
+        agents[p.agent_id].remove(pending_id)
+        if not agents[p.agent_id]:
+            del agents[p.agent_id]
+        if not agents:
+            del self._by_agent[p.session]
+        arm = self._arms.setdefault(p.model, _Arm())
+        if not p.seen.any():
+            arm.unscorable += 1
+            return
+        best = agent_metrics(
+            p.trajectories, p.probabilities, p.truth, p.seen, k=len(p.probabilities)
+        )
+        top = agent_metrics(p.trajectories, p.probabilities, p.truth, p.seen, k=1)
+        scores = {
+            "min_ade": float(best["minADE"]),
+            "min_fde": float(best["minFDE"]),
+            "top_ade": float(top["minADE"]),
+            "top_fde": float(top["minFDE"]),
+        }
+        arm.scored += 1
+        for name, value in scores.items():
+            arm.sums[name] += value
+        self.metrics.online_ade.labels(p.model, "best").observe(scores["min_ade"])
+        self.metrics.online_ade.labels(p.model, "top").observe(scores["top_ade"])
+        self.metrics.online_fde.labels(p.model, "best").observe(scores["min_fde"])
+        self.metrics.online_fde.labels(p.model, "top").observe(scores["top_fde"])

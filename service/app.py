@@ -1,0 +1,332 @@
+"""The HTTP transport: a thin FastAPI adapter over :class:`service.core.PredictionCore`.
+
+``create_app()`` builds everything from settings; models load and warm up in the
+inference worker after startup, so ``/livez`` answers at once and ``/readyz`` turns 200
+only when every model is ready. OpenAPI docs are at ``/docs`` and ``/openapi.json``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+from fastapi import FastAPI, Path, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+from pydantic import BaseModel, ValidationError
+from starlette.exceptions import HTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.core import PredictionCore
+from service.errors import RequestError, ServiceError, from_pydantic
+from service.maps import MapStore
+from service.metrics import Metrics
+from service.registry import ModelRegistry
+from service.schemas import (
+    ABReport,
+    CompareResponse,
+    ErrorDetail,
+    ErrorResponse,
+    MapIn,
+    MapInfo,
+    ModelsResponse,
+    PredictRequest,
+    PredictResponse,
+)
+from service.settings import Settings, SettingsError
+from service.tracks import MemoryTrackStore, RedisTrackStore, TrackStore
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TENANT = "default"
+MAPS_PREFIX = "/v1/maps/"
+ERRORS: dict[int | str, dict[str, Any]] = {
+    status: {"model": ErrorResponse} for status in (400, 404, 409, 413, 422, 503)
+}
+
+
+def make_store(settings: Settings) -> TrackStore:
+    """Redis when ``REDIS_URL`` is set (connected lazily: a Redis that is down at startup
+    only degrades the cache), else the in-process store."""
+    if not settings.redis_url:
+        return MemoryTrackStore(settings.track_ttl_s, settings.max_gap_s, settings.max_points)
+    try:
+        return RedisTrackStore(
+            settings.redis_url,
+            ttl_s=settings.track_ttl_s,
+            max_gap_s=settings.max_gap_s,
+            max_points=settings.max_points,
+            timeout_s=settings.redis_timeout_s,
+            retry_s=settings.redis_retry_s,
+        )
+    except ValueError as e:  # redis-py's verdict on a malformed URL
+        raise SettingsError(f"REDIS_URL={settings.redis_url!r}: {e}") from e
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    registry: ModelRegistry | None = None,
+    store: TrackStore | None = None,
+) -> FastAPI:
+    """The app; tests may hand in a loaded registry (shared by several apps) or a store."""
+    settings = settings or Settings.from_env()
+    registry = registry or ModelRegistry(settings)
+    store = store or make_store(settings)
+    metrics = Metrics()
+    # one inference worker: torch already uses its intra-op threads; more workers would
+    # oversubscribe the cores and make latency erratic
+    executor = ThreadPoolExecutor(1, thread_name_prefix="pop-infer")
+    core = PredictionCore(
+        settings,
+        registry,
+        store,
+        MapStore(settings.map_crop_m, settings.max_maps),
+        metrics,
+        executor,
+    )
+
+    async def load_models() -> None:
+        if not registry.loaded:
+            await asyncio.get_running_loop().run_in_executor(executor, registry.load)
+        for name, entry in registry.entries.items():
+            metrics.model_ready.labels(name).set(1.0 if entry.ready else 0.0)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        loading = asyncio.create_task(load_models())
+        try:
+            yield
+        finally:
+            loading.cancel()  # a load still running in the worker thread just finishes
+            await store.close()
+            executor.shutdown(wait=False, cancel_futures=True)
+
+    app = FastAPI(
+        title="POP prediction service",
+        version="1",
+        summary="Multimodal 6 s trajectory prediction for partially observed agents",
+        lifespan=lifespan,
+    )
+    app.state.core = core  # for a second transport (gRPC) hosted in the same process
+    app.add_middleware(BodyLimit, limit_for=_body_limit(settings))
+    app.add_middleware(RequestMetrics, metrics=metrics)
+    _add_error_handlers(app)
+
+    def tenant_of(request: Request) -> str:
+        if settings.tenant_header is None:
+            return DEFAULT_TENANT
+        value = request.headers.get(settings.tenant_header, "")
+        if len(value) > 128:
+            raise RequestError.at(f"headers.{settings.tenant_header}", "at most 128 characters")
+        return value or DEFAULT_TENANT
+
+    @app.post("/v1/predict", response_model=PredictResponse, responses=ERRORS)
+    async def predict(body: PredictRequest, request: Request) -> Response:
+        """Multimodal trajectories for the agents with ``predict: true``."""
+        response = await core.predict(body, tenant_of(request))
+        request.state.model = response.model
+        return _json(response)
+
+    @app.post("/v1/compare", response_model=CompareResponse, responses=ERRORS)
+    async def compare(body: PredictRequest, request: Request) -> Response:
+        """Both models on the same input, and per agent the distance between their most
+        likely trajectories (``model`` is ignored)."""
+        request.state.model = "compare"
+        return _json(await core.compare(body, tenant_of(request)))
+
+    @app.get("/v1/models")
+    async def models() -> ModelsResponse:
+        return core.models()
+
+    @app.put(
+        MAPS_PREFIX + "{map_id}",
+        response_model=MapInfo,
+        responses={201: {"model": MapInfo}, **ERRORS},
+        # the body is read raw and parsed off the event loop; MapIn's schema is published
+        # already, as the type of PredictRequest.map
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/MapIn"}}},
+            }
+        },
+    )
+    async def put_map(
+        map_id: Annotated[str, Path(min_length=1, max_length=128)], request: Request
+    ) -> JSONResponse:
+        """Register (201) or replace (200) a lane map; requests name it with ``map_id``."""
+        body = await request.body()
+        # a city network is large: parse and index it off the event loop
+        info, created = await asyncio.to_thread(_register_map, core, map_id, body)
+        return JSONResponse(info.model_dump(), status_code=201 if created else 200)
+
+    @app.get(MAPS_PREFIX + "{map_id}", responses=ERRORS)
+    async def get_map(map_id: str) -> MapInfo:
+        return core.get_map(map_id)
+
+    @app.delete(MAPS_PREFIX + "{map_id}", status_code=204, responses=ERRORS)
+    async def delete_map(map_id: str) -> Response:
+        core.delete_map(map_id)
+        return Response(status_code=204)
+
+    @app.get("/v1/ab/report")
+    async def ab_report() -> ABReport:
+        """Per arm: requests, scored predictions, mean errors, latency percentiles."""
+        return core.ab_report()
+
+    @app.get("/livez")
+    async def livez() -> dict[str, str]:
+        return {"status": "alive"}
+
+    @app.get("/readyz", responses={503: {"description": "models loading or unusable"}})
+    async def readyz() -> JSONResponse:
+        body = {
+            "status": "ready" if registry.ready else ("failed" if registry.loaded else "loading"),
+            "models": {
+                name: {"ready": e.ready, "version": e.version, "error": e.error}
+                for name, e in registry.entries.items()
+            },
+            # the cache degrades gracefully, so it never makes the service unready
+            "track_store": {"kind": store.kind, "reachable": await store.ping()},
+        }
+        return JSONResponse(body, status_code=200 if registry.ready else 503)
+
+    @app.get("/metrics")
+    async def prometheus() -> Response:
+        return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+    return app
+
+
+def _json(model: BaseModel) -> Response:
+    # the core built this response from its own schema: serialise it once, not validate it
+    # again (a 256-agent answer holds ~90,000 coordinates)
+    return Response(model.model_dump_json(), media_type="application/json")
+
+
+def _register_map(core: PredictionCore, map_id: str, body: bytes) -> tuple[MapInfo, bool]:
+    try:
+        map_in = MapIn.model_validate_json(body)
+    except ValidationError as e:
+        raise from_pydantic(e.errors()) from e
+    return core.put_map(map_id, map_in)
+
+
+def _error_body(e: ServiceError) -> dict[str, Any]:
+    first = e.errors[0] if e.errors else None
+    return ErrorResponse(
+        error=e.code,
+        message=str(e),
+        field=first.field if first else "",
+        details=[ErrorDetail(field=f.field, message=f.message) for f in e.errors],
+    ).model_dump()
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def service_error(request: Request, e: ServiceError) -> JSONResponse:
+        return JSONResponse(_error_body(e), status_code=e.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, e: RequestValidationError) -> JSONResponse:
+        error = from_pydantic(e.errors())
+        return JSONResponse(_error_body(error), status_code=error.status)
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, e: HTTPException) -> JSONResponse:
+        code, message = f"http_{e.status_code}", str(e.detail)
+        body = ErrorResponse(error=code, message=message, field="", details=[])
+        return JSONResponse(body.model_dump(), status_code=e.status_code, headers=e.headers)
+
+    @app.exception_handler(Exception)
+    async def internal_error(request: Request, e: Exception) -> JSONResponse:
+        log.exception("internal error on %s", request.url.path)
+        body = ErrorResponse(error="internal", message="internal error", field="", details=[])
+        return JSONResponse(body.model_dump(), status_code=500)
+
+
+class BodyTooLarge(HTTPException):
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"request body larger than {limit} bytes")
+
+
+def _body_limit(settings: Settings) -> Callable[[Scope], int]:
+    def limit_for(scope: Scope) -> int:
+        if scope["method"] == "PUT" and scope["path"].startswith(MAPS_PREFIX):
+            return settings.max_map_bytes
+        return settings.max_body_bytes
+
+    return limit_for
+
+
+class BodyLimit:
+    """413 before a too large body is parsed: at the first read when ``Content-Length`` is
+    over the limit, else as soon as the bytes received pass it, so a missing or lying
+    ``Content-Length`` cannot slip past. The error is raised inside the route's body read,
+    so it is rendered (and counted) like every other error of that route."""
+
+    def __init__(self, app: ASGIApp, limit_for: Callable[[Scope], int]) -> None:
+        self.app = app
+        self.limit_for = limit_for
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.limit_for(scope)
+        length = dict(scope["headers"]).get(b"content-length", b"")
+        declared = int(length) if length.isdigit() else 0
+        received = 0
+
+        async def counted() -> Message:
+            nonlocal received
+            if declared > limit:
+                # an HTTPException, so FastAPI's body reader re-raises it to our handler
+                raise BodyTooLarge(limit)
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > limit:
+                raise BodyTooLarge(limit)
+            return message
+
+        await self.app(scope, counted, send)
+
+
+class RequestMetrics:
+    """Counts and times every request by route template, model and status."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500
+
+        async def recorded(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recorded)
+        finally:
+            route = scope.get("route")
+            labels = (
+                getattr(route, "path", "unmatched"),
+                scope.get("state", {}).get("model", "none"),
+                str(status),
+            )
+            self.metrics.requests.labels(*labels).inc()
+            self.metrics.latency.labels(*labels).observe(time.perf_counter() - started)

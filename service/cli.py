@@ -1,0 +1,82 @@
+"""``pop serve``: the HTTP server. ``model/cli.py`` adds this command lazily, so ``model``
+stays importable without ``service``; ``python -m service.cli`` runs the same thing.
+
+Flags override the environment variables of :mod:`service.settings` (README, Settings).
+Heavy imports (FastAPI, uvicorn, torch) wait until the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_serve_command(subparsers: argparse._SubParsersAction) -> None:
+    serve = subparsers.add_parser(
+        "serve", help="serve hivt and pop over HTTP (settings: README, Settings)"
+    )
+    add_arguments(serve)
+    serve.set_defaults(handler=serve_main)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default=None, help="bind address (POP_HOST, 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=None, help="port (POP_PORT, 8000)")
+    parser.add_argument(
+        "--checkpoint-dir",
+        type=Path,
+        default=None,
+        help="folder with hivt.pt and pop.pt (POP_CHECKPOINT_DIR; default the shipped ones)",
+    )
+    parser.add_argument(
+        "--redis-url", default=None, help="track cache in Redis (REDIS_URL; default in-process)"
+    )
+    parser.add_argument(
+        "--default-model", default=None, help="hivt, pop or ab (POP_DEFAULT_MODEL, pop)"
+    )
+    parser.add_argument("--torch-threads", type=int, default=None, help="POP_TORCH_THREADS")
+    parser.add_argument("--log-level", default="info", help="uvicorn log level")
+
+
+def serve_main(args: argparse.Namespace) -> int:
+    import logging
+
+    import uvicorn
+
+    from service.app import create_app, make_store
+    from service.settings import Settings, SettingsError
+
+    try:
+        settings = Settings.from_env(
+            host=args.host,
+            port=args.port,
+            checkpoint_dir=args.checkpoint_dir,
+            redis_url=args.redis_url,
+            default_model=args.default_model,
+            torch_threads=args.torch_threads,
+        )
+        store = make_store(settings)
+    except SettingsError as e:
+        print(f"pop serve: {e}", file=sys.stderr)
+        return 2
+    # uvicorn configures its own loggers only; this shows the service's (models loaded, ...)
+    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s:     %(message)s")
+    uvicorn.run(
+        create_app(settings, store=store),
+        host=settings.host,
+        port=settings.port,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=10,
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m service.cli", description=__doc__)
+    add_arguments(parser)
+    return serve_main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

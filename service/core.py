@@ -1,0 +1,459 @@
+"""The request core that every transport shares (HTTP now, gRPC next): validation with field
+paths, the track-cache merge, resampling onto the 10 Hz grid that ends at "now", routing,
+the model call (in the inference worker, never on the event loop), online scoring, and the
+response. Transports only parse their wire format into the schemas and map
+:mod:`service.errors` to their status codes.
+
+Order of work, so that bad input never reaches the model nor the cache: validate
+everything (limits, times, map) → route → merge into the cache → compute.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+
+from model.metrics import displacement_errors, top_k_modes
+from model.prediction import Prediction
+from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, ObjectType, Scene
+from service.ab import OnlineScorer, Router
+from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
+from service.maps import MapStore, lane_graph, validate_map
+from service.metrics import Metrics
+from service.registry import ModelEntry, ModelRegistry
+from service.resample import (
+    TIME_TOL_S,
+    T,
+    complete_track,
+    history_times,
+    keep_window,
+    resample,
+)
+from service.schemas import (
+    ABReport,
+    AgentDistance,
+    AgentPrediction,
+    CacheStatus,
+    CompareResponse,
+    MapIn,
+    MapInfo,
+    Mode,
+    ModelInfo,
+    ModelPredictions,
+    ModelsResponse,
+    Point,
+    PredictRequest,
+    PredictResponse,
+    Skipped,
+)
+from service.settings import MODEL_NAMES, Settings
+from service.tracks import NO_CUTOFF, StoredTrack, TrackStore, TrackStoreUnavailable, TrackUpdate
+
+R = TypeVar("R")
+TRAJECTORY_DECIMALS = 4  # 0.1 mm: far below any model's error, a third of the JSON size
+
+
+@dataclass
+class _Scene:
+    """A request turned into the model's scene, and what the response says about it."""
+
+    scene: Scene
+    now: float | None
+    ids: list[str]  # scene rows
+    tracks: dict[str, np.ndarray]  # completed tracks of the scene's agents
+    targets: list[int]  # rows to predict
+    history_steps: dict[str, int]
+    skipped: list[Skipped]
+
+
+class PredictionCore:
+    def __init__(
+        self,
+        settings: Settings,
+        registry: ModelRegistry,
+        store: TrackStore,
+        maps: MapStore,
+        metrics: Metrics,
+        executor: Executor,
+    ) -> None:
+        self.settings = settings
+        self.registry = registry
+        self.store = store
+        self.maps = maps
+        self.metrics = metrics
+        self.executor = executor
+        self.router = Router(settings.ab_weights)
+        self.scorer = OnlineScorer(
+            metrics, settings.score_ttl_s, settings.score_max_pending, settings.max_gap_s
+        )
+
+    # -- endpoints -------------------------------------------------------------------------
+
+    async def predict(self, request: PredictRequest, tenant: str) -> PredictResponse:
+        started = time.perf_counter()
+        updates = self.validate(request)
+        name = request.model or self.settings.default_model
+        if name == "ab":
+            name = self.router.choose(tenant, request.session_id)
+            self.metrics.ab_routed.labels(name).inc()
+        entry = self.registry.get(name)
+        tracks, cache = await self._merge(request, tenant, updates)
+        response = await self._run(self._predict, request, tenant, entry, tracks, cache)
+        self.scorer.record_request(name, time.perf_counter() - started)
+        return response
+
+    async def compare(self, request: PredictRequest, tenant: str) -> CompareResponse:
+        updates = self.validate(request)
+        entries = [self.registry.get(name) for name in MODEL_NAMES]
+        tracks, cache = await self._merge(request, tenant, updates)
+        return await self._run(self._compare, request, entries, tracks, cache)
+
+    def models(self) -> ModelsResponse:
+        return ModelsResponse(
+            default_model=self.settings.default_model,
+            ab_weights=self.router.weights,
+            models=[
+                ModelInfo(
+                    name=e.name,
+                    ready=e.ready,
+                    version=e.version,
+                    path=e.path,
+                    error=e.error,
+                    modes=e.modes,
+                    warmup_ms=e.warmup_ms,
+                    manifest_metrics=e.manifest.get("metrics", {}),
+                    stage=e.manifest.get("stage"),
+                )
+                for e in self.registry.entries.values()
+            ],
+        )
+
+    def put_map(self, map_id: str, map_in: MapIn) -> tuple[MapInfo, bool]:
+        """Register or replace a map (blocking: indexing a city takes a while); returns its
+        info and whether it is new."""
+        s = self.settings
+        return self.maps.put(map_id, map_in, s.max_map_lanes, s.max_lane_points)
+
+    def get_map(self, map_id: str) -> MapInfo:
+        return self.maps.get(map_id).info
+
+    def delete_map(self, map_id: str) -> None:
+        self.maps.delete(map_id)
+
+    def ab_report(self) -> ABReport:
+        versions = {name: e.version for name, e in self.registry.entries.items()}
+        return self.scorer.report(self.router.weights, versions)
+
+    # -- validation ------------------------------------------------------------------------
+
+    def validate(self, request: PredictRequest) -> list[TrackUpdate]:
+        """Every check that needs no cache and no model; raises :class:`RequestError`.
+
+        Returns each agent's points as a track, trimmed like a cached track would be.
+        """
+        s = self.settings
+        if len(request.agents) > s.max_agents:
+            raise RequestError.at(
+                "agents", f"at most {s.max_agents} agents, got {len(request.agents)}"
+            )
+        errors: list[FieldError] = []
+        seen: dict[str, int] = {}
+        for i, agent in enumerate(request.agents):
+            where = f"agents[{i}]"
+            if agent.id in seen:
+                errors.append(
+                    FieldError(
+                        f"{where}.id", f"duplicate id {agent.id!r} (agents[{seen[agent.id]}])"
+                    )
+                )
+            seen.setdefault(agent.id, i)
+            errors += self._history_errors(request, i)
+        if request.map is not None and request.map_id is not None:
+            errors.append(FieldError("map_id", "give either map or map_id, not both"))
+        if request.map is not None:
+            errors += validate_map(request.map, "map.", s.max_lanes, s.max_lane_points)
+        if errors:
+            raise RequestError(errors[:MAX_REPORTED_ERRORS])
+        if request.map_id is not None:
+            self.maps.get(request.map_id)  # 404 before the cache is touched
+        return [
+            TrackUpdate(
+                agent_id=agent.id,
+                object_type=int(ObjectType[agent.type.upper()]),
+                points=keep_window(_points(agent.history), s.max_gap_s, s.max_points),
+            )
+            for agent in request.agents
+        ]
+
+    def _history_errors(self, request: PredictRequest, i: int) -> list[FieldError]:
+        agent = request.agents[i]
+        where = f"agents[{i}].history"
+        if len(agent.history) > self.settings.max_points:
+            return [
+                FieldError(
+                    where, f"at most {self.settings.max_points} points, got {len(agent.history)}"
+                )
+            ]
+        if not agent.history and request.session_id is None:
+            return [FieldError(where, "needs at least one point without a session_id")]
+        errors = []
+        for j, p in enumerate(agent.history):
+            if (p.vx is None) != (p.vy is None):
+                missing = "vy" if p.vy is None else "vx"
+                errors.append(FieldError(f"{where}[{j}].{missing}", "give vx and vy together"))
+            if j and p.t <= agent.history[j - 1].t + TIME_TOL_S:
+                errors.append(
+                    FieldError(
+                        f"{where}[{j}].t",
+                        f"{p.t} is not after the previous point's t {agent.history[j - 1].t} "
+                        f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)",
+                    )
+                )
+            if request.timestamp is not None and p.t > request.timestamp + TIME_TOL_S:
+                errors.append(
+                    FieldError(f"{where}[{j}].t", f"{p.t} is after timestamp {request.timestamp}")
+                )
+        return errors
+
+    # -- cache -----------------------------------------------------------------------------
+
+    async def _merge(
+        self, request: PredictRequest, tenant: str, updates: list[TrackUpdate]
+    ) -> tuple[dict[str, StoredTrack], CacheStatus]:
+        carried = {u.agent_id: StoredTrack(u.object_type, u.points) for u in updates}
+        if request.session_id is None:
+            return carried, "off"
+        hint = _now_hint(request)
+        since = NO_CUTOFF if hint is None else hint - self.settings.max_staleness_s
+        try:
+            merged = await self.store.merge(tenant, request.session_id, updates, since)
+        except TrackStoreUnavailable as e:
+            self.metrics.cache_errors.labels(e.reason).inc()
+            self.metrics.cache.labels("unavailable").inc()
+            return carried, "unavailable"
+        status: CacheStatus = "hit" if merged.held_before else "miss"
+        self.metrics.cache.labels(status).inc()
+        return merged.tracks, status
+
+    # -- compute (inference worker) --------------------------------------------------------
+
+    async def _run(self, fn: Callable[..., R], *args: object) -> R:
+        return await asyncio.get_running_loop().run_in_executor(self.executor, fn, *args)
+
+    def _predict(
+        self,
+        request: PredictRequest,
+        tenant: str,
+        entry: ModelEntry,
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
+    ) -> PredictResponse:
+        built = self._build_scene(request, tracks, cache)
+        served = self._infer(entry, built, request.num_modes)
+        if request.session_id is not None and built.now is not None:
+            # observe first: a prediction is never scored against the history it came from
+            self.scorer.observe(tenant, request.session_id, built.now, built.tracks)
+            if served is not None:
+                self.scorer.record(
+                    tenant,
+                    request.session_id,
+                    entry.name,
+                    built.now,
+                    [built.ids[r] for r in built.targets],
+                    *served,
+                )
+        return PredictResponse(
+            model=entry.name,
+            model_version=entry.version or "",
+            session_id=request.session_id,
+            timestamp=built.now,
+            time_step=TIME_STEP,
+            predictions=_agent_predictions(built, served),
+            skipped=built.skipped,
+            cache=cache,
+        )
+
+    def _compare(
+        self,
+        request: PredictRequest,
+        entries: list[ModelEntry],
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
+    ) -> CompareResponse:
+        built = self._build_scene(request, tracks, cache)
+        served = {e.name: self._infer(e, built, request.num_modes) for e in entries}
+        distances = []
+        first, second = (served[e.name] for e in entries[:2])
+        if first is not None and second is not None:
+            # the second model's most likely trajectory as the "truth" of the first's
+            ade, fde = displacement_errors(
+                first[0][:, :1], second[0][:, 0], np.ones((len(built.targets), NUM_FUTURE), bool)
+            )
+            distances = [
+                AgentDistance(
+                    agent_id=built.ids[r],
+                    mean_distance_m=float(ade[k, 0]),
+                    final_distance_m=float(fde[k, 0]),
+                )
+                for k, r in enumerate(built.targets)
+            ]
+        return CompareResponse(
+            session_id=request.session_id,
+            timestamp=built.now,
+            time_step=TIME_STEP,
+            results={
+                e.name: ModelPredictions(
+                    model=e.name,
+                    model_version=e.version or "",
+                    predictions=_agent_predictions(built, served[e.name]),
+                )
+                for e in entries
+            },
+            distances=distances,
+            skipped=built.skipped,
+            cache=cache,
+        )
+
+    def _infer(
+        self, entry: ModelEntry, built: _Scene, num_modes: int
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(trajectories (N, k, 60, 2), probabilities (N, k)) of the served modes."""
+        if not built.targets:
+            return None
+        assert entry.predictor is not None  # registry.get() hands out ready entries only
+        started = time.perf_counter()
+        [prediction] = entry.predictor.predict([built.scene], [np.asarray(built.targets)])
+        self.metrics.inference.labels(entry.name).observe(time.perf_counter() - started)
+        return _served_modes(prediction, num_modes)
+
+    def _build_scene(
+        self, request: PredictRequest, tracks: dict[str, StoredTrack], cache: CacheStatus
+    ) -> _Scene:
+        s = self.settings
+        named = [a.id for a in request.agents]
+        ids = named + sorted(set(tracks) - set(named))
+        now = _now_hint(request)
+        if now is None:  # only empty histories: the newest cached point of those agents
+            newest = [tracks[a].points[-1, T] for a in named if len(tracks[a].points)]
+            now = max(newest) if newest else None
+        agents = Agents.empty(len(ids))
+        agents.ids = list(ids)
+        completed: dict[str, np.ndarray] = {}
+        if now is not None:
+            times = history_times(now)
+            for row, agent_id in enumerate(ids):
+                track = tracks[agent_id]
+                points = track.points[track.points[:, T] <= now + TIME_TOL_S]
+                completed[agent_id] = complete_track(points, s.max_gap_s)
+                grid = resample(completed[agent_id], times, s.max_gap_s, s.max_staleness_s)
+                agents.position[row, :NUM_HISTORY] = grid.position
+                agents.heading[row, :NUM_HISTORY] = grid.heading
+                agents.velocity[row, :NUM_HISTORY] = grid.velocity
+                agents.valid[row, :NUM_HISTORY] = grid.valid
+                agents.object_type[row] = track.object_type
+        present = agents.valid[:, NUM_HISTORY - 1]
+        targets, skipped = [], []
+        for row, agent in enumerate(request.agents):
+            if not agent.predict:
+                continue
+            if present[row]:
+                targets.append(row)
+            else:
+                skipped.append(
+                    Skipped(agent_id=agent.id, reason=self._absent(tracks[agent.id], now, cache))
+                )
+        scene = Scene(
+            scene_id=request.session_id or "request",
+            source="request",
+            city="",
+            agents=agents,
+            lanes=self._lanes(request, agents.position[present, NUM_HISTORY - 1]),
+        )
+        return _Scene(
+            scene=scene,
+            now=now,
+            ids=ids,
+            tracks=completed,
+            targets=targets,
+            history_steps={a: int(agents.valid[r, :NUM_HISTORY].sum()) for r, a in enumerate(ids)},
+            skipped=skipped,
+        )
+
+    def _lanes(self, request: PredictRequest, positions: np.ndarray) -> LaneGraph:
+        if request.map is not None:
+            return lane_graph(request.map)
+        if request.map_id is not None:
+            return self.maps.crop(request.map_id, positions)
+        return LaneGraph.empty()
+
+    def _absent(self, track: StoredTrack, now: float | None, cache: CacheStatus) -> str:
+        if len(track.points) == 0 or now is None:
+            if cache == "unavailable":
+                return "no history: the request carries none and the track cache is unavailable"
+            return "no history: the request carries none and the session's cache holds none"
+        age = now - track.points[-1, T]
+        return (
+            f"absent now: its newest point is {age:.3f} s before now "
+            f"(at most {self.settings.max_staleness_s:g} s is bridged)"
+        )
+
+
+def _points(history: list[Point]) -> np.ndarray:
+    """Request points → an (n, 6) track, NaN where heading or velocity was not given."""
+    nan = float("nan")
+    return np.array(
+        [
+            [
+                p.t,
+                p.x,
+                p.y,
+                nan if p.heading is None else p.heading,
+                nan if p.vx is None else p.vx,
+                nan if p.vy is None else p.vy,
+            ]
+            for p in history
+        ],
+        np.float64,
+    ).reshape(-1, 6)
+
+
+def _now_hint(request: PredictRequest) -> float | None:
+    """The prediction time as far as the request alone tells: its timestamp, else its newest
+    point (so a replayed request gets the answer it got first, whatever the cache learnt
+    since)."""
+    if request.timestamp is not None:
+        return request.timestamp
+    newest = [a.history[-1].t for a in request.agents if a.history]
+    return max(newest) if newest else None
+
+
+def _served_modes(prediction: Prediction, num_modes: int) -> tuple[np.ndarray, np.ndarray]:
+    # the served modes' probabilities are renormalised to sum to 1 per agent
+    traj, prob = top_k_modes(prediction.trajectories, prediction.probabilities, num_modes)
+    return traj.astype(np.float64), prob
+
+
+def _agent_predictions(
+    built: _Scene, served: tuple[np.ndarray, np.ndarray] | None
+) -> list[AgentPrediction]:
+    if served is None:
+        return []
+    traj, prob = served
+    traj = np.round(traj, TRAJECTORY_DECIMALS)
+    return [
+        AgentPrediction(
+            agent_id=built.ids[row],
+            history_steps=built.history_steps[built.ids[row]],
+            modes=[
+                Mode(probability=float(prob[k, m]), trajectory=traj[k, m].tolist())
+                for m in range(traj.shape[1])
+            ],
+        )
+        for k, row in enumerate(built.targets)
+    ]

@@ -1,0 +1,199 @@
+"""Lane maps: inline in a request, or registered once (``PUT /v1/maps/{map_id}``) and cropped
+per request to the lanes near its agents.
+
+The crop goes through :class:`LaneIndex`, a uniform grid over the centreline segments
+(long segments are cut into cell-sized pieces so that each piece touches at most four
+cells), so a request over a whole city network looks at a few cells, never every lane.
+Registered maps live in this process's memory, at most ``max_maps`` of them.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.scene import LaneGraph, LaneType, point_segment_distance
+from service.errors import MAX_REPORTED_ERRORS, Conflict, FieldError, NotFound, RequestError
+from service.schemas import MapIn, MapInfo
+
+
+def validate_map(
+    map_in: MapIn, prefix: str, max_lanes: int, max_lane_points: int
+) -> list[FieldError]:
+    """Limit and consistency errors of a map; ``prefix`` is its field path (``map.``)."""
+    errors: list[FieldError] = []
+    if len(map_in.lanes) > max_lanes:
+        return [FieldError(f"{prefix}lanes", f"at most {max_lanes} lanes, got {len(map_in.lanes)}")]
+    seen: set[str] = set()
+    for k, lane in enumerate(map_in.lanes):
+        if lane.id in seen:
+            errors.append(FieldError(f"{prefix}lanes[{k}].id", f"duplicate lane id {lane.id!r}"))
+        seen.add(lane.id)
+        for name in ("centerline", "left_boundary", "right_boundary"):
+            line = getattr(lane, name)
+            if line is not None and len(line) > max_lane_points:
+                errors.append(
+                    FieldError(
+                        f"{prefix}lanes[{k}].{name}",
+                        f"at most {max_lane_points} points, got {len(line)}",
+                    )
+                )
+        if len(errors) >= MAX_REPORTED_ERRORS:
+            break
+    return errors
+
+
+def lane_graph(map_in: MapIn) -> LaneGraph:
+    """The request's lanes as the model's lane graph; links to unknown lane ids are dropped,
+    as the AV2 loader drops links that leave its local map."""
+    index = {lane.id: i for i, lane in enumerate(map_in.lanes)}
+
+    def links(ids: list[str]) -> list[int]:
+        return [index[i] for i in ids if i in index]
+
+    def line(points: list[tuple[float, float]] | None) -> np.ndarray | None:
+        return None if points is None else np.asarray(points, np.float64).reshape(-1, 2)
+
+    lanes = map_in.lanes
+    return LaneGraph.from_lists(
+        ids=[lane.id for lane in lanes],
+        centerlines=[line(lane.centerline) for lane in lanes],
+        left_boundaries=[line(lane.left_boundary) for lane in lanes],
+        right_boundaries=[line(lane.right_boundary) for lane in lanes],
+        is_intersection=[lane.is_intersection for lane in lanes],
+        lane_type=[int(LaneType[lane.type.upper()]) for lane in lanes],
+        successors=[links(lane.successors) for lane in lanes],
+        predecessors=[links(lane.predecessors) for lane in lanes],
+    )
+
+
+class LaneIndex:
+    """A uniform grid over a lane graph's centreline segments."""
+
+    def __init__(self, graph: LaneGraph, cell_m: float) -> None:
+        self.cell_m = cell_m
+        starts, ends, lanes = graph.segment_arrays()
+        # single-point lanes have no segment: index them as zero-length ones
+        single = np.flatnonzero(np.diff(graph.offsets) == 1)
+        lone = graph.points[graph.offsets[single]]
+        starts = np.concatenate([starts, lone]).astype(np.float64)
+        ends = np.concatenate([ends, lone]).astype(np.float64)
+        lanes = np.concatenate([lanes, single])
+
+        pieces = np.maximum(1, np.ceil(np.linalg.norm(ends - starts, axis=1) / cell_m)).astype(int)
+        seg = np.repeat(np.arange(len(starts)), pieces)
+        k = np.arange(len(seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+        step = (ends - starts)[seg] / pieces[seg, None]
+        self.a = starts[seg] + k[:, None] * step
+        self.b = self.a + step
+        self.lane = lanes[seg]
+
+        lo = np.floor(np.minimum(self.a, self.b) / cell_m).astype(np.int64)
+        hi = np.floor(np.maximum(self.a, self.b) / cell_m).astype(np.int64)
+        cell_keys, piece_ids = [], []
+        for dx in (0, 1):
+            for dy in (0, 1):
+                inside = (lo[:, 0] + dx <= hi[:, 0]) & (lo[:, 1] + dy <= hi[:, 1])
+                cell_keys.append(_key(lo[inside, 0] + dx, lo[inside, 1] + dy))
+                piece_ids.append(np.flatnonzero(inside))
+        keys = np.concatenate(cell_keys)
+        ids = np.concatenate(piece_ids)
+        order = np.argsort(keys, kind="stable")
+        keys, self._pieces = keys[order], ids[order]
+        unique, first = np.unique(keys, return_index=True)
+        last = np.append(first[1:], len(keys))
+        self._cells = {
+            int(key): (int(s), int(e)) for key, s, e in zip(unique, first, last, strict=True)
+        }
+
+    def lanes_near(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """Sorted indices of lanes whose centreline passes within ``radius`` of any point."""
+        found: list[np.ndarray] = []
+        reach = int(np.ceil(radius / self.cell_m))
+        for p in np.asarray(points, np.float64).reshape(-1, 2):
+            cx, cy = (int(c) for c in np.floor(p / self.cell_m))
+            spans = [
+                self._cells[key]
+                for ix in range(cx - reach, cx + reach + 1)
+                for iy in range(cy - reach, cy + reach + 1)
+                if (key := ix * (1 << 32) + iy) in self._cells
+            ]
+            if not spans:
+                continue
+            idx = np.unique(np.concatenate([self._pieces[s:e] for s, e in spans]))
+            near = point_segment_distance(p, self.a[idx], self.b[idx]) <= radius
+            found.append(self.lane[idx[near]])
+        return np.unique(np.concatenate(found)) if found else np.zeros(0, np.int64)
+
+
+def _key(ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+    # cell coordinates stay far below 2**31 for any |coordinate| <= MAX_COORD_M
+    return ix * (1 << 32) + iy
+
+
+@dataclass
+class RegisteredMap:
+    graph: LaneGraph
+    index: LaneIndex
+    info: MapInfo
+
+
+class MapStore:
+    """Registered maps by id; thread-safe so a PUT can build its index off the event loop."""
+
+    def __init__(self, crop_radius_m: float, max_maps: int) -> None:
+        self.crop_radius_m = crop_radius_m
+        self.max_maps = max_maps
+        self._maps: dict[str, RegisteredMap] = {}
+        self._lock = threading.Lock()
+
+    def put(
+        self, map_id: str, map_in: MapIn, max_lanes: int, max_lane_points: int
+    ) -> tuple[MapInfo, bool]:
+        """Register or replace ``map_id``; returns its info and whether it is new."""
+        errors = validate_map(map_in, "", max_lanes, max_lane_points)
+        if errors:
+            raise RequestError(errors)
+        graph = lane_graph(map_in)
+        registered = RegisteredMap(
+            graph=graph,
+            index=LaneIndex(graph, cell_m=max(self.crop_radius_m / 2, 5.0)),
+            info=map_info(map_id, graph),
+        )
+        with self._lock:
+            created = map_id not in self._maps
+            if created and len(self._maps) >= self.max_maps:
+                raise Conflict.at(
+                    "map_id", f"{self.max_maps} maps are registered already (POP_MAX_MAPS)"
+                )
+            self._maps[map_id] = registered
+        return registered.info, created
+
+    def get(self, map_id: str) -> RegisteredMap:
+        with self._lock:
+            registered = self._maps.get(map_id)
+        if registered is None:
+            raise NotFound.at("map_id", f"no map registered as {map_id!r}")
+        return registered
+
+    def delete(self, map_id: str) -> None:
+        with self._lock:
+            if self._maps.pop(map_id, None) is None:
+                raise NotFound.at("map_id", f"no map registered as {map_id!r}")
+
+    def crop(self, map_id: str, positions: np.ndarray) -> LaneGraph:
+        """The lanes of ``map_id`` within the crop radius of any of ``positions`` (P, 2)."""
+        registered = self.get(map_id)
+        lanes = registered.index.lanes_near(positions, self.crop_radius_m)
+        return registered.graph.select(lanes)
+
+
+def map_info(map_id: str, graph: LaneGraph) -> MapInfo:
+    points = graph.points
+    bounds = None
+    if len(points):
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    return MapInfo(map_id=map_id, lanes=len(graph), points=len(points), bounds=bounds)

@@ -1,0 +1,70 @@
+"""Prometheus metrics, one registry per app (so several apps in one process never clash).
+
+Names follow Prometheus conventions (``_total`` counters, ``_seconds``/``_meters``
+histograms); ``route`` is the route template, never the raw path, to bound cardinality.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+LATENCY_BUCKETS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+ERROR_BUCKETS_M = (0.1, 0.25, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 50.0)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter(
+            "pop_requests", "HTTP requests", ["route", "model", "status"], registry=r
+        )
+        self.latency = Histogram(
+            "pop_request_duration_seconds",
+            "HTTP request latency",
+            ["route", "model", "status"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.inference = Histogram(
+            "pop_inference_duration_seconds",
+            "model forward time per request",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.cache = Counter(
+            "pop_cache_lookups",
+            "track cache lookups by result (hit, miss, unavailable)",
+            ["result"],
+            registry=r,
+        )
+        self.cache_errors = Counter(
+            "pop_cache_errors",
+            "track cache failures by reason (timeout, connection, error, backoff)",
+            ["reason"],
+            registry=r,
+        )
+        self.ab_routed = Counter(
+            "pop_ab_routed", "requests routed by the A/B policy", ["model"], registry=r
+        )
+        self.online_ade = Histogram(
+            "pop_online_ade_meters",
+            "online score: ADE of served predictions on the observed future steps",
+            ["model", "mode"],
+            buckets=ERROR_BUCKETS_M,
+            registry=r,
+        )
+        self.online_fde = Histogram(
+            "pop_online_fde_meters",
+            "online score: FDE at the last observed future step",
+            ["model", "mode"],
+            buckets=ERROR_BUCKETS_M,
+            registry=r,
+        )
+        self.model_ready = Gauge(
+            "pop_model_ready", "1 once the model is loaded and warmed up", ["model"], registry=r
+        )
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

@@ -1,0 +1,197 @@
+"""The public HTTP contract v1 (``../shared/DESIGN.md``) as pydantic models.
+
+Requests are strict (unknown fields, non-finite numbers and unknown types are errors, each
+reported with its field path); limits that come from settings (agents, points, lanes) are
+checked by the request core so that every transport applies the same ones.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from model.scene import LaneType, ObjectType
+
+# float32 scene arrays keep ~1 m resolution at 1e7 m; beyond that coordinates are garbage
+MAX_COORD_M = 1e7
+MAX_SPEED_MPS = 1000.0
+MAX_TIME_S = 1e12
+
+AgentType = StrEnum("AgentType", [(t.name.lower(), t.name.lower()) for t in ObjectType])
+LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+XY = tuple[Coordinate, Coordinate]
+CacheStatus = Literal["hit", "miss", "off", "unavailable"]
+ModelName = Literal["hivt", "pop"]  # the served models
+Route = Literal["hivt", "pop", "ab"]  # what a request may ask for: a model, or the A/B policy
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Point(_Strict):
+    t: Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S, description="seconds")]
+    x: Coordinate
+    y: Coordinate
+    heading: Annotated[float, Field(ge=-100.0, le=100.0)] | None = Field(
+        None, description="radians CCW from +x; derived from the motion when absent"
+    )
+    vx: Speed | None = Field(None, description="m/s, world frame; with vy, or neither")
+    vy: Speed | None = None
+
+
+class AgentIn(_Strict):
+    id: str = Field(min_length=1, max_length=64)
+    type: AgentType  # type: ignore[valid-type]
+    history: list[Point] = Field(
+        default_factory=list,
+        description="strictly increasing t, any sampling rate; may be empty when the "
+        "session's cache holds the agent",
+    )
+    predict: bool = True
+
+
+class Lane(_Strict):
+    id: str = Field(min_length=1, max_length=64)
+    centerline: list[XY] = Field(min_length=1)
+    left_boundary: list[XY] | None = None
+    right_boundary: list[XY] | None = None
+    type: LaneKind = "vehicle"  # type: ignore[valid-type,assignment]
+    is_intersection: bool = False
+    successors: list[str] = Field(default_factory=list, description="lane ids; unknown ids ignored")
+    predecessors: list[str] = Field(default_factory=list)
+
+
+class MapIn(_Strict):
+    lanes: list[Lane]
+
+
+class PredictRequest(_Strict):
+    model: Route | None = Field(None, description="default set by POP_DEFAULT_MODEL")
+    session_id: str | None = Field(None, min_length=1, max_length=128)
+    timestamp: Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S)] | None = Field(
+        None, description='prediction time "now" (s); default the newest t of the request'
+    )
+    agents: list[AgentIn] = Field(min_length=1)
+    map: MapIn | None = None
+    map_id: str | None = Field(None, min_length=1, max_length=128)
+    num_modes: int = Field(6, ge=1, le=6)
+
+
+class Mode(BaseModel):
+    probability: float
+    trajectory: list[tuple[float, float]]
+
+
+class AgentPrediction(BaseModel):
+    agent_id: str
+    history_steps: int = Field(description="valid 10 Hz steps of the 5 s window the model saw")
+    modes: list[Mode]
+
+
+class Skipped(BaseModel):
+    agent_id: str
+    reason: str
+
+
+class PredictResponse(BaseModel):
+    model: str
+    model_version: str
+    session_id: str | None
+    timestamp: float | None = Field(description='"now"; null when no agent had any point')
+    time_step: float
+    predictions: list[AgentPrediction]
+    skipped: list[Skipped] = Field(default_factory=list)
+    cache: CacheStatus
+
+
+class ModelPredictions(BaseModel):
+    model: str
+    model_version: str
+    predictions: list[AgentPrediction]
+
+
+class AgentDistance(BaseModel):
+    agent_id: str
+    mean_distance_m: float = Field(description="mean over the 60 steps, top modes of both")
+    final_distance_m: float
+
+
+class CompareResponse(BaseModel):
+    session_id: str | None
+    timestamp: float | None = Field(description='"now"; null when no agent had any point')
+    time_step: float
+    results: dict[str, ModelPredictions]
+    distances: list[AgentDistance]
+    skipped: list[Skipped] = Field(default_factory=list)
+    cache: CacheStatus
+
+
+class MapInfo(BaseModel):
+    map_id: str
+    lanes: int
+    points: int
+    bounds: tuple[float, float, float, float] | None = Field(
+        description="min x, min y, max x, max y"
+    )
+
+
+class ModelInfo(BaseModel):
+    name: str
+    ready: bool
+    version: str | None
+    path: str
+    error: str | None
+    modes: int | None
+    warmup_ms: float | None
+    manifest_metrics: dict
+    stage: str | None
+
+
+class ModelsResponse(BaseModel):
+    default_model: str
+    ab_weights: dict[str, float]
+    models: list[ModelInfo]
+
+
+class LatencyMs(BaseModel):
+    p50: float | None
+    p90: float | None
+    p99: float | None
+
+
+class ArmReport(BaseModel):
+    model: str
+    model_version: str | None
+    weight: float
+    requests: int
+    scored_predictions: int
+    pending_predictions: int
+    unscorable_predictions: int = Field(description="horizon passed with no observed step")
+    mean_min_ade: float | None
+    mean_min_fde: float | None
+    mean_top_ade: float | None
+    mean_top_fde: float | None
+    latency_ms: LatencyMs
+
+
+class ABReport(BaseModel):
+    weights: dict[str, float]
+    arms: list[ArmReport]
+
+
+class ErrorDetail(BaseModel):
+    field: str
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: str
+    message: str
+    field: str
+    details: list[ErrorDetail]
