@@ -64,14 +64,7 @@ def motion_forecasting_loss(
     weights: LossWeights,
 ) -> dict[str, torch.Tensor]:
     """L_MF over every real agent that is present now and has future steps."""
-    m = future_valid & agent_mask.unsqueeze(-1)
-    reg, cls = laplace_wta(
-        out.loc.flatten(0, 1),
-        out.scale.flatten(0, 1),
-        out.logits.flatten(0, 1),
-        future.flatten(0, 1),
-        m.flatten(0, 1),
-    )
+    reg, cls = _padded_wta(out.loc, out.scale, out.logits, future, future_valid, agent_mask)
     return {"reg": reg, "cls": cls, "mf": reg + weights.alpha * cls}
 
 
@@ -82,15 +75,26 @@ def reconstruction_loss(
     positions (never the masked input, never a visible step)."""
     if out.recon_loc is None:
         raise ValueError("the network was run without reconstruct=True")
-    m = recon_mask & agent_mask.unsqueeze(-1)
-    reg, cls = laplace_wta(
-        out.recon_loc.flatten(0, 1),
-        out.recon_scale.flatten(0, 1),
-        out.recon_logits.flatten(0, 1),
-        recon_target.flatten(0, 1),
-        m.flatten(0, 1),
+    reg, cls = _padded_wta(
+        out.recon_loc, out.recon_scale, out.recon_logits, recon_target, recon_mask, agent_mask
     )
     return reg + cls
+
+
+def _padded_wta(
+    loc: torch.Tensor,
+    scale: torch.Tensor,
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    step_mask: torch.Tensor,
+    agent_mask: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``laplace_wta`` over a padded (B, A, ...) batch: padding agents supervise nothing."""
+    m = step_mask & agent_mask.unsqueeze(-1)
+    return laplace_wta(
+        loc.flatten(0, 1), scale.flatten(0, 1), logits.flatten(0, 1),
+        target.flatten(0, 1), m.flatten(0, 1),
+    )  # fmt: skip
 
 
 def distillation_loss(student: Output, teacher: Output, agent_mask: torch.Tensor) -> torch.Tensor:
