@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install test lint serve data stats bench clean
+.PHONY: install test lint serve data stats bench proto clean
 
 install: $(VENV)/.installed
 
@@ -25,6 +25,10 @@ test: lint
 
 serve: install
 	$(BIN)/pop serve
+
+# regenerate the committed gRPC stubs after editing proto/pop/v1/*.proto
+proto: install
+	$(BIN)/python proto/generate.py
 
 data: install
 	$(BIN)/pop data build --plan full

@@ -1,4 +1,6 @@
-"""``pop serve``: the HTTP server. ``model/cli.py`` adds this command lazily, so ``model``
+"""``pop serve``: the HTTP and gRPC servers, in one process over one request core.
+
+``model/cli.py`` adds this command lazily, so ``model``
 stays importable without ``service``; ``python -m service.cli`` runs the same thing.
 
 Flags override the environment variables of :mod:`service.settings` (README, Settings).
@@ -14,7 +16,7 @@ from pathlib import Path
 
 def add_serve_command(subparsers: argparse._SubParsersAction) -> None:
     serve = subparsers.add_parser(
-        "serve", help="serve hivt and pop over HTTP (settings: README, Settings)"
+        "serve", help="serve hivt and pop over HTTP and gRPC (settings: README, Settings)"
     )
     add_arguments(serve)
     serve.set_defaults(handler=serve_main)
@@ -22,7 +24,10 @@ def add_serve_command(subparsers: argparse._SubParsersAction) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=None, help="bind address (POP_HOST, 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=None, help="port (POP_PORT, 8000)")
+    parser.add_argument("--port", type=int, default=None, help="HTTP port (POP_PORT, 8000)")
+    parser.add_argument(
+        "--grpc-port", type=int, default=None, help="gRPC port (POP_GRPC_PORT, 50051)"
+    )
     parser.add_argument(
         "--checkpoint-dir",
         type=Path,
@@ -42,15 +47,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def serve_main(args: argparse.Namespace) -> int:
     import logging
 
-    import uvicorn
-
     from service.app import create_app, make_store
+    from service.server import Server
     from service.settings import Settings, SettingsError
 
     try:
         settings = Settings.from_env(
             host=args.host,
             port=args.port,
+            grpc_port=args.grpc_port,
             checkpoint_dir=args.checkpoint_dir,
             redis_url=args.redis_url,
             default_model=args.default_model,
@@ -62,13 +67,17 @@ def serve_main(args: argparse.Namespace) -> int:
         return 2
     # uvicorn configures its own loggers only; this shows the service's (models loaded, ...)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s:     %(message)s")
-    uvicorn.run(
+    server = Server(
         create_app(settings, store=store),
         host=settings.host,
         port=settings.port,
+        grpc_port=settings.grpc_port,
         log_level=args.log_level,
-        timeout_graceful_shutdown=10,
     )
+    server.run()
+    if server.failure:
+        print(f"pop serve: {server.failure}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -66,5 +66,28 @@ class Metrics:
             "pop_model_ready", "1 once the model is loaded and warmed up", ["model"], registry=r
         )
 
+        self.grpc_requests = Counter(
+            "pop_grpc_requests",
+            "gRPC calls by method and status code",
+            ["method", "code"],
+            registry=r,
+        )
+        self.grpc_latency = Histogram(
+            "pop_grpc_request_duration_seconds",
+            "gRPC call latency (a stream: its whole life)",
+            ["method", "code"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.grpc_streams_open = Gauge(
+            "pop_grpc_streams_open", "StreamPredict streams open now", registry=r
+        )
+        self.grpc_frames = Counter(
+            "pop_grpc_stream_frames",
+            "StreamPredict frames answered, by outcome (ok, error)",
+            ["outcome"],
+            registry=r,
+        )
+
     def render(self) -> bytes:
         return generate_latest(self.registry)

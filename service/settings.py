@@ -27,6 +27,8 @@ class SettingsError(ValueError):
 class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
+    grpc_port: int = 50051
+    grpc_max_concurrent_rpcs: int = 100
     checkpoint_dir: Path | None = None
     default_model: str = "pop"
     ab_weights: Mapping[str, float] = field(default_factory=lambda: {"hivt": 0.5, "pop": 0.5})
@@ -60,11 +62,16 @@ class Settings:
             )
         if any(w < 0 for w in self.ab_weights.values()) or sum(self.ab_weights.values()) <= 0:
             raise SettingsError("POP_AB_WEIGHTS: weights must be >= 0 and not all zero")
-        if not 0 < self.port < 65536:
-            raise SettingsError(f"POP_PORT={self.port}: not a TCP port")
+        for name in ("port", "grpc_port"):
+            if not 0 < getattr(self, name) < 65536:
+                raise SettingsError(f"{_ENV[name]}={getattr(self, name)}: not a TCP port")
         for f in fields(self):
             value = getattr(self, f.name)
-            numeric = isinstance(value, int | float) and f.name not in ("port", "max_staleness_s")
+            numeric = isinstance(value, int | float) and f.name not in (
+                "port",
+                "grpc_port",
+                "max_staleness_s",
+            )
             if numeric and value <= 0:
                 raise SettingsError(f"{_ENV[f.name]}={value}: must be > 0")
         if self.max_staleness_s < 0:

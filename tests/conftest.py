@@ -103,17 +103,19 @@ def redis_server() -> Iterator[RedisProcess]:
 
 
 class LiveServer:
-    """A real uvicorn server in a thread, on a free loopback port, ready on entry."""
+    """The real server of ``pop serve`` (uvicorn hosting gRPC) in a thread, on free loopback
+    ports, ready on entry: HTTP at ``url``, gRPC at ``grpc_target``."""
 
     def __init__(self, app, wait_ready: bool = True) -> None:
-        import uvicorn
+        from service.server import Server
 
         self.app = app
         self.wait_ready = wait_ready
         self.port = free_port()
+        self.grpc_port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        config = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning")
-        self.server = uvicorn.Server(config)
+        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
+        self.server = Server(app, "127.0.0.1", self.port, self.grpc_port, log_level="warning")
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> LiveServer:
@@ -123,11 +125,14 @@ class LiveServer:
         self.http = httpx.Client(base_url=self.url, timeout=30)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
+            assert self.server.failure is None, self.server.failure
             try:
-                if self.http.get("/readyz" if self.wait_ready else "/livez").status_code == 200:
-                    return self
+                up = self.http.get("/readyz" if self.wait_ready else "/livez").status_code == 200
             except httpx.TransportError:
-                pass
+                up = False
+            # gRPC starts right after HTTP's startup
+            if up and self.server.grpc is not None:
+                return self
             time.sleep(0.05)
         raise RuntimeError("server did not come up")
 

@@ -1,0 +1,47 @@
+"""Generate the Python gRPC stubs of ``pop.v1`` from ``proto/pop/v1/*.proto``.
+
+Run from the repository root with ``make proto`` (= ``.venv/bin/python proto/generate.py``).
+The generated modules are committed next to their ``.proto`` files and imported as
+``pop.v1.prediction_pb2`` (pyproject maps the package ``pop`` to ``proto/pop``);
+``tests/test_grpc_stubs.py`` fails when they are stale.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+PROTO_ROOT = Path(__file__).resolve().parent
+GENERATED_SUFFIXES = ("_pb2.py", "_pb2.pyi", "_pb2_grpc.py")
+
+
+def proto_files() -> list[Path]:
+    return sorted((PROTO_ROOT / "pop").rglob("*.proto"))
+
+
+def generate(out_dir: Path = PROTO_ROOT) -> list[Path]:
+    """Write the stubs under ``out_dir`` (same tree as the sources); returns their paths."""
+    import grpc_tools
+    from grpc_tools import protoc
+
+    # the well-known types (google/protobuf/struct.proto) ship inside grpcio-tools
+    well_known = Path(grpc_tools.__file__).parent / "_proto"
+    sources = [str(p.relative_to(PROTO_ROOT)) for p in proto_files()]
+    args = [
+        "grpc_tools.protoc",
+        f"-I{PROTO_ROOT}",
+        f"-I{well_known}",
+        f"--python_out={out_dir}",
+        f"--pyi_out={out_dir}",
+        f"--grpc_python_out={out_dir}",
+        *sources,
+    ]
+    if protoc.main(args) != 0:
+        raise RuntimeError(f"protoc failed: {' '.join(args)}")
+    return sorted(p for s in GENERATED_SUFFIXES for p in out_dir.rglob(f"*{s}"))
+
+
+if __name__ == "__main__":
+    for path in generate():
+        print(path.relative_to(PROTO_ROOT.parent))
+    sys.exit(0)
