@@ -49,6 +49,7 @@ PROG = "pop-client"
 COMMANDS: list[str] = [
     "clients.cli:add_predict_command",
     "clients.cli:add_models_command",
+    "clients.replay:add_replay_command",
 ]
 
 

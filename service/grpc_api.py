@@ -550,8 +550,10 @@ class GrpcServer:
         if self.port == 0:
             raise OSError(f"gRPC: cannot bind {self.address}")
         self._watch: asyncio.Task | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
 
     async def start(self) -> None:
+        self.loop = asyncio.get_running_loop()  # for callers on other threads (tests)
         for name in ("", SERVICE_NAME):
             await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         await self.server.start()

@@ -2,8 +2,11 @@
 (:mod:`clients.sdk.types`) over the public protocols only, never the service's code.
 
 HTTP: :class:`PredictionClient` (blocking) and :class:`AsyncPredictionClient` (asyncio).
+gRPC: :class:`GrpcPredictionClient` (blocking), whose :meth:`~GrpcPredictionClient.stream`
+opens a :class:`StreamSession`.
 """
 
+from clients.sdk.grpc import FrameResult, GrpcPredictionClient, StreamSession
 from clients.sdk.http import AsyncPredictionClient, PredictionClient, RetryPolicy
 from clients.sdk.types import (
     ABReport,
@@ -46,6 +49,8 @@ __all__ = [
     "CompareResult",
     "Conflict",
     "ErrorDetail",
+    "FrameResult",
+    "GrpcPredictionClient",
     "InternalError",
     "InvalidRequest",
     "Lane",
@@ -65,6 +70,7 @@ __all__ = [
     "RetryPolicy",
     "ServiceError",
     "Skipped",
+    "StreamSession",
     "Timeout",
     "TransportError",
     "Unavailable",
