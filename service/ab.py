@@ -58,6 +58,7 @@ class _Pending:
     session: tuple[str, str]
     agent_id: str
     model: str
+    now: float  # session time the prediction was made at
     end: float  # session time at which the horizon has passed
     created: float  # clock()
     times: np.ndarray  # (T,) future grid times
@@ -65,6 +66,17 @@ class _Pending:
     probabilities: np.ndarray  # (K,)
     truth: np.ndarray  # (T, 2)
     seen: np.ndarray  # (T,) bool
+
+
+@dataclass(frozen=True)
+class HeldPrediction:
+    """A served prediction still awaiting its score (copies: safe outside the lock)."""
+
+    agent_id: str
+    model: str
+    now: float
+    trajectories: np.ndarray  # (K, T, 2)
+    probabilities: np.ndarray  # (K,)
 
 
 @dataclass
@@ -124,6 +136,7 @@ class OnlineScorer:
                     session=key,
                     agent_id=agent_id,
                     model=model,
+                    now=float(now),
                     end=float(times[-1]),
                     created=self._clock(),
                     times=times,
@@ -162,6 +175,24 @@ class OnlineScorer:
                 finished += [i for i in ids if self._pending[i].end <= session_time + TIME_TOL_S]
             for i in finished:
                 self._finish(i)
+
+    def latest(self, tenant: str, session: str) -> list[HeldPrediction]:
+        """Per agent and model of a session, the newest prediction held (read only: nothing
+        is scored or expired), for the viewer's live view."""
+        with self._lock:
+            newest: dict[tuple[str, str], _Pending] = {}
+            for ids in self._by_agent.get((tenant, session), {}).values():
+                for i in ids:
+                    p = self._pending[i]
+                    held = newest.get((p.agent_id, p.model))
+                    if held is None or p.now > held.now:
+                        newest[(p.agent_id, p.model)] = p
+            return [
+                HeldPrediction(
+                    p.agent_id, p.model, p.now, p.trajectories.copy(), p.probabilities.copy()
+                )
+                for p in newest.values()
+            ]
 
     def pending_count(self) -> int:
         with self._lock:

@@ -41,6 +41,7 @@ from service.schemas import (
 )
 from service.settings import Settings, SettingsError
 from service.tracks import MemoryTrackStore, RedisTrackStore, TrackStore
+from service.ui.routes import mount_ui
 
 log = logging.getLogger(__name__)
 
@@ -202,6 +203,7 @@ def create_app(
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
+    mount_ui(app, tenant_of)  # the A/B viewer: GET /ui and its small API (service/ui)
     return app
 
 
