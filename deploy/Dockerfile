@@ -1,0 +1,51 @@
+# syntax=docker/dockerfile:1
+# pop serve: HTTP (POP_PORT 8000) and gRPC (POP_GRPC_PORT 50051) in one process, CPU torch,
+# the shipped checkpoints inside (package data of model/checkpoints).
+#   docker build -f deploy/Dockerfile -t pop-prediction-service .     (from the repository root)
+# Checked offline by tests/test_deploy.py (a rule check, not hadolint).
+
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+
+# -- build: a virtual environment with CPU torch and the package --------------------------
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+# the CPU build first, from PyTorch's CPU index: PyPI's torch==2.13.0 would pull CUDA
+RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY model/ model/
+COPY service/ service/
+COPY clients/ clients/
+COPY proto/ proto/
+# torch==2.13.0 is already satisfied, so this resolves the rest from PyPI without CUDA
+RUN pip install . \
+    && python -c "from model.checkpoint import shipped_checkpoint as c; \
+assert all(c(n).is_file() for n in ('hivt', 'pop')), 'shipped checkpoints missing'"
+
+# -- runtime: the environment only, as a non-root user ------------------------------------
+FROM ${PYTHON_IMAGE} AS runtime
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    POP_HOST=0.0.0.0 \
+    POP_PORT=8000 \
+    POP_GRPC_PORT=50051 \
+    POP_TORCH_THREADS=1
+RUN groupadd --system --gid 10001 pop \
+    && useradd --system --uid 10001 --gid pop --home-dir /home/pop --create-home pop
+COPY --from=build /opt/venv /opt/venv
+USER 10001:10001
+WORKDIR /home/pop
+EXPOSE 8000 50051
+# ready = both models loaded (503 while loading); the start period covers the model load
+HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('POP_PORT', '8000'), timeout=2)"]
+# SIGTERM drains gRPC then HTTP within 10 s (service/server.py GRACE_S)
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["pop"]
+CMD ["serve"]
