@@ -4,38 +4,65 @@
     [prediction] = predictor.predict([scene], [np.array([focal])])
 
 Trajectories come back in the scene's world frame, modes sorted by probability.
+
+By default the network runs as a frozen TorchScript trace (``jit=True``): the same operators
+as eager PyTorch, with the Python dispatch of ~1,000 small operators per forward removed
+(docs/performance.md: 6.8 → 4.9 ms for the standard scene on one thread). The trace is made
+once, from a synthetic batch whose sizes are all distinct and above one, so that no size is
+baked in; tests check it against the eager network on other batch, agent and lane counts.
 """
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from model.checkpoint import LoadedModel, load_checkpoint, shipped_checkpoint
-from model.features import build_features, collate
+from model.features import HISTORY_FEATURES, Batch, build_features, collate
+from model.network import TrajectoryNetwork
 from model.prediction import Prediction
-from model.scene import Scene
+from model.scene import NUM_HISTORY, Scene
+
+BATCH_FIELDS = (
+    "history", "history_valid", "position", "heading", "velocity", "agent_type", "agent_mask",
+    "lane_start", "lane_vector", "lane_flags", "lane_mask",
+)  # fmt: skip
 
 
 class NeuralPredictor:
-    def __init__(self, loaded: LoadedModel, threads: int | None = None, batch_size: int = 32):
+    def __init__(
+        self,
+        loaded: LoadedModel,
+        threads: int | None = None,
+        batch_size: int = 32,
+        jit: bool = True,
+    ):
         self.loaded = loaded
         self.name = loaded.name
         self.network = loaded.network.eval()
         self.batch_size = batch_size
         if threads is not None:
             torch.set_num_threads(threads)
+        self.traced = trace_network(self.network) if jit else None
 
     @classmethod
     def from_checkpoint(
-        cls, name_or_path: str | Path, threads: int | None = None
+        cls, name_or_path: str | Path, threads: int | None = None, jit: bool = True
     ) -> NeuralPredictor:
         path = Path(name_or_path)
         if not path.suffix:
             path = shipped_checkpoint(str(name_or_path))
-        return cls(load_checkpoint(path), threads=threads)
+        return cls(load_checkpoint(path), threads=threads, jit=jit)
+
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loc (B, A, K, 60, 2), logits (B, A, K)) of the network on ``batch``."""
+        if self.traced is not None:
+            return self.traced(*(getattr(batch, name) for name in BATCH_FIELDS))
+        output = self.network(batch)
+        return output.loc, output.logits
 
     @property
     def version(self) -> str:
@@ -54,9 +81,9 @@ class NeuralPredictor:
             build_features(s, np.asarray(a, np.int64), self.loaded.features, with_future=False)
             for s, a in zip(scenes, agents, strict=True)
         ]
-        output = self.network(collate(feats))
-        loc = output.loc.numpy().astype(np.float64)  # (B, A, K, 60, 2)
-        prob = torch.softmax(output.logits, dim=-1).numpy()
+        loc, logits = self.forward(collate(feats))
+        loc = loc.numpy().astype(np.float64)  # (B, A, K, 60, 2)
+        prob = torch.softmax(logits, dim=-1).numpy()
         results = []
         for i, (f, wanted) in enumerate(zip(feats, agents, strict=True)):
             n = len(wanted)  # targets come first in the feature's agent order
@@ -78,3 +105,50 @@ class NeuralPredictor:
                 )
             )
         return results
+
+
+class _Outputs(torch.nn.Module):
+    """The network on the batch's tensors, returning what prediction needs (trace-able)."""
+
+    def __init__(self, network: TrajectoryNetwork):
+        super().__init__()
+        self.network = network
+
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        output = self.network(Batch(*tensors))
+        return output.loc, output.logits
+
+
+def example_batch(scenes: int = 2, agents: int = 3, lanes: int = 5, seed: int = 0) -> Batch:
+    """A synthetic batch of the given sizes: random features, a mixed validity pattern."""
+    g = torch.Generator().manual_seed(seed)
+    b, a, t, n = scenes, agents, NUM_HISTORY, lanes
+    valid = torch.rand(b, a, t, generator=g) > 0.3
+    valid[..., -1] = True
+    return Batch(
+        history=torch.randn(b, a, t, HISTORY_FEATURES, generator=g),
+        history_valid=valid,
+        position=torch.randn(b, a, t, 2, generator=g) * 20,
+        heading=torch.randn(b, a, t, generator=g),
+        velocity=torch.randn(b, a, t, 2, generator=g) * 5,
+        agent_type=torch.zeros(b, a, dtype=torch.long),
+        agent_mask=torch.ones(b, a, dtype=torch.bool),
+        lane_start=torch.randn(b, n, 2, generator=g) * 20,
+        lane_vector=torch.randn(b, n, 2, generator=g),
+        lane_flags=torch.zeros(b, n, dtype=torch.long),
+        lane_mask=torch.ones(b, n, dtype=torch.bool),
+    )
+
+
+def trace_network(network: TrajectoryNetwork) -> torch.jit.ScriptModule:
+    """The eval-mode network as a frozen TorchScript trace taking the batch's tensors."""
+    example = example_batch()
+    with torch.inference_mode(), warnings.catch_warnings():
+        # torch 2.13 marks TorchScript deprecated; it still wins here (docs/performance.md)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        traced = torch.jit.trace(
+            _Outputs(network).eval(),
+            tuple(getattr(example, name) for name in BATCH_FIELDS),
+            check_trace=False,
+        )
+        return torch.jit.freeze(traced)

@@ -234,7 +234,9 @@ def _error_body(e: ServiceError) -> dict[str, Any]:
 def _add_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, e: ServiceError) -> JSONResponse:
-        return JSONResponse(_error_body(e), status_code=e.status)
+        return JSONResponse(
+            _error_body(e), status_code=e.status, headers=getattr(e, "headers", None)
+        )
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, e: RequestValidationError) -> JSONResponse:

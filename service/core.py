@@ -1,8 +1,8 @@
 """The request core that every transport shares (HTTP now, gRPC next): validation with field
 paths, the track-cache merge, resampling onto the 10 Hz grid that ends at "now", routing,
-the model call (in the inference worker, never on the event loop), online scoring, and the
-response. Transports only parse their wire format into the schemas and map
-:mod:`service.errors` to their status codes.
+the model call (in the inference worker, never on the event loop, through the micro-batcher
+of :mod:`service.batching`), online scoring, and the response. Transports only parse their
+wire format into the schemas and map :mod:`service.errors` to their status codes.
 
 Order of work, so that bad input never reaches the model nor the cache: validate
 everything (limits, times, map) → route → merge into the cache → compute.
@@ -10,7 +10,7 @@ everything (limits, times, map) → route → merge into the cache → compute.
 
 from __future__ import annotations
 
-import asyncio
+import functools
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
@@ -23,6 +23,7 @@ from model.metrics import displacement_errors, top_k_modes
 from model.prediction import Prediction
 from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, ObjectType, Scene
 from service.ab import OnlineScorer, Router
+from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
 from service.maps import MapStore, lane_graph, validate_map
 from service.metrics import Metrics
@@ -88,6 +89,13 @@ class PredictionCore:
         self.maps = maps
         self.metrics = metrics
         self.executor = executor
+        self.batcher = MicroBatcher(
+            executor,
+            metrics,
+            max_batch_size=settings.max_batch_size,
+            max_queue_delay_ms=settings.max_queue_delay_ms,
+            max_queue=settings.max_queue,
+        )
         self.router = Router(settings.ab_weights)
         self.scorer = OnlineScorer(
             metrics, settings.score_ttl_s, settings.score_max_pending, settings.max_gap_s
@@ -104,7 +112,8 @@ class PredictionCore:
             self.metrics.ab_routed.labels(name).inc()
         entry = self.registry.get(name)
         tracks, cache = await self._merge(request, tenant, updates)
-        response = await self._run(self._predict, request, tenant, entry, tracks, cache)
+        job = self._predict_job(request, tenant, entry, tracks, cache)
+        response = await self.batcher.submit(job)
         self.scorer.record_request(name, time.perf_counter() - started)
         return response
 
@@ -244,7 +253,33 @@ class PredictionCore:
     # -- compute (inference worker) --------------------------------------------------------
 
     async def _run(self, fn: Callable[..., R], *args: object) -> R:
-        return await asyncio.get_running_loop().run_in_executor(self.executor, fn, *args)
+        """``fn(*args)`` in the inference worker, alone (not batched), in queue order."""
+        return await self.batcher.call(functools.partial(fn, *args))
+
+    def _predict_job(
+        self,
+        request: PredictRequest,
+        tenant: str,
+        entry: ModelEntry,
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
+    ) -> Job[PredictResponse]:
+        """The request's model work as a batchable job: scene building, the forward pass
+        (shared with the requests queued beside it) and the response, all in the worker."""
+        assert entry.predictor is not None  # registry.get() hands out ready entries only
+        built: list[_Scene] = []
+
+        def prepare() -> tuple[Scene, np.ndarray] | None:
+            built.append(self._build_scene(request, tracks, cache))
+            if not built[0].targets:
+                return None
+            return built[0].scene, np.asarray(built[0].targets)
+
+        def finish(prediction: Prediction | None) -> PredictResponse:
+            served = None if prediction is None else _served_modes(prediction, request.num_modes)
+            return self._respond(request, tenant, entry, built[0], served, cache)
+
+        return Job(entry.name, entry.predictor, prepare, finish)
 
     def _predict(
         self,
@@ -254,8 +289,20 @@ class PredictionCore:
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
     ) -> PredictResponse:
+        """The unbatched path (one request, one forward pass): what a job computes."""
         built = self._build_scene(request, tracks, cache)
         served = self._infer(entry, built, request.num_modes)
+        return self._respond(request, tenant, entry, built, served, cache)
+
+    def _respond(
+        self,
+        request: PredictRequest,
+        tenant: str,
+        entry: ModelEntry,
+        built: _Scene,
+        served: tuple[np.ndarray, np.ndarray] | None,
+        cache: CacheStatus,
+    ) -> PredictResponse:
         if request.session_id is not None and built.now is not None:
             # observe first: a prediction is never scored against the history it came from
             self.scorer.observe(tenant, request.session_id, built.now, built.tracks)

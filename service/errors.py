@@ -66,6 +66,26 @@ class ModelUnavailable(ServiceError):
     code = "model_unavailable"
 
 
+class Overloaded(ServiceError):
+    """The inference queue is full: refused at once, nothing ran and nothing was stored
+    past the cache merge. HTTP 503 with ``Retry-After``; gRPC RESOURCE_EXHAUSTED."""
+
+    status = 503
+    code = "overloaded"
+
+    def __init__(self, errors: Sequence[FieldError], retry_after_s: int = 1) -> None:
+        super().__init__(errors)
+        self.retry_after_s = retry_after_s
+
+    @classmethod
+    def at(cls, field: str, message: str, retry_after_s: int = 1) -> Overloaded:
+        return cls([FieldError(field, message)], retry_after_s)
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Retry-After": str(self.retry_after_s)}
+
+
 def field_path(loc: Iterable[str | int]) -> str:
     """A pydantic ``loc`` tuple → ``agents[3].history[7].t`` (a leading ``body`` dropped)."""
     parts = list(loc)

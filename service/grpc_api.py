@@ -26,7 +26,15 @@ from pop.v1 import prediction_pb2_grpc as pb_grpc
 from pydantic import ValidationError
 
 from service.core import PredictionCore
-from service.errors import FieldError, NotFound, RequestError, ServiceError, TooLarge, from_pydantic
+from service.errors import (
+    FieldError,
+    NotFound,
+    Overloaded,
+    RequestError,
+    ServiceError,
+    TooLarge,
+    from_pydantic,
+)
 from service.schemas import (
     ABReport,
     AgentPrediction,
@@ -49,7 +57,8 @@ ERROR_CODE_KEY = "pop-error-code"  # trailing metadata: the service's error code
 SHUTDOWN_MESSAGE = "server shutting down: reconnect (the session's tracks stay in the cache)"
 HEALTH_POLL_S = 0.05
 
-STATUS_CODES: dict[int, grpc.StatusCode] = {
+STATUS_CODES: dict[int | str, grpc.StatusCode] = {
+    "overloaded": grpc.StatusCode.RESOURCE_EXHAUSTED,  # by error code: a full inference queue
     400: grpc.StatusCode.INVALID_ARGUMENT,
     404: grpc.StatusCode.NOT_FOUND,
     409: grpc.StatusCode.FAILED_PRECONDITION,
@@ -59,6 +68,12 @@ STATUS_CODES: dict[int, grpc.StatusCode] = {
 }
 
 R = TypeVar("R")
+
+
+def status_code(e: ServiceError) -> grpc.StatusCode:
+    """The gRPC code of a service error: by its error code where one is mapped, else by its
+    HTTP status."""
+    return STATUS_CODES.get(e.code) or STATUS_CODES.get(e.status, grpc.StatusCode.INTERNAL)
 
 
 # -- messages → schemas --------------------------------------------------------------------
@@ -275,7 +290,7 @@ def ab_report(r: ABReport) -> pb.ABReport:
 
 def frame_error(e: ServiceError) -> pb.FrameError:
     return pb.FrameError(
-        code=STATUS_CODES.get(e.status, grpc.StatusCode.INTERNAL).name,
+        code=status_code(e).name,
         message=str(e),
         field=e.errors[0].field if e.errors else "",
         details=[pb.FieldError(field=f.field, message=f.message) for f in e.errors],
@@ -298,7 +313,7 @@ def _rpc(
         try:
             return await method(self, request, context)
         except ServiceError as e:
-            code = STATUS_CODES.get(e.status, grpc.StatusCode.INTERNAL)
+            code = status_code(e)
             await _abort(context, code, e)
         except asyncio.CancelledError:
             code = _cancelled_code(context)
@@ -406,7 +421,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 code = grpc.StatusCode.UNAVAILABLE
                 await context.abort(code, SHUTDOWN_MESSAGE)
         except ServiceError as e:  # the stream as a whole: models not ready
-            code = STATUS_CODES.get(e.status, grpc.StatusCode.INTERNAL)
+            code = status_code(e)
             await _abort(context, code, e)
         except asyncio.CancelledError:
             code = _cancelled_code(context)
@@ -446,8 +461,9 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                     response = await self._frame(frame, tenant, stream)
                     result.response.CopyFrom(predict_response(response))
                     outcome = "ok"
-                except (RequestError, NotFound, TooLarge) as e:
-                    # this frame is refused and changes nothing; the stream goes on
+                except (RequestError, NotFound, TooLarge, Overloaded) as e:
+                    # this frame is refused and the stream goes on (a full queue too: its
+                    # points are merged into the cache, and the next frame may find room)
                     result.error.CopyFrom(frame_error(e))
                     outcome = "error"
                 self.core.metrics.grpc_frames.labels(outcome).inc()

@@ -9,6 +9,8 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 LATENCY_BUCKETS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+QUEUE_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 ERROR_BUCKETS_M = (0.1, 0.25, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 50.0)
 
 
@@ -33,6 +35,32 @@ class Metrics:
             buckets=LATENCY_BUCKETS,
             registry=r,
         )
+        # the micro-batcher (service/batching.py): queue and compute split as Triton does
+        self.queue_time = Histogram(
+            "pop_queue_duration_seconds",
+            "time a request waited for the inference worker (model 'none': unbatched calls)",
+            ["model"],
+            buckets=QUEUE_BUCKETS,
+            registry=r,
+        )
+        self.compute_time = Histogram(
+            "pop_batch_compute_duration_seconds",
+            "forward time of one batch (features, network, world frame)",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.batch_size = Histogram(
+            "pop_batch_size", "requests per forward pass", ["model"], buckets=BATCH_BUCKETS,
+            registry=r,
+        )  # fmt: skip
+        self.queue_depth = Gauge(
+            "pop_queue_depth", "requests waiting for the inference worker", registry=r
+        )
+        self.batch_rejected = Counter(
+            "pop_queue_rejected", "requests refused because the inference queue was full",
+            registry=r,
+        )  # fmt: skip
         self.cache = Counter(
             "pop_cache_lookups",
             "track cache lookups by result (hit, miss, unavailable)",

@@ -51,6 +51,10 @@ class Settings:
     map_crop_m: float = 100.0
     score_ttl_s: float = 120.0
     score_max_pending: int = 20_000
+    # micro-batching (service/batching.py; docs/performance.md chose the defaults)
+    max_batch_size: int = 16  # requests per forward pass; 1 turns batching off
+    max_queue_delay_ms: float = 0.0  # under load, wait this long for a batch to fill
+    max_queue: int = 256  # requests waiting for the worker; past it: 503 / RESOURCE_EXHAUSTED
 
     def __post_init__(self) -> None:
         if self.default_model not in ROUTES:
@@ -71,11 +75,14 @@ class Settings:
                 "port",
                 "grpc_port",
                 "max_staleness_s",
+                "max_queue_delay_ms",
             )
             if numeric and value <= 0:
                 raise SettingsError(f"{_ENV[f.name]}={value}: must be > 0")
         if self.max_staleness_s < 0:
             raise SettingsError(f"POP_MAX_STALENESS_S={self.max_staleness_s}: must be >= 0")
+        if self.max_queue_delay_ms < 0:
+            raise SettingsError(f"POP_MAX_QUEUE_DELAY_MS={self.max_queue_delay_ms}: must be >= 0")
 
     def checkpoint_path(self, name: str) -> Path:
         if self.checkpoint_dir is not None:
