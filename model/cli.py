@@ -94,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--epochs", type=int, default=None, help="override the preset")
     train.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     train.add_argument("--scenes-per-epoch", type=int, default=None, help="override the preset")
+    train.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="scenes per step (per process under torchrun); override the preset",
+    )
     train.set_defaults(handler=_train)
 
     ev = commands.add_parser("eval", help="accuracy against observation length, docs/results.md")
@@ -160,6 +166,8 @@ def _train(args: argparse.Namespace) -> int:
         config = replace(config, threads=args.threads)
     if args.scenes_per_epoch is not None:
         config = replace(config, scenes_per_epoch=args.scenes_per_epoch)
+    if args.batch_size is not None:
+        config = replace(config, batch_size=args.batch_size)
     run_dir = args.run_dir or Path("runs") / args.preset / args.stage
     if args.out:
         out = args.out

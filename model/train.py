@@ -8,6 +8,16 @@ Each run keeps its state in ``runs/<stage>/`` (``state.pt`` every few hundred st
 each epoch end, ``metrics.jsonl``), so an interrupted run continues where it stopped when the
 same command is given again. The final weights are exported as a checkpoint with its
 manifest (``model/checkpoints/<stage>.pt`` for the shipped preset).
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the same command trains data-parallel with
+DistributedDataParallel over gloo (this loop runs on the CPU): each step's global batch is
+``batch_size × world size`` consecutive scenes of the shuffled plan, rank r takes the r-th
+``batch_size`` of them, gradients are averaged across ranks, and rank 0 alone writes the
+state, the metrics and the checkpoint; every rank resumes from the same ``state.pt`` (a
+shared run directory), which must come from the same world size. Without ``torchrun`` the
+loop is the single-process one, unchanged.
+
+    torchrun --nproc-per-node 2 -m model.cli train hivt --preset tiny --threads 1
 """
 
 from __future__ import annotations
@@ -214,6 +224,45 @@ def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -
     return results
 
 
+@dataclass(frozen=True)
+class World:
+    """This process's place in a ``torchrun`` job (rank 0 of 1 without one)."""
+
+    rank: int = 0
+    size: int = 1
+
+    @property
+    def distributed(self) -> bool:
+        return self.size > 1
+
+    @property
+    def writer(self) -> bool:
+        return self.rank == 0
+
+    def share(self, start: int, size: int, total: int) -> tuple[int, int]:
+        """This rank's [start, stop) of the global batch at ``start``: ``size / world size``
+        consecutive items each, and a short last batch split as evenly (a rank left with
+        none there repeats one item, so that every rank steps)."""
+        n = min(start + size, total) - start
+        lo, hi = start + self.rank * n // self.size, start + (self.rank + 1) * n // self.size
+        if hi == lo:
+            lo = start + self.rank % n
+            hi = lo + 1
+        return lo, hi
+
+
+def init_world() -> World:
+    """Join the process group when started by ``torchrun`` (gloo: the loop is on the CPU)."""
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if size <= 1:
+        return World()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="gloo")
+    return World(rank=dist.get_rank(), size=dist.get_world_size())
+
+
 def dataset_fingerprint(data_dir: Path, split: str) -> str:
     return hashlib.sha256((Path(data_dir) / split / "manifest.json").read_bytes()).hexdigest()
 
@@ -229,9 +278,42 @@ def train(
     progress: bool = True,
 ) -> dict:
     """Run (or resume) one stage and export its checkpoint; returns the manifest."""
+    world = init_world()
+    try:
+        return _train(
+            config,
+            data_dir,
+            run_dir,
+            export_path,
+            command,
+            teacher_path,
+            init_path,
+            progress,
+            world,
+        )
+    finally:
+        if world.distributed:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(
+    config: TrainConfig,
+    data_dir: Path,
+    run_dir: Path,
+    export_path: Path,
+    command: str,
+    teacher_path: Path | None,
+    init_path: Path | None,
+    progress: bool,
+    world: World,
+) -> dict:
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     run_dir.mkdir(parents=True, exist_ok=True)
+    if world.distributed:
+        import torch.distributed as dist
     reader = SplitReader(data_dir, "train")
     val_reader = SplitReader(data_dir, "val")
     stride = max(1, len(val_reader) // max(config.val_scenes, 1))
@@ -252,8 +334,9 @@ def train(
             p.requires_grad_(False)
     net.train()
     opt = torch.optim.AdamW(param_groups(net, config.weight_decay), lr=config.lr)
+    global_batch = config.batch_size * world.size
     steps_per_epoch = math.ceil(
-        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch)) / config.batch_size
+        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch)) / global_batch
     )
     total_steps = steps_per_epoch * config.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -268,31 +351,46 @@ def train(
                 f"{state_file} was written by another configuration; "
                 "remove the run directory to start over"
             )
+        if int(state.get("world_size", 1)) != world.size:
+            raise ValueError(
+                f"{state_file} was written by {state.get('world_size', 1)} processes, this run "
+                f"has {world.size}: resume with the same world size or start over"
+            )
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         step, elapsed = int(state["step"]), float(state["elapsed"])
 
+    # DDP averages the gradients across ranks; parameters start equal (broadcast from rank 0)
+    model = net
+    if world.distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # the heads a stage does not train (reconstruction in hivt/pop) get no gradient
+        model = DistributedDataParallel(net, find_unused_parameters=True)
+
     def save_state() -> None:
+        if not world.writer:
+            return
+        state = {
+            "config": json.loads(json.dumps(config.to_dict())),
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+        }
+        if world.distributed:
+            state["world_size"] = world.size
         tmp = state_file.with_name(f".state.{os.getpid()}.tmp")
-        torch.save(
-            {
-                "config": json.loads(json.dumps(config.to_dict())),
-                "model": net.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
-                "step": step,
-                "elapsed": elapsed,
-            },
-            tmp,
-        )
+        torch.save(state, tmp)
         tmp.replace(state_file)
 
     metrics_file = run_dir / "metrics.jsonl"
     bar = tqdm(
         total=total_steps,
         initial=step,
-        disable=not progress,
+        disable=not progress or not world.writer,
         unit="step",
         desc=f"pop train {config.stage}",
     )
@@ -306,10 +404,11 @@ def train(
         while step < (epoch + 1) * steps_per_epoch:
             t0 = time.time()
             i = step - epoch * steps_per_epoch
-            scenes = plan.scenes(i * config.batch_size, (i + 1) * config.batch_size)
-            rng = np.random.default_rng([config.seed, epoch, i])
+            scenes = plan.scenes(*world.share(i * global_batch, global_batch, len(plan)))
+            seed = [config.seed, epoch, i] + ([world.rank] if world.distributed else [])
+            rng = np.random.default_rng(seed)
             batch, teacher_batch = prepare_batch(scenes, config, rng, teacher is not None)
-            losses = compute_losses(net, batch, config, teacher, teacher_batch)
+            losses = compute_losses(model, batch, config, teacher, teacher_batch)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -317,28 +416,34 @@ def train(
             sched.step()
             step += 1
             elapsed += time.time() - t0
+            if world.distributed:  # the logged losses are the mean over the ranks
+                names = list(losses)
+                packed = torch.stack([losses[k].detach().float() for k in names])
+                dist.all_reduce(packed)
+                losses = dict(zip(names, packed / world.size, strict=True))
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
             count += 1
             bar.update(1)
             bar.set_postfix(
                 loss=f"{float(losses['total'].detach()):.3f}",
-                scenes_s=f"{len(scenes) / (time.time() - t0):.1f}",
+                scenes_s=f"{len(scenes) * world.size / (time.time() - t0):.1f}",
             )
             if step % config.checkpoint_every == 0:
                 save_state()
-        last_val = validate(net, val_scenes, config)
+        last_val = validate(net, val_scenes, config)  # every rank: the same net, same scenes
         record = {
             "epoch": epoch,
             "step": step,
             "lr": sched.get_last_lr()[0],
             "train": {k: round(v / max(count, 1), 4) for k, v in sums.items()},
             "val": last_val,
-            "scenes_per_s": round(count * config.batch_size / (time.time() - epoch_start), 2),
+            "scenes_per_s": round(count * global_batch / (time.time() - epoch_start), 2),
             "elapsed_s": round(elapsed, 1),
         }
-        with open(metrics_file, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        if world.writer:
+            with open(metrics_file, "a") as f:
+                f.write(json.dumps(record) + "\n")
         save_state()
     bar.close()
     if not last_val:
@@ -353,13 +458,20 @@ def train(
             "split": "train (Berlin + generated networks); validation on val",
             "train_manifest_sha256": dataset_fingerprint(data_dir, "train"),
             "train_scenes_available": len(reader),
-            "scenes_seen": total_steps * config.batch_size,
+            "scenes_seen": total_steps * global_batch,
             "steps": total_steps,
             "seconds": round(elapsed, 1),
-            "scenes_per_second": round(total_steps * config.batch_size / max(elapsed, 1e-9), 2),
+            "scenes_per_second": round(total_steps * global_batch / max(elapsed, 1e-9), 2),
             "teacher": str(teacher_path) if teacher_path else None,
             "init": str(init_path) if init_path else None,
         },
         "metrics": {"val": last_val},
     }
+    if world.distributed:
+        manifest["training"]["processes"] = world.size
+        manifest["training"]["batch_per_process"] = config.batch_size
+        if world.writer:
+            manifest = save_checkpoint(export_path, config.stage, net, config.features, manifest)
+        dist.barrier()  # the checkpoint exists when any rank returns
+        return manifest
     return save_checkpoint(export_path, config.stage, net, config.features, manifest)
