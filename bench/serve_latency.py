@@ -49,6 +49,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--model", default="pop")
     parser.add_argument("--redis-url", default=None)
+    parser.add_argument(
+        "--concurrency", type=int, default=0, help="then also N clients at once: throughput"
+    )
     args = parser.parse_args()
 
     from model.data.av2 import load_av2_scenario
@@ -95,6 +98,31 @@ def main() -> None:
             r = client.post("/v1/predict", json=body)
             times.append(time.perf_counter() - t0)
             assert r.status_code == 200, r.text
+        if args.concurrency:
+            from concurrent.futures import ThreadPoolExecutor
+
+            clients = [
+                httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+                for _ in range(args.concurrency)
+            ]
+
+            def loop(c: httpx.Client) -> list[float]:
+                out = []
+                for _ in range(args.requests // args.concurrency):
+                    t0 = time.perf_counter()
+                    assert c.post("/v1/predict", json=body).status_code == 200
+                    out.append(time.perf_counter() - t0)
+                return out
+
+            t0 = time.perf_counter()
+            with ThreadPoolExecutor(args.concurrency) as pool:
+                lat = [x for xs in pool.map(loop, clients) for x in xs]
+            wall = time.perf_counter() - t0
+            cq = statistics.quantiles(lat, n=100)
+            print(
+                f"{args.concurrency} clients: {len(lat) / wall:.1f} requests/s, "
+                f"p50={cq[49] * 1e3:.1f} ms p99={cq[98] * 1e3:.1f} ms"
+            )
         end = rss_mb(proc.pid)
         n_pred = len(r.json()["predictions"])
         q = statistics.quantiles(times, n=100)

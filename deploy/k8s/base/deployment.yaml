@@ -67,7 +67,7 @@ spec:
                   name: pop-api-keys
                   key: keys
                   optional: true
-          # measured (docs/operations.md): RSS ~325 MiB after warm-up with both models;
+          # measured (docs/operations.md): RSS 320-370 MiB after warm-up with both models;
           # one inference thread + the event loop
           resources:
             requests:
