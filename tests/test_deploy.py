@@ -296,3 +296,92 @@ def test_dockerignore_keeps_the_context_small_and_sufficient() -> None:
         assert name not in patterns, f"{src} is copied but ignored"
     # the checkpoints travel as package data of model/
     assert not any("checkpoints" in p or p.endswith(".pt") for p in patterns)
+
+
+# -- what the image carries: the build stage's `pip install .`, served from outside the repo --
+
+
+def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) -> None:
+    """The Dockerfile's COPY sources (filtered as .dockerignore does for caches) build a
+    wheel that carries the checkpoints; installed apart from the repository, it serves,
+    the image's HEALTHCHECK command passes once ready, and SIGTERM ends it within the
+    drain. (No Docker daemon here: the stages' pip steps are reproduced, not run.)"""
+    import json as _json
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+    import zipfile
+
+    from conftest import free_port
+
+    context = tmp_path / "context"
+    context.mkdir()
+    for w, rest in instructions():
+        if w == "COPY" and "--from" not in rest:
+            for src in rest.split()[:-1]:
+                path = ROOT / src.rstrip("/")
+                if path.is_dir():
+                    shutil.copytree(
+                        path, context / path.name, ignore=shutil.ignore_patterns("__pycache__")
+                    )
+                else:
+                    shutil.copy(path, context / path.name)
+    wheels = tmp_path / "wheels"
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run(
+        pip + ["wheel", "--no-deps", "--no-build-isolation", ".", "-w", str(wheels)],
+        cwd=context,
+        check=True,
+        timeout=120,
+    )
+    (wheel,) = wheels.glob("*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert {"model/checkpoints/hivt.pt", "model/checkpoints/pop.pt"} <= set(names)
+    site = tmp_path / "site"
+    subprocess.run(
+        pip + ["install", "--no-deps", "--target", str(site), str(wheel)], check=True, timeout=120
+    )
+
+    image_env = {k: v for k, v in dockerfile_env().items() if k != "PATH"}
+    env = {**os.environ, **image_env, "PYTHONPATH": str(site)}
+    env.update(POP_HOST="127.0.0.1", POP_PORT=str(free_port()), POP_GRPC_PORT=str(free_port()))
+    env.pop("REDIS_URL", None)
+    probe = subprocess.run(
+        [sys.executable, "-c", "import model; print(model.__file__)"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert probe.stdout.strip().startswith(str(site)), "served from the repository, not the wheel"
+    (health,) = [rest for w, rest in instructions() if w == "HEALTHCHECK"]
+    check = _json.loads(health[health.index("CMD") + 3 :].strip())
+    assert check[0] == "python"  # the image's venv python; here, this interpreter
+    check[0] = sys.executable
+    log = (tmp_path / "serve.log").open("w")
+    server = subprocess.Popen(
+        [sys.executable, "-m", "model.cli", "serve", "--log-level", "info"],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while subprocess.run(check, env=env, capture_output=True).returncode != 0:
+            assert server.poll() is None, "pop serve exited"
+            assert time.monotonic() < deadline, "the HEALTHCHECK never passed"
+            time.sleep(0.5)
+        server.send_signal(signal.SIGTERM)
+        # uvicorn re-raises the signal once it has shut down: -SIGTERM after a clean drain
+        assert server.wait(GRACE_S + 5) in (0, -signal.SIGTERM)
+        assert "Finished server process" in (tmp_path / "serve.log").read_text()
+    finally:
+        if server.poll() is None:
+            server.kill()
+            server.wait()
+        log.close()
