@@ -2,12 +2,11 @@
 # pop serve: HTTP (POP_PORT 8000) and gRPC (POP_GRPC_PORT 50051) in one process, CPU torch,
 # the shipped checkpoints inside (package data of model/checkpoints).
 #   docker build -f deploy/Dockerfile -t pop-prediction-service .     (from the repository root)
-# Checked offline by tests/test_deploy.py (a rule check, not hadolint).
-
-ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+# Checked offline by tests/test_deploy.py (a rule check, not hadolint); dockerfilelint 1.8.0
+# flags only HEALTHCHECK --start-period, a false positive of its option regex (--\w+).
 
 # -- build: a virtual environment with CPU torch and the package --------------------------
-FROM ${PYTHON_IMAGE} AS build
+FROM python:3.11-slim-bookworm AS build
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
@@ -27,7 +26,7 @@ RUN pip install . \
 assert all(c(n).is_file() for n in ('hivt', 'pop')), 'shipped checkpoints missing'"
 
 # -- runtime: the environment only, as a non-root user ------------------------------------
-FROM ${PYTHON_IMAGE} AS runtime
+FROM python:3.11-slim-bookworm AS runtime
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -10,6 +10,8 @@ Kubernetes OpenAPI per release and validates with ``jsonschema``; no network, no
 from __future__ import annotations
 
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -21,7 +23,10 @@ from service.settings import Settings, env_names
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 K8S = DEPLOY / "k8s"
-K8S_VERSION = "1.33.0"  # the oldest release the manifests target (lifecycle.sleep is GA-era)
+# the oldest release the manifests need (preStop sleep: beta, on by default, in 1.30), and the
+# newest the validator knows
+K8S_VERSIONS = ("1.30.0", "1.37.0")
+K8S_VERSION = K8S_VERSIONS[0]
 HTTP_PORT, GRPC_PORT = Settings().port, Settings().grpc_port
 # environment variables the manifests set that are no setting yet, with the issue that adds them
 PENDING = {"POP_API_KEYS": "issue 7"}
@@ -53,7 +58,8 @@ def overlays() -> list[Path]:
     return sorted(p for p in (K8S / "overlays").iterdir() if (p / KUSTOMIZATION).is_file())
 
 
-def test_every_manifest_conforms_to_the_kubernetes_schemas() -> None:
+@pytest.mark.parametrize("version", K8S_VERSIONS)
+def test_every_manifest_conforms_to_the_kubernetes_schemas(version: str) -> None:
     import kubernetes_validate
 
     files = k8s_files()
@@ -63,7 +69,7 @@ def test_every_manifest_conforms_to_the_kubernetes_schemas() -> None:
         for doc in docs(path):
             kinds.add(doc["kind"])
             try:
-                kubernetes_validate.validate(doc, K8S_VERSION, strict=True)
+                kubernetes_validate.validate(doc, version, strict=True)
             except kubernetes_validate.ValidationError as e:
                 pytest.fail(f"{path.relative_to(ROOT)}: {e.message} at {list(e.path)}")
     assert {
@@ -125,6 +131,31 @@ def test_kustomizations_reference_existing_files_and_cover_every_manifest() -> N
     assert in_cluster[("Secret", "pop-redis")]["stringData"]["url"] == (
         f"redis://pop-redis:{redis_port}/0"
     )
+
+
+@pytest.mark.skipif(not shutil.which("kubectl"), reason="kubectl (its kustomize) not on PATH")
+@pytest.mark.parametrize("overlay", ["in-cluster-redis", "external-redis"])
+def test_kubectl_kustomize_renders_each_overlay_to_valid_objects(overlay: str) -> None:
+    """The real kustomize (``kubectl kustomize``, offline) renders the objects the resolver
+    above expects, and what it renders (labels added) still conforms."""
+    import kubernetes_validate
+
+    out = subprocess.run(
+        ["kubectl", "kustomize", str(K8S / "overlays" / overlay)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    rendered = [d for d in yaml.safe_load_all(out) if d]
+    key = {(o["kind"], o["metadata"]["name"]) for o in rendered}
+    assert key == {
+        (o["kind"], o["metadata"]["name"]) for o in resources(K8S / "overlays" / overlay)
+    }
+    for doc in rendered:
+        kubernetes_validate.validate(doc, K8S_VERSION, strict=True)
+        if doc["metadata"]["name"] == "pop":
+            assert doc["metadata"]["labels"]["app.kubernetes.io/part-of"] == "pop"
 
 
 def deployment() -> dict:
@@ -308,9 +339,7 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     drain. (No Docker daemon here: the stages' pip steps are reproduced, not run.)"""
     import json as _json
     import os
-    import shutil
     import signal
-    import subprocess
     import sys
     import time
     import zipfile
