@@ -9,7 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.scene import CURRENT_STEP, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, Scene
+from model.scene import (
+    CURRENT_STEP,
+    NUM_FUTURE,
+    NUM_HISTORY,
+    TIME_STEP,
+    Agents,
+    LaneGraph,
+    Scene,
+)
 
 STANDARD = dict(agents=32, history=50, lanes=100)
 
@@ -41,8 +49,15 @@ def tracks(num_agents: int, history: int, seed: int = 0) -> np.ndarray:
     return out
 
 
-def scene(num_agents: int = 32, history: int = 50, num_lanes: int = 100, seed: int = 0) -> Scene:
-    """The model's scene: ``history`` valid steps ending at the current step."""
+def scene(
+    num_agents: int = 32,
+    history: int = 50,
+    num_lanes: int = 100,
+    seed: int = 0,
+    future: bool = False,
+) -> Scene:
+    """The model's scene: ``history`` valid steps ending at the current step (and with
+    ``future`` the 60 future steps too, at constant speed: a training scene)."""
     tr = tracks(num_agents, history, seed)
     agents = Agents.empty(num_agents)
     agents.ids = [f"a{i}" for i in range(num_agents)]
@@ -51,10 +66,20 @@ def scene(num_agents: int = 32, history: int = 50, num_lanes: int = 100, seed: i
     agents.heading[:, steps] = tr[:, :, 3]
     agents.velocity[:, steps] = tr[:, :, 4:6]
     agents.valid[:, steps] = True
+    if future:
+        ahead = np.arange(1, NUM_FUTURE + 1) * TIME_STEP
+        fut = slice(CURRENT_STEP + 1, CURRENT_STEP + 1 + NUM_FUTURE)
+        agents.position[:, fut, 0] = tr[:, -1:, 1] + tr[:, -1:, 4] * ahead
+        agents.position[:, fut, 1] = tr[:, -1:, 2]
+        agents.velocity[:, fut] = tr[:, -1:, 4:6]
+        agents.valid[:, fut] = True
     lane_list = lanes(num_lanes)
     graph = LaneGraph.from_lists([f"l{i}" for i in range(num_lanes)], lane_list)
     assert history <= NUM_HISTORY
-    return Scene(scene_id="bench", source="request", city="", agents=agents, lanes=graph)
+    return Scene(
+        scene_id=f"bench-{seed}", source="request", city="", agents=agents, lanes=graph,
+        focal_index=0 if future else -1,
+    )  # fmt: skip
 
 
 def request(
@@ -75,8 +100,14 @@ def request(
                 "id": f"a{i}",
                 "type": "vehicle",
                 "history": [
-                    {"t": round(t0 + p[0], 3), "x": p[1], "y": p[2], "heading": p[3],
-                     "vx": p[4], "vy": p[5]}
+                    {
+                        "t": round(t0 + p[0], 3),
+                        "x": p[1],
+                        "y": p[2],
+                        "heading": p[3],
+                        "vx": p[4],
+                        "vy": p[5],
+                    }
                     for p in tr[i]
                 ],
             }  # fmt: skip

@@ -28,7 +28,7 @@ import numpy as np
 
 from model.metrics import agent_metrics
 from service.metrics import Metrics
-from service.resample import TIME_TOL_S, future_times, resample
+from service.resample import TIME_TOL_S, T, future_times, resample
 from service.schemas import ABReport, ArmReport, LatencyMs
 
 LATENCY_WINDOW = 10_000  # latencies kept per arm for the percentiles
@@ -163,18 +163,29 @@ class OnlineScorer:
             for agent_id, ids in agents.items():
                 track = tracks.get(agent_id)
                 if track is not None and len(track):
-                    pending = [self._pending[i] for i in ids]
-                    got = resample(
-                        track, np.concatenate([p.times for p in pending]), self.max_gap_s, 0.0
-                    )
-                    for j, p in enumerate(pending):
-                        part = slice(j * len(p.times), (j + 1) * len(p.times))
-                        new = got.valid[part] & ~p.seen
-                        p.truth[new] = got.position[part][new]
-                        p.seen |= new
+                    self._fill([self._pending[i] for i in ids], track)
                 finished += [i for i in ids if self._pending[i].end <= session_time + TIME_TOL_S]
             for i in finished:
                 self._finish(i)
+
+    def _fill(self, pending: list[_Pending], track: np.ndarray) -> None:
+        """Record the truth of the pending predictions' steps that ``track`` now covers.
+
+        Only steps not yet seen and not after the track's newest point can change (resampling
+        is pointwise with no staleness, and a seen step is never revised), so a frame of a
+        stream resamples its few new steps, not every pending step again: O(new steps), not
+        O(pending × 60) (docs/performance.md: this was most of a 64-agent stream frame).
+        """
+        times = np.stack([p.times for p in pending])  # (P, 60)
+        seen = np.stack([p.seen for p in pending])
+        rows, cols = np.nonzero(~seen & (times <= track[-1, T] + TIME_TOL_S))
+        if not len(rows):
+            return
+        got = resample(track, times[rows, cols], self.max_gap_s, 0.0)
+        ok = np.flatnonzero(got.valid)
+        for r, c, xy in zip(rows[ok].tolist(), cols[ok].tolist(), got.position[ok], strict=True):
+            pending[r].truth[c] = xy
+            pending[r].seen[c] = True
 
     def latest(self, tenant: str, session: str) -> list[HeldPrediction]:
         """Per agent and model of a session, the newest prediction held (read only: nothing

@@ -1,0 +1,70 @@
+"""Real servers for the service benchmarks: ``python -m service.cli`` as a subprocess on free
+loopback ports (so the server's CPU is its own process's, not shared with the client's GIL)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """``python -m service.cli`` with the given ``POP_*`` settings, ready on entry; ``cpus``
+    pins it (``taskset``) to those cores."""
+
+    def __init__(self, cpus: str | None = None, **settings: object) -> None:
+        self.port, self.grpc_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
+        self.env = {**os.environ, **{k.upper(): str(v) for k, v in settings.items()}}
+        self.cpus = cpus
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> ServerProcess:
+        command = [sys.executable, "-m", "service.cli", "--port", str(self.port)]
+        command += ["--grpc-port", str(self.grpc_port), "--log-level", "warning"]
+        if self.cpus is not None:
+            command = ["taskset", "-c", self.cpus, *command]
+        self.proc = subprocess.Popen(command, cwd=REPO, env=self.env)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, "server exited"
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError("server did not become ready")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait(30)
+
+    def metrics(self) -> str:
+        return httpx.get(f"{self.url}/metrics", timeout=10).text
+
+
+def metric(text: str, name: str, **labels: str) -> float:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    total = 0.0
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in labels.items()):
+                total += sample.value
+    return total
