@@ -1,0 +1,5 @@
+import sys
+
+from clients.sim.cli import main
+
+sys.exit(main())

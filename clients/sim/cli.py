@@ -1,0 +1,103 @@
+"""Command-line hooks: ``add_sim_arguments(parser)`` + ``run_sim(args, predictor_factory)``
+for ``pop-client sim``, and ``main`` for ``python -m clients.sim`` (the ``cv`` model, which
+needs no server)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory
+from clients.sim.runner import collect_summaries, markdown_table, run_experiment, write_results
+from clients.sim.scenario import EPISODE_S, NETWORKS
+from model.data.sumo.networks import CITY_NETWORKS
+
+MODELS = ("hivt", "pop", "cv")
+
+
+def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument(
+        "--model",
+        choices=MODELS,
+        default="cv",
+        help="predictor for the neighbours (cv needs no server)",
+    )
+    parser.add_argument("--scenarios", type=int, default=50, help="scenarios 0..N-1")
+    parser.add_argument("--seed", type=int, default=0, help="draws the scenario list")
+    parser.add_argument(
+        "--top-k",
+        type=int,
+        nargs="+",
+        default=[1],
+        metavar="K",
+        help="modes the planner avoids (one run per K)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/sim"),
+        help="results: OUT/<model>_k<K>/ and OUT/table.md over all runs there",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="episode processes (libsumo runs one simulation per process)",
+    )
+    parser.add_argument(
+        "--duration", type=float, default=EPISODE_S, help="simulated seconds per episode"
+    )
+    parser.add_argument(
+        "--networks",
+        nargs="+",
+        default=list(NETWORKS),
+        choices=sorted(CITY_NETWORKS),
+        help="cities, used in turn",
+    )
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="cache of networks and demand (default: $POP_DATA_DIR or ./data)",
+    )
+    parser.add_argument(
+        "--trace",
+        action="store_true",
+        help="keep a per-step log of every episode in episodes.jsonl",
+    )
+    parser.add_argument("--no-progress", action="store_true")
+    return parser  # fmt: skip
+
+
+def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> int:
+    """One experiment per ``--top-k`` value, each written to ``OUT/<model>_k<K>/``; then
+    ``OUT/table.md`` and ``OUT/summary.json`` over every run found under ``OUT`` (runs of
+    other models into the same folder add their rows)."""
+    for k in args.top_k:
+        result = run_experiment(
+            predictor_factory, args.scenarios, args.seed, k,
+            progress=not args.no_progress, workers=args.workers, data_dir=args.data_dir,
+            networks=tuple(args.networks), duration_s=args.duration, trace=args.trace,
+        )  # fmt: skip
+        folder = write_results(result, args.out / f"{result.model}_k{k}")
+        print(f"{result.model} K={k}: {len(result.episodes)} episodes in {result.wall_s:.0f} s "
+              f"-> {folder}", file=sys.stderr)  # fmt: skip
+    summaries = collect_summaries(args.out)
+    table = markdown_table(summaries)
+    (args.out / "table.md").write_text(table)
+    (args.out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    print(table)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = add_sim_arguments(argparse.ArgumentParser(
+        prog="python -m clients.sim",
+        description="SUMO closed loop: an ego plans against predicted neighbours",
+    ))  # fmt: skip
+    args = parser.parse_args(argv)
+    if args.model != "cv":
+        parser.error(f"--model {args.model} needs the prediction service: use pop-client sim")
+    return run_sim(args, ConstantVelocityPredictor)

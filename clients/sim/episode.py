@@ -1,0 +1,483 @@
+"""One closed-loop episode: SUMO steps at 0.1 s; each step the ego senses the vehicles within
+50 m, the predictor forecasts them, the planner picks the ego's speed, and the metrics log
+what happened."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from clients.sim.geometry import BodyTracker, Polyline, front_to_centre
+from clients.sim.lanes import network_lanes
+from clients.sim.metrics import (
+    Collision,
+    CollisionCounter,
+    authors_jerk,
+    classify_collision,
+    mean_abs_jerk,
+    reaction_samples,
+)
+from clients.sim.planner import (
+    DEFAULT_PLANNER,
+    EgoState,
+    Leader,
+    Obstacle,
+    PlannerConfig,
+    RoutePath,
+    plan_speed,
+)
+from clients.sim.protocol import (
+    ConstantVelocityPredictor,
+    FramePredictor,
+    PredictedMode,
+    SeenAgent,
+    select_top_k,
+)
+from clients.sim.scenario import (
+    EGO_ID,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    EgoRoute,
+    Scenario,
+    insert_ego,
+    prepare_files,
+    start_sumo,
+)
+from model.cli import default_data_dir
+from model.data.sumo.vtypes import MAX_SPEED
+from model.scene import TIME_STEP
+
+SENSOR_RADIUS_M = 50.0  # what the ego sees, and so what the predictor gets
+# Vehicles are tracked a little further out, so that the front-bumper path behind each
+# centre is known by the time it comes into sensor range.
+TRACK_RADIUS_M = 70.0
+# The ego's path ahead covers the fastest rollout (29 m/s for 6 s) plus a margin.
+PATH_AHEAD_M = MAX_SPEED * 6.0 + 20.0
+LANE_CHANGE_RAMP_M = 15.0  # a lane change the route needs is drawn as a ramp this long
+
+# SUMO vehicle classes as the service's agent types (ObjectType names); cars, vans and
+# trucks are "vehicle".
+VCLASS_TYPES = {
+    "bus": "bus", "coach": "bus",
+    "motorcycle": "motorcyclist", "moped": "motorcyclist",
+    "bicycle": "cyclist", "pedestrian": "pedestrian",
+}  # fmt: skip
+
+
+@dataclass
+class EpisodeResult:
+    scenario: dict
+    model: str
+    top_k: int
+    route: dict
+    steps: int
+    arrived: bool
+    dist_m: float
+    jerk: float
+    rc: float
+    ct: int
+    rct: int
+    stopped_collisions: int
+    collisions: list[dict]
+    planner_failure_rate: float
+    mean_predict_ms: float  # per frame sent to the predictor
+    mean_agents: float  # vehicles in sensor range per frame
+    missing_predictions: int  # agent-frames the predictor returned nothing for (cv used)
+    mean_speed: float
+    jerk_authors: float
+    rc_authors: float  # mean a^2 * dt over the RC samples, the authors' formula
+    rc_samples: int
+    setup_s: float
+    loop_s: float
+    wall_s: float
+    steps_per_s: float
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def sensed_type(vehicle_class: str) -> str:
+    return VCLASS_TYPES.get(vehicle_class, "vehicle")
+
+
+def run_episode(
+    scenario: Scenario,
+    predictor: FramePredictor,
+    top_k: int,
+    data_dir: Path | None = None,
+    planner: PlannerConfig = DEFAULT_PLANNER,
+    trace: bool = False,
+) -> EpisodeResult:
+    """Run ``scenario`` with ``predictor`` for the neighbours, planning against their top-K
+    modes. The predictor is opened and closed here; SUMO is started and closed here.
+    ``data_dir`` caches networks and demand (default ``$POP_DATA_DIR`` or ``./data``);
+    ``trace`` keeps a per-step log (time, ego speed, command, fallback, conflict, agents)
+    in ``extra["trace"]``."""
+    started = time.perf_counter()
+    net, types, routes = prepare_files(scenario, data_dir or default_data_dir())
+    sumo = start_sumo(scenario, net, types, routes)
+    try:
+        route = insert_ego(sumo, scenario)
+        lanes = network_lanes(net.resolve())
+        predictor.open(scenario.id, lanes)
+        try:
+            loop = _Loop(sumo, scenario, route, predictor, top_k, planner, trace)
+            setup_s = time.perf_counter() - started
+            loop.run()
+        finally:
+            predictor.close()
+    finally:
+        sumo.close()
+    wall_s = time.perf_counter() - started
+    return loop.result(predictor.name, setup_s, wall_s)
+
+
+class _Loop:
+    def __init__(
+        self,
+        sumo: ModuleType,
+        scenario: Scenario,
+        route: EgoRoute,
+        predictor: FramePredictor,
+        top_k: int,
+        planner: PlannerConfig,
+        trace: bool,
+    ) -> None:
+        self.sumo, self.scenario, self.route = sumo, scenario, route
+        self.trace: list[dict] | None = [] if trace else None
+        self.predictor, self.top_k, self.planner = predictor, top_k, planner
+        self.geometry = RouteGeometry(sumo, route.edges)
+        self.bodies = BodyTracker()
+        self.fallback = ConstantVelocityPredictor()
+        self.ego_fronts: deque[tuple[float, float]] = deque()
+        self.collisions = CollisionCounter()
+        self.speeds: list[float] = []
+        self.rc_accels: list[np.ndarray] = []
+        self.predict_s: list[float] = []
+        self.agent_counts: list[int] = []
+        self.failures = 0
+        self.missing = 0
+        self.steps = 0
+        self.arrived = False
+        self.loop_s = 0.0
+
+        tc = sumo.constants
+        sumo.vehicle.setSpeedMode(EGO_ID, 30)  # see simulators.md: keep accel/decel limits
+        sumo.vehicle.setLaneChangeMode(EGO_ID, 513)  # strategic changes only
+        sumo.vehicle.subscribeContext(
+            EGO_ID, tc.CMD_GET_VEHICLE_VARIABLE, TRACK_RADIUS_M,
+            [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ACCELERATION,
+             tc.VAR_LENGTH, tc.VAR_WIDTH, tc.VAR_VEHICLECLASS],
+        )  # fmt: skip
+        self.tc = tc
+        self.odometer_start = sumo.vehicle.getDistance(EGO_ID)
+        self.odometer = self.odometer_start
+
+    def run(self) -> None:
+        sumo = self.sumo
+        t0 = time.perf_counter()
+        self.speeds.append(sumo.vehicle.getSpeed(EGO_ID))
+        for step in range(self.scenario.steps):
+            self._step(step)
+            self.steps = step + 1
+            sumo.simulationStep()
+            if EGO_ID not in sumo.vehicle.getIDList():
+                self.arrived = True  # it left the network at the end of its route
+                break
+            self.speeds.append(sumo.vehicle.getSpeed(EGO_ID))
+            self.odometer = sumo.vehicle.getDistance(EGO_ID)
+            self._collisions(step)
+        self.loop_s = time.perf_counter() - t0
+
+    def _step(self, step: int) -> None:
+        sumo, tc = self.sumo, self.tc
+        context = sumo.vehicle.getContextSubscriptionResults(EGO_ID)
+        now = sumo.simulation.getTime()
+        poses: dict[str, tuple[float, float, float]] = {}
+        for vid, var in context.items():
+            x, y = var[tc.VAR_POSITION]
+            poses[vid] = self.bodies.update(vid, step, x, y, var[tc.VAR_ANGLE], var[tc.VAR_LENGTH])
+        self.bodies.forget_except(set(context))
+        ex, ey, eh = poses[EGO_ID]
+        ego_xy = np.array([ex, ey])
+
+        seen: list[SeenAgent] = []
+        for vid, var in context.items():
+            if vid == EGO_ID:
+                continue
+            x, y, h = poses[vid]
+            if math.hypot(x - ex, y - ey) > SENSOR_RADIUS_M:
+                continue
+            v = var[tc.VAR_SPEED]
+            seen.append(SeenAgent(vid, sensed_type(var[tc.VAR_VEHICLECLASS]), x, y, h,
+                                  v * math.cos(h), v * math.sin(h)))  # fmt: skip
+        self.agent_counts.append(len(seen))
+
+        predictions: dict[str, list[PredictedMode]] = {}
+        if seen:  # a frame without vehicles in range is not sent
+            clock = time.perf_counter()
+            predictions = self.predictor.predict(now, seen)
+            self.predict_s.append(time.perf_counter() - clock)
+
+        obstacles = []
+        for agent in seen:
+            modes = predictions.get(agent.id)
+            if not modes:
+                self.missing += 1
+                modes = self.fallback.predict(now, [agent])[agent.id]
+            kept = select_top_k(modes, self.top_k)
+            var = context[agent.id]
+            obstacles.append(Obstacle(agent.id, agent.x, agent.y, agent.heading,
+                                      var[tc.VAR_LENGTH], var[tc.VAR_WIDTH],
+                                      np.stack([m.trajectory for m in kept])))  # fmt: skip
+
+        ego_var = context[EGO_ID]
+        front = ego_var[tc.VAR_POSITION]
+        self._remember_front(front)
+        path = self.geometry.path(
+            list(self.ego_fronts),
+            ego_var[tc.VAR_ANGLE],
+            sumo.vehicle.getLaneID(EGO_ID),
+            sumo.vehicle.getLanePosition(EGO_ID),
+            sumo.vehicle.getRouteIndex(EGO_ID),
+        )
+        speed = ego_var[tc.VAR_SPEED]
+        plan = plan_speed(
+            EgoState(speed, EGO_LENGTH, EGO_WIDTH), path, obstacles,
+            stop_at=self._red_light(speed), leader=self._leader(), config=self.planner,
+        )  # fmt: skip
+        self.failures += plan.failed
+        sumo.vehicle.setSpeed(EGO_ID, plan.speed)
+        if self.trace is not None:
+            self.trace.append({
+                "t": round(now, 1), "x": round(ex, 3), "y": round(ey, 3),
+                "speed": round(speed, 3), "command": round(plan.speed, 3),
+                "failed": plan.failed, "conflict": plan.conflict, "agents": len(seen),
+                "lane": sumo.vehicle.getLaneID(EGO_ID),
+            })  # fmt: skip
+
+        others = [vid for vid in context if vid != EGO_ID]
+        if others:
+            self.rc_accels.append(reaction_samples(
+                ego_xy, eh,
+                np.array([poses[v][:2] for v in others]),
+                np.array([poses[v][2] for v in others]),
+                np.array([context[v][tc.VAR_ACCELERATION] for v in others]),
+            ))  # fmt: skip
+
+    def _remember_front(self, front: tuple[float, float]) -> None:
+        if not self.ego_fronts or math.dist(self.ego_fronts[-1], front) > 1e-6:
+            self.ego_fronts.append(front)
+        # keep about a car length of driven path: the centre lies half a length back
+        while len(self.ego_fronts) > 2:
+            pts = np.asarray(self.ego_fronts)
+            if np.linalg.norm(np.diff(pts[1:], axis=0), axis=1).sum() < EGO_LENGTH + 2.0:
+                break
+            self.ego_fronts.popleft()
+
+    def _red_light(self, speed: float) -> float | None:
+        """The arc of the stop line to stop at: the next red light, or a yellow one that the
+        ego can still stop for."""
+        for _tls, _link, dist, state in self.sumo.vehicle.getNextTLS(EGO_ID):
+            if dist > PATH_AHEAD_M:
+                break
+            stop = max(dist - 1.0, 0.0)
+            if state in "rRu":
+                return stop
+            if state in "yY":
+                if speed**2 / (2 * self.planner.max_deceleration) < stop:
+                    return stop
+                return None  # too late to stop: drive through, as a driver would
+        return None
+
+    def _leader(self) -> Leader | None:
+        found = self.sumo.vehicle.getLeader(EGO_ID, PATH_AHEAD_M)
+        if not found or not found[0]:
+            return None
+        return Leader(float(found[1]), self.sumo.vehicle.getSpeed(found[0]))
+
+    def _collisions(self, step: int) -> None:
+        for event in ego_collisions(self.sumo, step):
+            self.collisions.report(event)
+
+    def result(self, model: str, setup_s: float, wall_s: float) -> EpisodeResult:
+        rc = np.concatenate(self.rc_accels) if self.rc_accels else np.zeros(0)
+        steps = max(self.steps, 1)
+        return EpisodeResult(
+            scenario=self.scenario.to_dict(),
+            model=model,
+            top_k=self.top_k,
+            route={
+                "edges": len(self.route.edges),
+                "length_m": round(self.route.length_m, 2),
+                "junctions": list(self.route.junctions),
+                "start_time_s": self.route.start_time_s,
+                "neighbours_at_start": self.route.neighbours_at_start,
+            },
+            steps=self.steps,
+            arrived=self.arrived,
+            dist_m=float(self.odometer - self.odometer_start),
+            jerk=mean_abs_jerk(self.speeds),
+            rc=float(np.abs(rc).mean()) if len(rc) else 0.0,
+            ct=self.collisions.count("front_side"),
+            rct=self.collisions.count("rear"),
+            stopped_collisions=self.collisions.count("stopped"),
+            collisions=[asdict(e) for e in self.collisions.events],
+            planner_failure_rate=self.failures / steps,
+            mean_predict_ms=1000.0 * float(np.mean(self.predict_s)) if self.predict_s else 0.0,
+            mean_agents=float(np.mean(self.agent_counts)) if self.agent_counts else 0.0,
+            missing_predictions=self.missing,
+            mean_speed=float(np.mean(self.speeds)),
+            jerk_authors=authors_jerk(self.speeds),
+            rc_authors=float((rc**2 * TIME_STEP).mean()) if len(rc) else 0.0,
+            rc_samples=len(rc),
+            setup_s=setup_s,
+            loop_s=self.loop_s,
+            wall_s=wall_s,
+            steps_per_s=self.steps / self.loop_s if self.loop_s > 0 else 0.0,
+            extra={"trace": self.trace} if self.trace is not None else {},
+        )
+
+
+def ego_collisions(sumo: ModuleType, step: int) -> list[Collision]:
+    """The collisions SUMO reported in the last step that involve the ego, classified."""
+    events = []
+    for c in sumo.simulation.getCollisions():
+        if EGO_ID not in (c.collider, c.victim):
+            continue
+        other = c.victim if c.collider == EGO_ID else c.collider
+        if other not in sumo.vehicle.getIDList():
+            continue
+        ego, them = _centre_of(sumo, EGO_ID), _centre_of(sumo, other)
+        ego_speed = sumo.vehicle.getSpeed(EGO_ID)
+        kind = classify_collision(ego[:2], ego[2], ego_speed, them[:2], them[2])
+        events.append(Collision(step, sumo.simulation.getTime(), other, kind, c.type, ego_speed,
+                                sumo.vehicle.getSpeed(other)))  # fmt: skip
+    return events
+
+
+def _centre_of(sumo: ModuleType, vid: str) -> tuple[float, float, float]:
+    x, y = sumo.vehicle.getPosition(vid)
+    return front_to_centre(x, y, sumo.vehicle.getAngle(vid), sumo.vehicle.getLength(vid))
+
+
+class RouteGeometry:
+    """The ego's front-bumper path along its route, through the junctions' internal lanes,
+    from SUMO's lane shapes and links (cached per lane)."""
+
+    def __init__(self, sumo: ModuleType, edges: tuple[str, ...]) -> None:
+        self.sumo = sumo
+        self.edges = edges
+        self._lanes: dict[str, tuple[Polyline, float, float, str]] = {}
+        self._links: dict[str, list[tuple[str, str]]] = {}
+
+    def lane(self, lane_id: str) -> tuple[Polyline, float, float, str]:
+        """Shape, SUMO length, speed limit and edge of a lane."""
+        if lane_id not in self._lanes:
+            s = self.sumo.lane
+            shape = Polyline.from_points(np.asarray(s.getShape(lane_id)))
+            self._lanes[lane_id] = (shape, s.getLength(lane_id), s.getMaxSpeed(lane_id),
+                                    s.getEdgeID(lane_id))  # fmt: skip
+        return self._lanes[lane_id]
+
+    def links(self, lane_id: str) -> list[tuple[str, str]]:
+        """(target lane, internal via lane or "") of each link leaving a lane."""
+        if lane_id not in self._links:
+            self._links[lane_id] = [(ln[0], ln[4]) for ln in self.sumo.lane.getLinks(lane_id)]
+        return self._links[lane_id]
+
+    def pieces(
+        self, lane_id: str, lane_pos: float, route_index: int, distance: float
+    ) -> list[tuple[str, float, bool]]:
+        """(lane, start position on it, reached by a lane change) along the route ahead."""
+        pieces = [(lane_id, lane_pos, False)]
+        covered = self.lane(lane_id)[1] - lane_pos
+        index = route_index  # the route edge being driven (or last left, inside a junction)
+        current = lane_id
+        while covered < distance and len(pieces) < 64:
+            if current.startswith(":"):
+                links = self.links(current)
+                if not links:
+                    break
+                target, via = links[0]
+                nxt = via or target
+                changed = False
+            else:
+                if index + 1 >= len(self.edges):
+                    break  # the route ends on this edge
+                goal = self.edges[index + 1]
+                nxt, changed = self._towards(current, goal)
+                if nxt is None:
+                    break
+                if changed:  # continue on the sibling lane from where we are on this one
+                    pieces[-1] = (nxt, pieces[-1][1], True)
+                    current = nxt
+                    continue
+            if not nxt.startswith(":"):
+                index += 1
+            pieces.append((nxt, 0.0, changed))
+            covered += self.lane(nxt)[1]
+            current = nxt
+        return pieces
+
+    def _towards(self, lane_id: str, goal_edge: str) -> tuple[str | None, bool]:
+        """The next lane from ``lane_id`` towards ``goal_edge``; if this lane does not lead
+        there, the nearest sibling lane that does (SUMO will change lanes)."""
+        for target, via in self.links(lane_id):
+            if self.lane(target)[3] == goal_edge:
+                return via or target, False
+        edge = self.lane(lane_id)[3]
+        own = int(lane_id.rsplit("_", 1)[1])
+        siblings = sorted(range(self.sumo.edge.getLaneNumber(edge)), key=lambda k: abs(k - own))
+        for k in siblings:
+            sibling = f"{edge}_{k}"
+            if sibling != lane_id and any(self.lane(t)[3] == goal_edge for t, _ in
+                                          self.links(sibling)):  # fmt: skip
+                return sibling, True
+        return None, False
+
+    def path(
+        self,
+        fronts: list[tuple[float, float]],
+        angle_deg: float,
+        lane_id: str,
+        lane_pos: float,
+        route_index: int,
+    ) -> RoutePath:
+        """The front's path: the driven part (``fronts``, ending at the front now), then the
+        lanes ahead; arc 0 at the front now. Speed limits piece by piece."""
+        history = np.asarray(fronts, np.float64)
+        if len(history) < 2:  # just inserted: the driven path is straight behind
+            yaw = math.radians(90.0 - angle_deg)
+            back = history[-1] - (EGO_LENGTH + 2.0) * np.array([math.cos(yaw), math.sin(yaw)])
+            history = np.stack([back, history[-1]])
+        points = [*history]
+        starts, limits = [0.0], []
+        arc = 0.0
+        last = history[-1]
+        for k, (lane, pos, changed) in enumerate(self.pieces(lane_id, lane_pos, route_index,
+                                                             PATH_AHEAD_M)):  # fmt: skip
+            shape, length, limit, _ = self.lane(lane)
+            start = pos / length * shape.end if length > 0 else 0.0
+            if changed:
+                start += LANE_CHANGE_RAMP_M
+            # The front may sit off the centreline (mid lane change): the path joins the lane
+            # a little ahead rather than stepping sideways, which would add arc length.
+            inner = shape.points[shape.arc > start + (2.0 if k == 0 else 0.0)]
+            if k > 0:
+                starts.append(arc)
+            limits.append(min(limit, MAX_SPEED))
+            for p in inner:
+                if np.linalg.norm(p - last) > 1e-6:
+                    arc += float(np.linalg.norm(p - last))
+                    points.append(p)
+                    last = p
+        front = Polyline.from_points(np.asarray(points), origin_index=len(history) - 1)
+        return RoutePath(front, np.asarray(starts), np.asarray(limits))
