@@ -7,6 +7,7 @@ cannot be used keeps the service unready, with the file and the reason in ``/rea
 
 from __future__ import annotations
 
+import gc
 import logging
 import time
 from dataclasses import dataclass, field
@@ -78,6 +79,10 @@ class ModelRegistry:
                 entry.error = f"{entry.path}: {type(e).__name__}: {e}"
             if entry.error:
                 log.error("model %s not served: %s", entry.name, entry.error)
+        # everything alive now (models, modules, the app) lives as long as the process: moved
+        # out of the collector's sight, a full collection no longer walks its ~200,000 objects
+        # (docs/performance.md: 100-165 ms pauses every ~10 requests were the service's p99)
+        gc.freeze()
         self.loaded = True
 
     def get(self, name: str) -> ModelEntry:
