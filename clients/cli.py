@@ -50,6 +50,7 @@ COMMANDS: list[str] = [
     "clients.cli:add_predict_command",
     "clients.cli:add_models_command",
     "clients.replay:add_replay_command",
+    "clients.sim.cli:add_sim_command",
 ]
 
 

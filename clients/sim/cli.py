@@ -1,20 +1,24 @@
-"""Command-line hooks: ``add_sim_arguments(parser)`` + ``run_sim(args, predictor_factory)``
-for ``pop-client sim``, and ``main`` for ``python -m clients.sim`` (the ``cv`` model, which
-needs no server)."""
+"""``pop-client sim`` (every model: ``hivt`` and ``pop`` through the live service over gRPC,
+``cv`` locally) and ``python -m clients.sim`` (the ``cv`` model only, which needs no server).
+"""
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
 
+from clients.sdk.grpc import DEFAULT_TARGET
+from clients.sim.planner import DEFAULT_PLANNER, PREDICTIONS_ONLY
 from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory
 from clients.sim.runner import collect_summaries, markdown_table, run_experiment, write_results
 from clients.sim.scenario import EPISODE_S, NETWORKS
 from model.data.sumo.networks import CITY_NETWORKS
 
 MODELS = ("hivt", "pop", "cv")
+PLANNERS = {"predictions-only": PREDICTIONS_ONLY, "sumo-assisted": DEFAULT_PLANNER}
 
 
 def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -67,6 +71,13 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         action="store_true",
         help="keep a per-step log of every episode in episodes.jsonl",
     )
+    parser.add_argument(
+        "--planner",
+        choices=("predictions-only", "sumo-assisted"),
+        default="predictions-only",
+        help="predictions-only: the ego avoids others only through their predictions (no "
+        "ground-truth leader, no SUMO right of way); sumo-assisted: both on as a safety net",
+    )
     parser.add_argument("--no-progress", action="store_true")
     return parser  # fmt: skip
 
@@ -80,6 +91,7 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
             predictor_factory, args.scenarios, args.seed, k,
             progress=not args.no_progress, workers=args.workers, data_dir=args.data_dir,
             networks=tuple(args.networks), duration_s=args.duration, trace=args.trace,
+            planner=PLANNERS[args.planner],
         )  # fmt: skip
         folder = write_results(result, args.out / f"{result.model}_k{k}")
         print(f"{result.model} K={k}: {len(result.episodes)} episodes in {result.wall_s:.0f} s "
@@ -101,3 +113,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.model != "cv":
         parser.error(f"--model {args.model} needs the prediction service: use pop-client sim")
     return run_sim(args, ConstantVelocityPredictor)
+
+
+def add_sim_command(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "sim",
+        help="SUMO closed loop: an ego plans against the service's predictions of its neighbours",
+        description="Each 0.1 s the vehicles within 50 m of the ego are streamed to the service "
+        "(one StreamPredict stream per episode); the ego takes the fastest speed profile whose "
+        "6 s rollout stays clear of the neighbours' top-K predicted trajectories.",
+    )
+    add_sim_arguments(parser)
+    parser.add_argument(
+        "--target", default=DEFAULT_TARGET, help="gRPC host:port of the service (hivt, pop)"
+    )
+    parser.set_defaults(handler=sim_main)
+
+
+def sim_main(args: argparse.Namespace) -> int:
+    if args.model == "cv":
+        return run_sim(args, ConstantVelocityPredictor)
+    from clients.sim.remote import ServicePredictor
+
+    return run_sim(args, functools.partial(ServicePredictor, args.model, args.target))

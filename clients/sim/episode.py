@@ -169,7 +169,9 @@ class _Loop:
         self.loop_s = 0.0
 
         tc = sumo.constants
-        sumo.vehicle.setSpeedMode(EGO_ID, 30)  # see simulators.md: keep accel/decel limits
+        # see simulators.md: keep accel/decel limits and red-light braking; bit 8 (SUMO's
+        # right of way at junctions) only when the planner asks for it
+        sumo.vehicle.setSpeedMode(EGO_ID, 30 if self.planner.right_of_way else 22)
         sumo.vehicle.setLaneChangeMode(EGO_ID, 513)  # strategic changes only
         sumo.vehicle.subscribeContext(
             EGO_ID, tc.CMD_GET_VEHICLE_VARIABLE, TRACK_RADIUS_M,

@@ -38,6 +38,9 @@ class PlannerConfig:
     # Whether to follow SUMO's leader (ground truth) besides the predictions; off, the
     # predictions alone keep the ego behind the car ahead, as in the authors' planner.
     follow_leader: bool = True
+    # Whether SUMO gives way for the ego at junctions (speed mode 30); off (speed mode 22),
+    # only the predictions keep it out of crossing traffic, as in the authors' planner.
+    right_of_way: bool = True
     # Footprints: the ego's box is enlarged by these margins (m) on each side.
     margin_long: float = 0.5
     margin_lat: float = 0.1
@@ -46,6 +49,9 @@ class PlannerConfig:
 
 
 DEFAULT_PLANNER = PlannerConfig()
+# The ego sees the world only through the predictions: no ground-truth leader, no SUMO right
+# of way (red lights and speed limits still hold). This is where predictions decide safety.
+PREDICTIONS_ONLY = PlannerConfig(follow_leader=False, right_of_way=False)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.sim.episode import EpisodeResult, run_episode
+from clients.sim.planner import DEFAULT_PLANNER, PlannerConfig
 from clients.sim.protocol import FramePredictor, PredictorFactory
 from clients.sim.scenario import EPISODE_S, NETWORKS, Scenario, ScenarioError, make_scenario
 
@@ -89,6 +90,7 @@ def run_experiment(
     networks: tuple[str, ...] = NETWORKS,
     duration_s: float = EPISODE_S,
     trace: bool = False,
+    planner: PlannerConfig = DEFAULT_PLANNER,
 ) -> ExperimentResult:
     """Every scenario once with a predictor from ``predictor_factory`` (one per process,
     reused across its episodes: ``open``/``close`` bracket each episode).
@@ -98,7 +100,7 @@ def run_experiment(
     """
     started = time.perf_counter()
     todo = scenario_list(scenarios, seed, networks, duration_s)
-    jobs = [(s, top_k, data_dir, trace) for s in todo]
+    jobs = [(s, top_k, data_dir, trace, planner) for s in todo]
     episodes: list[EpisodeResult] = []
     skipped: list[dict] = []
     bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc=f"sim top-{top_k}")
@@ -139,10 +141,14 @@ def _init_worker(factory: PredictorFactory) -> None:
     _WORKER["predictor"] = factory()
 
 
-def _run_job(job: tuple[Scenario, int, Path | None, bool]) -> EpisodeResult | dict:
-    scenario, top_k, data_dir, trace = job
+def _run_job(
+    job: tuple[Scenario, int, Path | None, bool, PlannerConfig],
+) -> EpisodeResult | dict:
+    scenario, top_k, data_dir, trace, planner = job
     try:
-        return run_episode(scenario, _WORKER["predictor"], top_k, data_dir, trace=trace)
+        return run_episode(
+            scenario, _WORKER["predictor"], top_k, data_dir, planner=planner, trace=trace
+        )
     except ScenarioError as error:
         return {"scenario": scenario.id, "error": str(error)}
 

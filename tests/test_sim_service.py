@@ -1,0 +1,40 @@
+"""``pop-client sim`` against the live service: a short closed loop where the ego plans
+against ``pop``'s predictions, streamed over gRPC, reports the paper's five metrics."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import serve
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_a_short_closed_loop_through_the_service_reports_all_five_metrics(
+    registry, tmp_path
+) -> None:
+    out = tmp_path / "sim"
+    with serve(registry) as server:
+        run = subprocess.run(
+            [sys.executable, "-m", "clients.cli", "sim", "--model", "pop", "--scenarios", "1",
+             "--seed", "0", "--top-k", "1", "3", "--duration", "6", "--out", str(out),
+             "--target", server.grpc_target, "--no-progress", "--data-dir", str(tmp_path / "d")],
+            cwd=REPO, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        streams = server.metric("pop_grpc_requests_total", method="StreamPredict", code="OK")
+        ready = server.http.get("/readyz").status_code
+    assert run.returncode == 0, run.stderr[-3000:]
+    for k in (1, 3):
+        summary = json.loads((out / f"pop_k{k}" / "summary.json").read_text())
+        assert summary["model"] == "pop" and summary["top_k"] == k
+        assert summary["episodes"] == 1
+        for metric in ("dist_m", "jerk", "rc", "ct", "rct"):
+            assert summary[metric] is not None and summary[metric] >= 0, metric
+        assert summary["dist_m"] > 0
+    # one stream per episode, each closed cleanly; the table has both rows
+    assert streams == 2 and ready == 200
+    table = (out / "table.md").read_text()
+    assert "| pop | 1 |" in table and "| pop | 3 |" in table
