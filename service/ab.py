@@ -10,8 +10,9 @@ resampling as the request core, without extrapolation), and once the session's t
 passed the end of the prediction's horizon (or the prediction expires or is evicted), it is
 scored on the observed steps with ``model.metrics``: ADE/FDE of the best mode (the AV2
 minADE/minFDE, best by FDE) and of the most likely one. A prediction with no observed
-future step is counted as unscorable. Scores live in this process; Prometheus sums the
-histograms across replicas.
+future step is counted as unscorable. Scores live in this process, per tenant (a tenant's
+report counts only its own requests and predictions); Prometheus sums the histograms across
+replicas and tenants.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from service.resample import TIME_TOL_S, T, future_times, resample
 from service.schemas import ABReport, ArmReport, LatencyMs
 
 LATENCY_WINDOW = 10_000  # latencies kept per arm for the percentiles
+DEFAULT_TENANT = "default"
 
 
 class Router:
@@ -110,11 +112,11 @@ class OnlineScorer:
         self._next_id = 0
         self._pending: OrderedDict[int, _Pending] = OrderedDict()  # oldest first
         self._by_agent: dict[tuple[str, str], dict[str, list[int]]] = {}
-        self._arms: dict[str, _Arm] = {}
+        self._arms: dict[tuple[str, str], _Arm] = {}  # (tenant, model)
 
-    def record_request(self, model: str, latency_s: float) -> None:
+    def record_request(self, model: str, latency_s: float, tenant: str = DEFAULT_TENANT) -> None:
         with self._lock:
-            arm = self._arms.setdefault(model, _Arm())
+            arm = self._arms.setdefault((tenant, model), _Arm())
             arm.requests += 1
             arm.latencies.append(latency_s)
 
@@ -209,14 +211,22 @@ class OnlineScorer:
         with self._lock:
             return len(self._pending)
 
-    def report(self, weights: Mapping[str, float], versions: Mapping[str, str | None]) -> ABReport:
+    def report(
+        self,
+        weights: Mapping[str, float],
+        versions: Mapping[str, str | None],
+        tenant: str = DEFAULT_TENANT,
+    ) -> ABReport:
+        """The report of one tenant's requests and predictions."""
         with self._lock:
             pending_by_model: dict[str, int] = {}
             for p in self._pending.values():
-                pending_by_model[p.model] = pending_by_model.get(p.model, 0) + 1
+                if p.session[0] == tenant:
+                    pending_by_model[p.model] = pending_by_model.get(p.model, 0) + 1
+            models = {model for t, model in self._arms if t == tenant}
             arms = []
-            for name in sorted(set(weights) | set(self._arms)):
-                arm = self._arms.get(name, _Arm())
+            for name in sorted(set(weights) | models):
+                arm = self._arms.get((tenant, name), _Arm())
                 lat = np.asarray(arm.latencies, np.float64) * 1000
 
                 def mean(metric: str, arm: _Arm = arm) -> float | None:
@@ -260,7 +270,7 @@ class OnlineScorer:
             del agents[p.agent_id]
         if not agents:
             del self._by_agent[p.session]
-        arm = self._arms.setdefault(p.model, _Arm())
+        arm = self._arms.setdefault((p.session[0], p.model), _Arm())
         if not p.seen.any():
             arm.unscorable += 1
             return

@@ -165,22 +165,24 @@ def create_app(
         """Register (201) or replace (200) a lane map; requests name it with ``map_id``."""
         body = await request.body()
         # a city network is large: parse and index it off the event loop
-        info, created = await asyncio.to_thread(_register_map, core, map_id, body)
+        tenant = tenant_of(request)
+        info, created = await asyncio.to_thread(_register_map, core, map_id, body, tenant)
         return JSONResponse(info.model_dump(), status_code=201 if created else 200)
 
     @app.get(MAPS_PREFIX + "{map_id}", responses=ERRORS)
-    async def get_map(map_id: str) -> MapInfo:
-        return core.get_map(map_id)
+    async def get_map(map_id: str, request: Request) -> MapInfo:
+        return core.get_map(map_id, tenant_of(request))
 
     @app.delete(MAPS_PREFIX + "{map_id}", status_code=204, responses=ERRORS)
-    async def delete_map(map_id: str) -> Response:
-        core.delete_map(map_id)
+    async def delete_map(map_id: str, request: Request) -> Response:
+        core.delete_map(map_id, tenant_of(request))
         return Response(status_code=204)
 
     @app.get("/v1/ab/report")
-    async def ab_report() -> ABReport:
-        """Per arm: requests, scored predictions, mean errors, latency percentiles."""
-        return core.ab_report()
+    async def ab_report(request: Request) -> ABReport:
+        """Per arm: requests, scored predictions, mean errors, latency percentiles (of the
+        caller's tenant)."""
+        return core.ab_report(tenant_of(request))
 
     @app.get("/livez")
     async def livez() -> dict[str, str]:
@@ -213,12 +215,14 @@ def _json(model: BaseModel) -> Response:
     return Response(model.model_dump_json(), media_type="application/json")
 
 
-def _register_map(core: PredictionCore, map_id: str, body: bytes) -> tuple[MapInfo, bool]:
+def _register_map(
+    core: PredictionCore, map_id: str, body: bytes, tenant: str
+) -> tuple[MapInfo, bool]:
     try:
         map_in = MapIn.model_validate_json(body)
     except ValidationError as e:
         raise from_pydantic(e.errors()) from e
-    return core.put_map(map_id, map_in)
+    return core.put_map(map_id, map_in, tenant)
 
 
 def _error_body(e: ServiceError) -> dict[str, Any]:

@@ -25,7 +25,7 @@ from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, O
 from service.ab import OnlineScorer, Router
 from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
-from service.maps import MapStore, lane_graph, validate_map
+from service.maps import DEFAULT_TENANT, MapStore, lane_graph, validate_map
 from service.metrics import Metrics
 from service.registry import ModelEntry, ModelRegistry
 from service.resample import (
@@ -105,7 +105,7 @@ class PredictionCore:
 
     async def predict(self, request: PredictRequest, tenant: str) -> PredictResponse:
         started = time.perf_counter()
-        updates = self.validate(request)
+        updates = self.validate(request, tenant)
         name = request.model or self.settings.default_model
         if name == "ab":
             name = self.router.choose(tenant, request.session_id)
@@ -114,14 +114,14 @@ class PredictionCore:
         tracks, cache = await self._merge(request, tenant, updates)
         job = self._predict_job(request, tenant, entry, tracks, cache)
         response = await self.batcher.submit(job)
-        self.scorer.record_request(name, time.perf_counter() - started)
+        self.scorer.record_request(name, time.perf_counter() - started, tenant)
         return response
 
     async def compare(self, request: PredictRequest, tenant: str) -> CompareResponse:
-        updates = self.validate(request)
+        updates = self.validate(request, tenant)
         entries = [self.registry.get(name) for name in MODEL_NAMES]
         tracks, cache = await self._merge(request, tenant, updates)
-        return await self._run(self._compare, request, entries, tracks, cache)
+        return await self._run(self._compare, request, tenant, entries, tracks, cache)
 
     def models(self) -> ModelsResponse:
         return ModelsResponse(
@@ -143,25 +143,27 @@ class PredictionCore:
             ],
         )
 
-    def put_map(self, map_id: str, map_in: MapIn) -> tuple[MapInfo, bool]:
-        """Register or replace a map (blocking: indexing a city takes a while); returns its
-        info and whether it is new."""
+    def put_map(
+        self, map_id: str, map_in: MapIn, tenant: str = DEFAULT_TENANT
+    ) -> tuple[MapInfo, bool]:
+        """Register or replace a tenant's map (blocking: indexing a city takes a while);
+        returns its info and whether it is new."""
         s = self.settings
-        return self.maps.put(map_id, map_in, s.max_map_lanes, s.max_lane_points)
+        return self.maps.put(map_id, map_in, s.max_map_lanes, s.max_lane_points, tenant)
 
-    def get_map(self, map_id: str) -> MapInfo:
-        return self.maps.get(map_id).info
+    def get_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> MapInfo:
+        return self.maps.get(map_id, tenant).info
 
-    def delete_map(self, map_id: str) -> None:
-        self.maps.delete(map_id)
+    def delete_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> None:
+        self.maps.delete(map_id, tenant)
 
-    def ab_report(self) -> ABReport:
+    def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
         versions = {name: e.version for name, e in self.registry.entries.items()}
-        return self.scorer.report(self.router.weights, versions)
+        return self.scorer.report(self.router.weights, versions, tenant)
 
     # -- validation ------------------------------------------------------------------------
 
-    def validate(self, request: PredictRequest) -> list[TrackUpdate]:
+    def validate(self, request: PredictRequest, tenant: str = DEFAULT_TENANT) -> list[TrackUpdate]:
         """Every check that needs no cache and no model; raises :class:`RequestError`.
 
         Returns each agent's points as a track, trimmed like a cached track would be.
@@ -190,7 +192,7 @@ class PredictionCore:
         if errors:
             raise RequestError(errors[:MAX_REPORTED_ERRORS])
         if request.map_id is not None:
-            self.maps.get(request.map_id)  # 404 before the cache is touched
+            self.maps.get(request.map_id, tenant)  # 404 before the cache is touched
         return [
             TrackUpdate(
                 agent_id=agent.id,
@@ -270,7 +272,7 @@ class PredictionCore:
         built: list[_Scene] = []
 
         def prepare() -> tuple[Scene, np.ndarray] | None:
-            built.append(self._build_scene(request, tracks, cache))
+            built.append(self._build_scene(request, tenant, tracks, cache))
             if not built[0].targets:
                 return None
             return built[0].scene, np.asarray(built[0].targets)
@@ -290,7 +292,7 @@ class PredictionCore:
         cache: CacheStatus,
     ) -> PredictResponse:
         """The unbatched path (one request, one forward pass): what a job computes."""
-        built = self._build_scene(request, tracks, cache)
+        built = self._build_scene(request, tenant, tracks, cache)
         served = self._infer(entry, built, request.num_modes)
         return self._respond(request, tenant, entry, built, served, cache)
 
@@ -329,11 +331,12 @@ class PredictionCore:
     def _compare(
         self,
         request: PredictRequest,
+        tenant: str,
         entries: list[ModelEntry],
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
     ) -> CompareResponse:
-        built = self._build_scene(request, tracks, cache)
+        built = self._build_scene(request, tenant, tracks, cache)
         served = {e.name: self._infer(e, built, request.num_modes) for e in entries}
         distances = []
         first, second = (served[e.name] for e in entries[:2])
@@ -380,7 +383,11 @@ class PredictionCore:
         return _served_modes(prediction, num_modes)
 
     def _build_scene(
-        self, request: PredictRequest, tracks: dict[str, StoredTrack], cache: CacheStatus
+        self,
+        request: PredictRequest,
+        tenant: str,
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
     ) -> _Scene:
         s = self.settings
         named = [a.id for a in request.agents]
@@ -420,7 +427,7 @@ class PredictionCore:
             source="request",
             city="",
             agents=agents,
-            lanes=self._lanes(request, agents.position[present, NUM_HISTORY - 1]),
+            lanes=self._lanes(request, tenant, agents.position[present, NUM_HISTORY - 1]),
         )
         return _Scene(
             scene=scene,
@@ -432,11 +439,11 @@ class PredictionCore:
             skipped=skipped,
         )
 
-    def _lanes(self, request: PredictRequest, positions: np.ndarray) -> LaneGraph:
+    def _lanes(self, request: PredictRequest, tenant: str, positions: np.ndarray) -> LaneGraph:
         if request.map is not None:
             return lane_graph(request.map)
         if request.map_id is not None:
-            return self.maps.crop(request.map_id, positions)
+            return self.maps.crop(request.map_id, positions, tenant)
         return LaneGraph.empty()
 
     def _absent(self, track: StoredTrack, now: float | None, cache: CacheStatus) -> str:

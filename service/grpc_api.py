@@ -381,26 +381,27 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
     @_rpc
     async def PutMap(self, request: pb.PutMapRequest, context: grpc.aio.ServicerContext):
         _check_map_id(request.map_id)
+        tenant = self._tenant(context)
         # a city network is large: convert, validate and index it off the event loop
         info, created = await asyncio.to_thread(
-            lambda: self.core.put_map(request.map_id, map_in(request.map))
+            lambda: self.core.put_map(request.map_id, map_in(request.map), tenant)
         )
         return pb.PutMapResponse(info=map_info(info), created=created)
 
     @_rpc
     async def GetMap(self, request: pb.GetMapRequest, context: grpc.aio.ServicerContext):
         _check_map_id(request.map_id)
-        return map_info(self.core.get_map(request.map_id))
+        return map_info(self.core.get_map(request.map_id, self._tenant(context)))
 
     @_rpc
     async def DeleteMap(self, request: pb.DeleteMapRequest, context: grpc.aio.ServicerContext):
         _check_map_id(request.map_id)
-        self.core.delete_map(request.map_id)
+        self.core.delete_map(request.map_id, self._tenant(context))
         return pb.DeleteMapResponse()
 
     @_rpc
     async def GetABReport(self, request: pb.GetABReportRequest, context: grpc.aio.ServicerContext):
-        return ab_report(self.core.ab_report())
+        return ab_report(self.core.ab_report(self._tenant(context)))
 
     # -- streaming -------------------------------------------------------------------------
 

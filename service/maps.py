@@ -4,7 +4,9 @@ per request to the lanes near its agents.
 The crop goes through :class:`LaneIndex`, a uniform grid over the centreline segments
 (long segments are cut into cell-sized pieces so that each piece touches at most four
 cells), so a request over a whole city network looks at a few cells, never every lane.
-Registered maps live in this process's memory, at most ``max_maps`` of them.
+Registered maps live in this process's memory, keyed by (tenant, map id): a tenant never
+reads, replaces or deletes another tenant's map of the same id, and each tenant may hold at
+most ``max_maps`` of them.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import numpy as np
 from model.scene import LaneGraph, LaneType, point_segment_distance
 from service.errors import MAX_REPORTED_ERRORS, Conflict, FieldError, NotFound, RequestError
 from service.schemas import MapIn, MapInfo
+
+DEFAULT_TENANT = "default"  # the tenant of a request that names none (service/app.py)
 
 
 def validate_map(
@@ -141,18 +145,25 @@ class RegisteredMap:
 
 
 class MapStore:
-    """Registered maps by id; thread-safe so a PUT can build its index off the event loop."""
+    """Registered maps by (tenant, id); thread-safe so a PUT can build its index off the event
+    loop. ``max_maps`` is per tenant."""
 
     def __init__(self, crop_radius_m: float, max_maps: int) -> None:
         self.crop_radius_m = crop_radius_m
         self.max_maps = max_maps
-        self._maps: dict[str, RegisteredMap] = {}
+        self._maps: dict[tuple[str, str], RegisteredMap] = {}
         self._lock = threading.Lock()
 
     def put(
-        self, map_id: str, map_in: MapIn, max_lanes: int, max_lane_points: int
+        self,
+        map_id: str,
+        map_in: MapIn,
+        max_lanes: int,
+        max_lane_points: int,
+        tenant: str = DEFAULT_TENANT,
     ) -> tuple[MapInfo, bool]:
-        """Register or replace ``map_id``; returns its info and whether it is new."""
+        """Register or replace ``map_id`` of ``tenant``; returns its info and whether it is
+        new."""
         errors = validate_map(map_in, "", max_lanes, max_lane_points)
         if errors:
             raise RequestError(errors)
@@ -162,30 +173,32 @@ class MapStore:
             index=LaneIndex(graph, cell_m=max(self.crop_radius_m / 2, 5.0)),
             info=map_info(map_id, graph),
         )
+        key = (tenant, map_id)
         with self._lock:
-            created = map_id not in self._maps
-            if created and len(self._maps) >= self.max_maps:
+            created = key not in self._maps
+            held = sum(1 for t, _ in self._maps if t == tenant)
+            if created and held >= self.max_maps:
                 raise Conflict.at(
                     "map_id", f"{self.max_maps} maps are registered already (POP_MAX_MAPS)"
                 )
-            self._maps[map_id] = registered
+            self._maps[key] = registered
         return registered.info, created
 
-    def get(self, map_id: str) -> RegisteredMap:
+    def get(self, map_id: str, tenant: str = DEFAULT_TENANT) -> RegisteredMap:
         with self._lock:
-            registered = self._maps.get(map_id)
+            registered = self._maps.get((tenant, map_id))
         if registered is None:
             raise NotFound.at("map_id", f"no map registered as {map_id!r}")
         return registered
 
-    def delete(self, map_id: str) -> None:
+    def delete(self, map_id: str, tenant: str = DEFAULT_TENANT) -> None:
         with self._lock:
-            if self._maps.pop(map_id, None) is None:
+            if self._maps.pop((tenant, map_id), None) is None:
                 raise NotFound.at("map_id", f"no map registered as {map_id!r}")
 
-    def crop(self, map_id: str, positions: np.ndarray) -> LaneGraph:
+    def crop(self, map_id: str, positions: np.ndarray, tenant: str = DEFAULT_TENANT) -> LaneGraph:
         """The lanes of ``map_id`` within the crop radius of any of ``positions`` (P, 2)."""
-        registered = self.get(map_id)
+        registered = self.get(map_id, tenant)
         lanes = registered.index.lanes_near(positions, self.crop_radius_m)
         return registered.graph.select(lanes)
 

@@ -208,10 +208,10 @@ def _session_view(
     newest = [float(t.points[-1, T]) for t in tracks.values() if len(t.points)]
     lanes = None
     if map_id is not None:
-        core.maps.get(map_id)  # 404 naming the map, also when the session is empty
+        core.maps.get(map_id, tenant)  # 404 naming the map, also when the session is empty
         if newest:
             positions = np.array([t.points[-1, 1:3] for t in tracks.values() if len(t.points)])
-            lanes = lane_map(core.maps.crop(map_id, positions))
+            lanes = lane_map(core.maps.crop(map_id, positions, tenant))
     predictions = [
         SessionPrediction(
             agent_id=p.agent_id,
