@@ -23,8 +23,10 @@ from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.auth import TenantGate, Tenants
 from service.core import PredictionCore
-from service.errors import RequestError, ServiceError, from_pydantic
+from service.errors import ServiceError, from_pydantic
+from service.limits import TenantLimits
 from service.maps import MapStore
 from service.metrics import Metrics
 from service.registry import ModelRegistry
@@ -48,7 +50,7 @@ log = logging.getLogger(__name__)
 DEFAULT_TENANT = "default"
 MAPS_PREFIX = "/v1/maps/"
 ERRORS: dict[int | str, dict[str, Any]] = {
-    status: {"model": ErrorResponse} for status in (400, 404, 409, 413, 422, 503)
+    status: {"model": ErrorResponse} for status in (400, 401, 404, 409, 413, 422, 429, 503)
 }
 
 
@@ -117,16 +119,16 @@ def create_app(
     )
     app.state.core = core  # for a second transport (gRPC) hosted in the same process
     app.add_middleware(BodyLimit, limit_for=_body_limit(settings))
+    # keys, tenant and per-tenant limits before any body is read (service/auth.py); gRPC
+    # shares the same limits through app.state
+    app.state.tenants, app.state.limits = Tenants(settings), TenantLimits(settings)
+    app.add_middleware(TenantGate, tenants=app.state.tenants, limits=app.state.limits)
     app.add_middleware(RequestMetrics, metrics=metrics)
     _add_error_handlers(app)
 
     def tenant_of(request: Request) -> str:
-        if settings.tenant_header is None:
-            return DEFAULT_TENANT
-        value = request.headers.get(settings.tenant_header, "")
-        if len(value) > 128:
-            raise RequestError.at(f"headers.{settings.tenant_header}", "at most 128 characters")
-        return value or DEFAULT_TENANT
+        # TenantGate resolved it (from the API key, else POP_TENANT_HEADER)
+        return getattr(request.state, "tenant", DEFAULT_TENANT)
 
     @app.post("/v1/predict", response_model=PredictResponse, responses=ERRORS)
     async def predict(body: PredictRequest, request: Request) -> Response:

@@ -25,6 +25,7 @@ from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 from pydantic import ValidationError
 
+from service.auth import GrpcTenantGate, Tenants, tenant_metadata
 from service.core import PredictionCore
 from service.errors import (
     FieldError,
@@ -35,6 +36,7 @@ from service.errors import (
     TooLarge,
     from_pydantic,
 )
+from service.limits import TenantLimits
 from service.schemas import (
     ABReport,
     AgentPrediction,
@@ -348,12 +350,12 @@ def _cancelled_code(context: grpc.aio.ServicerContext) -> grpc.StatusCode:
 
 
 class PredictionServicer(pb_grpc.PredictionServiceServicer):
-    def __init__(self, core: PredictionCore) -> None:
+    def __init__(self, core: PredictionCore, tenants: Tenants | None = None) -> None:
         self.core = core
         self.settings: Settings = core.settings
         self.open_streams = 0
         self._draining = asyncio.Event()
-        self._tenant_key = (core.settings.tenant_header or "").lower() or None
+        self.tenants = tenants or Tenants(core.settings)
 
     def drain(self) -> None:
         """Shutdown: every open stream ends after the frame it is answering (UNAVAILABLE, so
@@ -502,14 +504,10 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
     # -- helpers ---------------------------------------------------------------------------
 
     def _tenant(self, context: grpc.aio.ServicerContext) -> str:
-        if self._tenant_key is None:
-            return DEFAULT_TENANT
-        for key, value in context.invocation_metadata() or ():
-            if key == self._tenant_key and value:
-                if len(value) > 128:
-                    raise RequestError.at(f"metadata.{self._tenant_key}", "at most 128 characters")
-                return value
-        return DEFAULT_TENANT
+        # the key (checked by GrpcTenantGate already), else POP_TENANT_HEADER (service/auth.py)
+        return self.tenants.resolve(
+            tenant_metadata(context.invocation_metadata() or ()), "metadata"
+        )
 
     def _check_size(self, message: pb.PredictRequest, where: str = "") -> None:
         limit = self.settings.max_body_bytes
@@ -542,12 +540,22 @@ def _check_map_id(map_id: str) -> None:
 class GrpcServer:
     """The gRPC server of one process: the prediction service, health and reflection."""
 
-    def __init__(self, core: PredictionCore, host: str, port: int) -> None:
+    def __init__(
+        self,
+        core: PredictionCore,
+        host: str,
+        port: int,
+        tenants: Tenants | None = None,
+        limits: TenantLimits | None = None,
+    ) -> None:
         settings = core.settings
         self.core = core
-        self.servicer = PredictionServicer(core)
+        tenants = tenants or Tenants(settings)
+        self.servicer = PredictionServicer(core, tenants)
         self.health = health.aio.HealthServicer()
         self.server = grpc.aio.server(
+            # API keys and per-tenant limits, shared with HTTP when given (service/auth.py)
+            interceptors=[GrpcTenantGate(tenants, limits or TenantLimits(settings))],
             # past this many open calls (streams included) new ones get RESOURCE_EXHAUSTED
             maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
             options=[

@@ -43,6 +43,7 @@ class Server(uvicorn.Server):
             )
         )
         self.core = app.state.core
+        self.app_state = app.state
         self.grpc_port = grpc_port
         self.grpc: GrpcServer | None = None
         self.failure: str | None = None  # why the server could not start
@@ -53,7 +54,10 @@ class Server(uvicorn.Server):
             self.failure = "HTTP server did not start"
             return
         try:
-            self.grpc = GrpcServer(self.core, self.config.host, self.grpc_port)
+            state = self.app_state  # one set of keys and limits for both transports
+            self.grpc = GrpcServer(
+                self.core, self.config.host, self.grpc_port, state.tenants, state.limits
+            )
             await self.grpc.start()
         except (OSError, RuntimeError) as e:
             self.failure = f"gRPC server did not start on {self.config.host}:{self.grpc_port}: {e}"

@@ -55,6 +55,12 @@ class Settings:
     max_batch_size: int = 16  # requests per forward pass; 1 turns batching off
     max_queue_delay_ms: float = 0.0  # under load, wait this long for a batch to fill
     max_queue: int = 256  # requests waiting for the worker; past it: 503 / RESOURCE_EXHAUSTED
+    # API keys and per-tenant limits (service/auth.py, service/limits.py); None = off
+    api_keys: str | None = field(default=None, repr=False)  # "key1=tenantA,key2=tenantB"
+    api_keys_file: Path | None = None  # the same pairs, one per line or comma separated
+    tenant_rps: float | None = None  # token bucket refill per tenant (requests/s)
+    tenant_burst: int | None = None  # bucket size; default: max(1, ceil(rps))
+    tenant_max_streams: int | None = None  # open gRPC streams per tenant
 
     def __post_init__(self) -> None:
         if self.default_model not in ROUTES:
@@ -129,6 +135,8 @@ _PARSE_BY_TYPE: dict[str, Callable[[str], Any]] = {
     "int": int,
     "float": float,
     "str | None": _optional_str,
+    "float | None": float,
+    "int | None": int,
     "Path | None": Path,
 }
 _PARSERS: dict[str, Callable[[str], Any]] = {"ab_weights": parse_weights}

@@ -81,3 +81,267 @@ def test_map_quota_is_per_tenant(registry) -> None:
         assert full.status_code == 409 and full.json()["field"] == "map_id"
         # a tenant that fills its quota does not use up another's
         assert http.put("/v1/maps/one", json={"lanes": [LANE_B]}, headers=b).status_code == 201
+
+
+# -- API keys ------------------------------------------------------------------------------------
+
+KEYS = "key-a=tenant-a"
+KEYS_FILE = "# tenant b rotates its key: both work\nkey-b=tenant-b\nkey-b2=tenant-b\n"
+
+
+@pytest.fixture(scope="module")
+def keyed(registry, tmp_path_factory):
+    keys_file = tmp_path_factory.mktemp("keys") / "keys"
+    keys_file.write_text(KEYS_FILE)
+    # the tenant header is set too: with keys, it must not choose the tenant
+    with serve(registry, api_keys=KEYS, api_keys_file=keys_file, tenant_header=TENANT) as server:
+        yield server
+
+
+def bearer(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
+
+
+def test_a_missing_or_wrong_key_is_a_401_and_runs_nothing(keyed) -> None:
+    body = {"agents": [agent(line(3))]}
+    inferences = keyed.metric("pop_inference_duration_seconds_count", model="pop")
+    for headers, says in [
+        ({}, "API key is required"),
+        (bearer("key-c"), "unknown API key"),
+        (bearer("key-aa"), "unknown API key"),  # a key that starts with a real one
+        ({"Authorization": "Basic key-a"}, "API key is required"),
+        ({"X-API-Key": "key-"}, "unknown API key"),
+        ({TENANT: "tenant-a"}, "API key is required"),  # the header alone is not a key
+    ]:
+        r = keyed.http.post("/v1/predict", json=body, headers=headers)
+        assert r.status_code == 401, (headers, r.text)
+        assert r.headers["www-authenticate"].startswith("Bearer")
+        assert r.json()["error"] == "unauthenticated" and says in r.json()["message"]
+    for path in ("/v1/models", "/v1/ab/report", "/v1/maps/m", "/ui/api/scenes"):
+        assert keyed.http.get(path).status_code == 401, path
+    assert keyed.metric("pop_inference_duration_seconds_count", model="pop") == inferences
+    # the open endpoints stay open
+    for path in ("/livez", "/readyz", "/metrics", "/openapi.json", "/docs", "/ui"):
+        assert keyed.http.get(path).status_code == 200, path
+    assert keyed.predict(body, headers=bearer("key-a"))["predictions"]
+    assert keyed.predict(body, headers={"X-API-Key": "key-b2"})["predictions"]
+
+
+def test_the_key_decides_the_tenant_whatever_the_header_says(keyed) -> None:
+    http, a, b = keyed.http, bearer("key-a"), {"X-API-Key": "key-b"}
+    mid = f"m-{uuid.uuid4().hex[:6]}"
+    assert http.put(f"/v1/maps/{mid}", json={"lanes": [LANE_A]}, headers=a).status_code == 201
+    # b, claiming tenant-a by the header, still is tenant-b
+    lying = {**b, TENANT: "tenant-a"}
+    assert http.get(f"/v1/maps/{mid}", headers=lying).status_code == 404
+    assert http.delete(f"/v1/maps/{mid}", headers=lying).status_code == 404
+    assert http.get(f"/v1/maps/{mid}", headers=a).status_code == 200
+
+    sid = session()
+    keyed.predict({"session_id": sid, "agents": [agent(line(4))]}, headers=a)
+    theirs = keyed.predict({"session_id": sid, "agents": [agent([])]}, headers=lying)
+    assert theirs["cache"] == "miss" and theirs["predictions"] == []
+    # b's second key is the same tenant: it sees what b stored
+    keyed.predict({"session_id": sid, "agents": [agent(line(2), "2")]}, headers=b)
+    again = keyed.predict(
+        {"session_id": sid, "agents": [agent([], "2")]}, headers={"X-API-Key": "key-b2"}
+    )
+    assert again["cache"] == "hit" and again["predictions"][0]["history_steps"] == 2
+    mine = keyed.predict({"session_id": sid, "agents": [agent([])]}, headers=a)
+    assert mine["cache"] == "hit" and mine["predictions"][0]["history_steps"] == 4
+
+
+def test_grpc_keys_tenants_and_open_services(keyed) -> None:
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    one = pb.PredictRequest(
+        agents=[pb.Agent(id="1", type="vehicle", history=[pb.Point(t=0, x=0, y=0)])]
+    )
+    with grpc.insecure_channel(keyed.grpc_target) as channel:
+        stub = pb_grpc.PredictionServiceStub(channel)
+        for metadata in [(), (("authorization", "Bearer nope"),), (("x-api-key", "key-"),)]:
+            for call, message in [
+                (stub.Predict, one),
+                (stub.ListModels, pb.ListModelsRequest()),
+                (stub.GetABReport, pb.GetABReportRequest()),
+            ]:
+                with pytest.raises(grpc.RpcError) as refused:
+                    call(message, metadata=metadata)
+                assert refused.value.code() == grpc.StatusCode.UNAUTHENTICATED
+                assert dict(refused.value.trailing_metadata())["pop-error-code"] == (
+                    "unauthenticated"
+                )
+            with pytest.raises(grpc.RpcError) as refused:
+                list(stub.StreamPredict(iter([pb.StreamFrame(request=one)]), metadata=metadata))
+            assert refused.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert stub.Predict(one, metadata=(("authorization", "Bearer key-a"),)).predictions
+        assert stub.Predict(one, metadata=(("x-api-key", "key-b"),)).predictions
+        health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest())
+        assert health.status == health_pb2.HealthCheckResponse.SERVING
+
+        mid = f"g-{uuid.uuid4().hex[:6]}"
+        a = (("authorization", "Bearer key-a"),)
+        b = (("x-api-key", "key-b"), (TENANT.lower(), "tenant-a"))
+        lane = pb.Lane(id="l", centerline=[0, 0, 50, 0])
+        stub.PutMap(pb.PutMapRequest(map_id=mid, map=pb.Map(lanes=[lane])), metadata=a)
+        with pytest.raises(grpc.RpcError) as hidden:
+            stub.GetMap(pb.GetMapRequest(map_id=mid), metadata=b)
+        assert hidden.value.code() == grpc.StatusCode.NOT_FOUND
+        assert stub.GetMap(pb.GetMapRequest(map_id=mid), metadata=a).lanes == 1
+
+
+def test_key_settings_are_checked_at_startup(tmp_path) -> None:
+    from service.app import create_app
+    from service.auth import parse_keys
+    from service.settings import Settings, SettingsError
+
+    assert parse_keys("k1=a, k2=b\nk3=a # c\n", "X") == {"k1": "a", "k2": "b", "k3": "a"}
+    for bad, says in [
+        ("k1", "key=tenant"),
+        ("=a", "key=tenant"),
+        ("k1=", "key=tenant"),
+        ("k1=a,k1=b", "two tenants"),
+        ("k 1=a", "printable ASCII"),
+        ("k1=" + "t" * 129, "longer than 128"),
+        (",", "no key=tenant pair"),
+    ]:
+        with pytest.raises(SettingsError, match=says) as caught:
+            create_app(Settings(api_keys=bad))
+        assert "POP_API_KEYS" in str(caught.value) and "k1=" not in str(caught.value)
+    with pytest.raises(SettingsError, match="POP_API_KEYS_FILE"):
+        create_app(Settings(api_keys_file=tmp_path / "missing"))
+    assert "secret" not in repr(Settings(api_keys="secret=a"))
+
+
+# -- per-tenant limits ---------------------------------------------------------------------------
+
+
+def test_token_buckets_refill_at_the_rate_up_to_the_burst() -> None:
+    from service.limits import TokenBuckets
+
+    now = [0.0]
+    buckets = TokenBuckets(rate=2.0, burst=3, clock=lambda: now[0])
+    assert [buckets.take("a") for _ in range(3)] == [0.0, 0.0, 0.0]
+    assert buckets.take("a") == pytest.approx(0.5)  # empty: the next token in 1 / rate
+    assert buckets.take("b") == 0.0  # another tenant, another bucket
+    now[0] = 0.5
+    assert buckets.take("a") == 0.0 and buckets.take("a") > 0
+    now[0] = 100.0  # a long pause fills the bucket to the burst, no more
+    assert [buckets.take("a") for _ in range(4)][-1] > 0
+
+
+def test_a_tenant_past_its_rate_gets_429_and_resource_exhausted(registry) -> None:
+    # one token per 20 s: the burst of 3 is all a tenant gets during the test
+    with serve(registry, api_keys="ka=a,kb=b", tenant_rps=0.05, tenant_burst=3) as server:
+        http, a = server.http, bearer("ka")
+        assert [http.get("/v1/models", headers=a).status_code for _ in range(3)] == [200] * 3
+        over = http.post("/v1/predict", json={"agents": [agent(line(1))]}, headers=a)
+        assert over.status_code == 429 and over.json()["error"] == "rate_limited"
+        assert int(over.headers["retry-after"]) >= 1 and "POP_TENANT_RPS" in over.json()["message"]
+        assert http.get("/v1/models", headers=bearer("kb")).status_code == 200  # b has its own
+        assert http.get("/livez").status_code == 200 and http.get("/metrics").status_code == 200
+        assert http.get("/v1/models").status_code == 401  # no key: refused before any limit
+        with grpc.insecure_channel(server.grpc_target) as channel:
+            stub = pb_grpc.PredictionServiceStub(channel)
+            with pytest.raises(grpc.RpcError) as caught:
+                stub.ListModels(pb.ListModelsRequest(), metadata=(("x-api-key", "ka"),))
+            assert caught.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert stub.ListModels(pb.ListModelsRequest(), metadata=(("x-api-key", "kb"),))
+
+
+def test_a_tenant_past_its_open_streams_is_refused_and_others_are_not(registry) -> None:
+    import threading
+    import time
+
+    def held(sid: str, release: threading.Event):
+        point = pb.Point(t=0, x=0, y=0)
+        request = pb.PredictRequest(
+            session_id=sid,
+            timestamp=0.0,
+            agents=[pb.Agent(id="1", type="vehicle", history=[point])],
+        )
+        yield pb.StreamFrame(sequence=1, request=request)
+        release.wait(30)
+
+    with (
+        serve(registry, tenant_header=TENANT, tenant_max_streams=1) as server,
+        grpc.insecure_channel(server.grpc_target) as channel,
+    ):
+        stub = pb_grpc.PredictionServiceStub(channel)
+        a, b = ((TENANT.lower(), "a"),), ((TENANT.lower(), "b"),)
+        release = threading.Event()
+        try:
+            first = stub.StreamPredict(held(session(), release), metadata=a)
+            assert next(first).response.predictions
+            with pytest.raises(grpc.RpcError) as caught:
+                list(stub.StreamPredict(held(session(), threading.Event()), metadata=a))
+            assert caught.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert "POP_TENANT_MAX_STREAMS=1" in caught.value.details()
+            other = stub.StreamPredict(held(session(), release), metadata=b)
+            assert next(other).response.predictions  # b's stream is not a's
+            # unary calls are not streams
+            assert stub.ListModels(pb.ListModelsRequest(), metadata=a).models
+        finally:
+            release.set()
+        first.cancel()
+        other.cancel()
+        deadline = time.monotonic() + 10
+        while server.app.state.limits.open_streams("a") and time.monotonic() < deadline:
+            time.sleep(0.02)
+        again = stub.StreamPredict(iter([next(held(session(), release))]), metadata=a)
+        assert [r.sequence for r in again] == [1]  # the slot came back
+
+
+# -- checkpoints ---------------------------------------------------------------------------------
+
+
+class _Payload:
+    """A pickled object that would run code when unpickled (harmless here: getpid)."""
+
+    def __reduce__(self):
+        import os
+
+        return (os.getpid, ())
+
+
+def test_checkpoints_are_hashed_before_torch_reads_them_and_loaded_weights_only(
+    tmp_path, monkeypatch
+) -> None:
+    import json
+    import shutil
+
+    import torch
+
+    from model import checkpoint
+    from model.checkpoint import CheckpointError, load_checkpoint, sha256_of, shipped_checkpoint
+
+    path = tmp_path / "pop.pt"
+    shutil.copy(shipped_checkpoint("pop"), path)
+    shutil.copy(shipped_checkpoint("pop").with_suffix(".json"), tmp_path / "pop.json")
+    real_load, calls = torch.load, []
+
+    def recording_load(*args, **kwargs):
+        calls.append(kwargs)
+        return real_load(*args, **kwargs)
+
+    monkeypatch.setattr(checkpoint.torch, "load", recording_load)
+    assert load_checkpoint(path).name == "pop"
+    assert [c.get("weights_only") for c in calls] == [True]
+
+    data = bytearray(path.read_bytes())
+    data[-10] ^= 0x01  # one bit
+    path.write_bytes(bytes(data))
+    calls.clear()
+    with pytest.raises(CheckpointError, match="sha256") as caught:
+        load_checkpoint(path)
+    assert str(path) in str(caught.value) and calls == []  # refused before torch.load
+
+    # a file that runs code when unpickled, with a manifest forged to match its hash:
+    # weights_only refuses it
+    torch.save({"format_version": 1, "weights": _Payload()}, path)
+    manifest = json.loads((tmp_path / "pop.json").read_text())
+    manifest["sha256"] = sha256_of(path)
+    (tmp_path / "pop.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        load_checkpoint(path)
+    assert [c.get("weights_only") for c in calls] == [True]
