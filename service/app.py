@@ -203,8 +203,13 @@ def create_app(
         }
         return JSONResponse(body, status_code=200 if registry.ready else 503)
 
-    @app.get("/metrics")
+    @app.get(
+        "/metrics",
+        response_class=Response,
+        responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+    )
     async def prometheus() -> Response:
+        """Prometheus metrics (text exposition format)."""
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
     mount_ui(app, tenant_of)  # the A/B viewer: GET /ui and its small API (service/ui)

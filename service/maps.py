@@ -21,6 +21,7 @@ from service.errors import MAX_REPORTED_ERRORS, Conflict, FieldError, NotFound, 
 from service.schemas import MapIn, MapInfo
 
 DEFAULT_TENANT = "default"  # the tenant of a request that names none (service/app.py)
+MAX_INDEX_PIECES = 1_000_000  # grid pieces of one map's index, beside one per segment
 
 
 def validate_map(
@@ -77,7 +78,6 @@ class LaneIndex:
     """A uniform grid over a lane graph's centreline segments."""
 
     def __init__(self, graph: LaneGraph, cell_m: float) -> None:
-        self.cell_m = cell_m
         starts, ends, lanes = graph.segment_arrays()
         # single-point lanes have no segment: index them as zero-length ones
         single = np.flatnonzero(np.diff(graph.offsets) == 1)
@@ -86,7 +86,12 @@ class LaneIndex:
         ends = np.concatenate([ends, lone]).astype(np.float64)
         lanes = np.concatenate([lanes, single])
 
-        pieces = np.maximum(1, np.ceil(np.linalg.norm(ends - starts, axis=1) / cell_m)).astype(int)
+        # a map of a few very long segments (thousands of km) would be cut into billions of
+        # pieces: past MAX_INDEX_PIECES the cells grow instead (a coarser grid, same answers)
+        lengths = np.linalg.norm(ends - starts, axis=1)
+        cell_m = max(cell_m, float(lengths.sum()) / MAX_INDEX_PIECES)
+        self.cell_m = cell_m
+        pieces = np.maximum(1, np.ceil(lengths / cell_m)).astype(int)
         seg = np.repeat(np.arange(len(starts)), pieces)
         k = np.arange(len(seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
         step = (ends - starts)[seg] / pieces[seg, None]
@@ -107,7 +112,7 @@ class LaneIndex:
         order = np.argsort(keys, kind="stable")
         keys, self._pieces = keys[order], ids[order]
         unique, first = np.unique(keys, return_index=True)
-        last = np.append(first[1:], len(keys))
+        last = np.append(first[1:], len(keys))[: len(first)]  # no lanes: no cells
         self._cells = {
             int(key): (int(s), int(e)) for key, s, e in zip(unique, first, last, strict=True)
         }

@@ -32,7 +32,7 @@ from model.scene import ObjectType
 from service.core import PredictionCore
 from service.errors import RequestError
 from service.resample import T
-from service.schemas import XY, MapIn, Mode, Point
+from service.schemas import XY, ErrorResponse, MapIn, Mode, Point
 from service.tracks import StoredTrack
 from service.ui.scenes import (
     SceneDocument,
@@ -105,7 +105,10 @@ class SessionView(BaseModel):
 def mount_ui(app: FastAPI, tenant_of: Callable[[Request], str]) -> None:
     """Add the viewer to ``app``; ``tenant_of`` is the app's own tenant rule."""
     core: PredictionCore = app.state.core
-    router = APIRouter(tags=["viewer"])
+    errors = (400, 401, 404, 413, 422, 429)
+    router = APIRouter(
+        tags=["viewer"], responses={status: {"model": ErrorResponse} for status in errors}
+    )
 
     @router.get("/ui", include_in_schema=False)
     @router.get("/ui/", include_in_schema=False)
