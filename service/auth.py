@@ -28,13 +28,14 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
-from collections.abc import Awaitable, Callable, Iterable, Mapping
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Mapping
 from typing import Any
 
 import grpc
+from google.protobuf.message import DecodeError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.errors import FieldError, RequestError, ServiceError
+from service.errors import FieldError, MalformedRequest, RequestError, ServiceError
 from service.limits import RateLimited, TenantLimits
 from service.settings import Settings, SettingsError
 
@@ -207,13 +208,15 @@ _GRPC_CODES = {
     Unauthenticated: grpc.StatusCode.UNAUTHENTICATED,
     RateLimited: grpc.StatusCode.RESOURCE_EXHAUSTED,
     RequestError: grpc.StatusCode.INVALID_ARGUMENT,
+    MalformedRequest: grpc.StatusCode.INVALID_ARGUMENT,
 }
 
 
 class GrpcTenantGate(grpc.aio.ServerInterceptor):
-    """gRPC: every PredictionService call authenticated (when keys are configured) and held
-    to its tenant's limits; a refused call is answered by a handler that only aborts, so the
-    servicer never runs (health and reflection pass untouched)."""
+    """gRPC: every PredictionService call authenticated (when keys are configured), held to
+    its tenant's limits, and its bytes checked to be a message; a refused call is answered by
+    a handler that only aborts, so the servicer never runs (health and reflection pass
+    untouched)."""
 
     def __init__(self, tenants: Tenants, limits: TenantLimits) -> None:
         self.tenants = tenants
@@ -233,9 +236,7 @@ class GrpcTenantGate(grpc.aio.ServerInterceptor):
             self.limits.take_request(tenant)
         except ServiceError as e:
             return _refusing(handler, e)
-        if handler.request_streaming and handler.response_streaming:
-            return _stream_limited(handler, self.limits, tenant)
-        return handler
+        return _guarded(handler, self.limits, tenant)
 
 
 def tenant_metadata(pairs: Iterable[Any]) -> dict[str, str]:
@@ -273,25 +274,73 @@ def _refusing(handler: grpc.RpcMethodHandler, e: ServiceError) -> grpc.RpcMethod
     )
 
 
-def _stream_limited(
+class _Malformed:
+    """What the wire carried where a message should have been: bytes that do not parse."""
+
+    def __init__(self, message_type: str, error: str) -> None:
+        self.error = MalformedRequest.at(
+            "", f"not a valid {message_type} message ({error or 'wire format corrupt'})"
+        )
+
+
+def _safe(deserialize: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] | None:
+    """A deserializer that hands undecodable bytes on as :class:`_Malformed` (gRPC's own
+    answer to them would be UNKNOWN), so that the call can say INVALID_ARGUMENT."""
+    if deserialize is None:
+        return None
+    owner = getattr(deserialize, "__self__", None)
+    name = getattr(getattr(owner, "DESCRIPTOR", None), "full_name", "protobuf")
+
+    def parse(data: bytes) -> Any:
+        try:
+            return deserialize(data)
+        except DecodeError as e:
+            return _Malformed(name, str(e))
+
+    return parse
+
+
+def _guarded(
     handler: grpc.RpcMethodHandler, limits: TenantLimits, tenant: str
 ) -> grpc.RpcMethodHandler:
-    behavior = handler.stream_stream
+    """The servicer's handler behind the malformed-bytes check, streams also behind the
+    tenant's open-stream limit."""
+    kwargs = {
+        "request_deserializer": _safe(handler.request_deserializer),
+        "response_serializer": handler.response_serializer,
+    }
+    if not handler.request_streaming and not handler.response_streaming:
+        unary = handler.unary_unary
 
-    async def limited(requests: Any, context: grpc.aio.ServicerContext) -> Any:
-        try:
-            limits.open_stream(tenant)
-        except RateLimited as e:
-            await _abort(context, e)
-            return
-        try:
-            async for result in behavior(requests, context):
-                yield result
-        finally:
-            limits.close_stream(tenant)
+        async def checked(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            if isinstance(request, _Malformed):
+                await _abort(context, request.error)
+            return await unary(request, context)
 
-    return grpc.stream_stream_rpc_method_handler(
-        limited,
-        request_deserializer=handler.request_deserializer,
-        response_serializer=handler.response_serializer,
-    )
+        return grpc.unary_unary_rpc_method_handler(checked, **kwargs)
+    if handler.request_streaming and handler.response_streaming:
+        behavior = handler.stream_stream
+
+        async def limited(requests: Any, context: grpc.aio.ServicerContext) -> Any:
+            try:
+                limits.open_stream(tenant)
+            except RateLimited as e:
+                await _abort(context, e)
+                return
+            try:
+                async for result in behavior(_checked_frames(requests), context):
+                    yield result
+            finally:
+                limits.close_stream(tenant)
+
+        return grpc.stream_stream_rpc_method_handler(limited, **kwargs)
+    return handler
+
+
+async def _checked_frames(requests: AsyncIterator[Any]) -> AsyncIterator[Any]:
+    # a frame that does not parse ends the stream with INVALID_ARGUMENT: without its
+    # sequence number it cannot be answered on its own
+    async for request in requests:
+        if isinstance(request, _Malformed):
+            raise request.error
+        yield request

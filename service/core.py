@@ -25,7 +25,7 @@ from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, O
 from service.ab import OnlineScorer, Router
 from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
-from service.maps import DEFAULT_TENANT, MapStore, lane_graph, validate_map
+from service.maps import DEFAULT_TENANT, MapStore, bound_lanes, lane_graph, validate_map
 from service.metrics import Metrics
 from service.registry import ModelEntry, ModelRegistry
 from service.resample import (
@@ -441,10 +441,13 @@ class PredictionCore:
 
     def _lanes(self, request: PredictRequest, tenant: str, positions: np.ndarray) -> LaneGraph:
         if request.map is not None:
-            return lane_graph(request.map)
-        if request.map_id is not None:
-            return self.maps.crop(request.map_id, positions, tenant)
-        return LaneGraph.empty()
+            graph = lane_graph(request.map)
+        elif request.map_id is not None:
+            graph = self.maps.crop(request.map_id, positions, tenant)
+        else:
+            return LaneGraph.empty()
+        # lanes of kilometres clipped to the agents' surroundings: their cost is bounded
+        return bound_lanes(graph, positions, self.settings.map_crop_m)
 
     def _absent(self, track: StoredTrack, now: float | None, cache: CacheStatus) -> str:
         if len(track.points) == 0 or now is None:

@@ -21,6 +21,7 @@ from service.errors import MAX_REPORTED_ERRORS, Conflict, FieldError, NotFound, 
 from service.schemas import MapIn, MapInfo
 
 DEFAULT_TENANT = "default"  # the tenant of a request that names none (service/app.py)
+LONG_LANE_M = 2000.0  # longer lanes are clipped to the agents' surroundings (bound_lanes)
 MAX_INDEX_PIECES = 1_000_000  # grid pieces of one map's index, beside one per segment
 
 
@@ -72,6 +73,89 @@ def lane_graph(map_in: MapIn) -> LaneGraph:
         successors=[links(lane.successors) for lane in lanes],
         predecessors=[links(lane.predecessors) for lane in lanes],
     )
+
+
+def bound_lanes(graph: LaneGraph, positions: np.ndarray, margin_m: float) -> LaneGraph:
+    """The lane graph the model gets: lanes longer than ``LONG_LANE_M`` clipped to the box
+    around ``positions`` (P, 2) grown by ``margin_m`` (the model looks 60 m around each agent;
+    the crop margin is larger), in pieces where a lane leaves and re-enters it.
+
+    The model cuts every lane near an agent into 5 m vectors over its whole length, so one
+    lane across the coordinate range would be millions of vectors; clipped, its cost is that
+    of the part near the agents. A graph without long lanes is returned as it is (the usual
+    case: answers unchanged); with one, clipped lanes lose their boundaries and the graph
+    its links, which the model does not read.
+    """
+    if len(graph) == 0 or len(positions) == 0:
+        return graph
+    seg = np.linalg.norm(np.diff(graph.points, axis=0), axis=1)
+    starts = graph.offsets[:-1]
+    ends = graph.offsets[1:]
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    lengths = cum[ends - 1] - cum[starts]  # segments across two lanes are not counted
+    long = np.flatnonzero(lengths > LONG_LANE_M)
+    if not len(long):
+        return graph
+    lo = positions.min(axis=0) - margin_m
+    hi = positions.max(axis=0) + margin_m
+    is_long = np.zeros(len(graph), bool)
+    is_long[long] = True
+    ids, lines, lefts, rights, inter, types = [], [], [], [], [], []
+    for i in range(len(graph)):
+        if not is_long[i]:
+            pieces = [graph.centerline(i)]
+            left, right = graph.left_boundary(i), graph.right_boundary(i)
+        else:
+            pieces = _clip_polyline(graph.centerline(i), lo, hi)
+            left = right = None
+        for k, piece in enumerate(pieces):
+            ids.append(graph.ids[i] if not is_long[i] else f"{graph.ids[i]}#{k}")
+            lines.append(piece)
+            lefts.append(left if left is not None and len(left) else None)
+            rights.append(right if right is not None and len(right) else None)
+            inter.append(bool(graph.is_intersection[i]))
+            types.append(int(graph.lane_type[i]))
+    return LaneGraph.from_lists(
+        ids=ids,
+        centerlines=lines,
+        left_boundaries=lefts,
+        right_boundaries=rights,
+        is_intersection=inter,
+        lane_type=types,
+    )
+
+
+def _clip_polyline(line: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
+    """The parts of a polyline inside the box [lo, hi] (Liang-Barsky per segment)."""
+    a = np.asarray(line[:-1], np.float64)
+    d = np.asarray(line[1:], np.float64) - a
+    t0 = np.zeros(len(a))
+    t1 = np.ones(len(a))
+    inside = np.ones(len(a), bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis in (0, 1):
+            for p, q in ((-d[:, axis], a[:, axis] - lo[axis]), (d[:, axis], hi[axis] - a[:, axis])):
+                r = q / p
+                inside &= ~((p == 0) & (q < 0))
+                t0 = np.where(p < 0, np.maximum(t0, r), t0)
+                t1 = np.where(p > 0, np.minimum(t1, r), t1)
+    inside &= t0 <= t1
+    pieces: list[np.ndarray] = []
+    current: list[np.ndarray] = []
+    previous = -2
+    for j in np.flatnonzero(inside).tolist():
+        p, q = a[j] + t0[j] * d[j], a[j] + t1[j] * d[j]
+        # a new piece where the previous segment was outside, or left the box
+        if current and (j - 1 != previous or t0[j] > 0 or t1[previous] < 1):
+            pieces.append(np.array(current))
+            current = []
+        if not current:
+            current.append(p)
+        current.append(q)
+        previous = j
+    if current:
+        pieces.append(np.array(current))
+    return pieces
 
 
 class LaneIndex:
