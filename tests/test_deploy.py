@@ -29,7 +29,7 @@ K8S_VERSIONS = ("1.30.0", "1.37.0")
 K8S_VERSION = K8S_VERSIONS[0]
 HTTP_PORT, GRPC_PORT = Settings().port, Settings().grpc_port
 # environment variables the manifests set that are no setting yet, with the issue that adds them
-PENDING = {"POP_API_KEYS": "issue 7"}
+PENDING: dict[str, str] = {}
 KUSTOMIZATION = "kustomization.yaml"
 
 

@@ -60,7 +60,8 @@ spec:
                 secretKeyRef:
                   name: pop-redis
                   key: url
-            # issue 7 (API keys), not read by the service yet; optional until then
+            # API keys (key=tenant pairs; README "API keys and tenants"); without the
+            # Secret the service runs without keys
             - name: POP_API_KEYS
               valueFrom:
                 secretKeyRef:
