@@ -62,13 +62,14 @@ def serve_main(args: argparse.Namespace) -> int:
             torch_threads=args.torch_threads,
         )
         store = make_store(settings)
+        app = create_app(settings, store=store)  # reads the API keys (POP_API_KEYS...)
     except SettingsError as e:
         print(f"pop serve: {e}", file=sys.stderr)
         return 2
     # uvicorn configures its own loggers only; this shows the service's (models loaded, ...)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s:     %(message)s")
     server = Server(
-        create_app(settings, store=store),
+        app,
         host=settings.host,
         port=settings.port,
         grpc_port=settings.grpc_port,

@@ -213,6 +213,15 @@ def test_key_settings_are_checked_at_startup(tmp_path) -> None:
     assert "secret" not in repr(Settings(api_keys="secret=a"))
 
 
+def test_pop_serve_refuses_to_start_on_a_bad_key_setting(monkeypatch, capsys) -> None:
+    from service.cli import main
+
+    monkeypatch.setenv("POP_API_KEYS", "secret-key-without-tenant")
+    assert main(["--port", "1", "--grpc-port", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "POP_API_KEYS" in err and "key=tenant" in err and "secret-key" not in err
+
+
 # -- per-tenant limits ---------------------------------------------------------------------------
 
 
