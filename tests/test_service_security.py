@@ -42,6 +42,8 @@ def test_tenants_never_share_maps_tracks_or_ab_records(registry) -> None:
         assert http.get("/v1/maps/m", headers=a).json()["bounds"] == [0.0, 0.0, 50.0, 0.0]
         assert http.get("/v1/maps/m", headers=b).json()["bounds"] == [0.0, 10.0, 50.0, 10.0]
         assert http.get("/v1/maps/m").status_code == 404  # the default tenant has none
+        too_long = http.get("/v1/maps/m", headers={TENANT: "t" * 129})
+        assert too_long.status_code == 422 and too_long.json()["field"] == f"headers.{TENANT}"
 
         sid = session()
         seeded = server.predict(
