@@ -13,7 +13,13 @@ from pathlib import Path
 from clients.sdk.grpc import DEFAULT_TARGET
 from clients.sim.planner import DEFAULT_PLANNER, PREDICTIONS_ONLY
 from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory
-from clients.sim.runner import collect_summaries, markdown_table, run_experiment, write_results
+from clients.sim.runner import (
+    collect_summaries,
+    markdown_table,
+    plot_runs,
+    run_experiment,
+    write_results,
+)
 from clients.sim.scenario import EPISODE_S, NETWORKS
 from model.data.sumo.networks import CITY_NETWORKS
 
@@ -100,6 +106,7 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
     table = markdown_table(summaries)
     (args.out / "table.md").write_text(table)
     (args.out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    plot_runs(args.out, args.out / "table.png")
     print(table)
     return 0
 

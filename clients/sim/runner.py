@@ -209,3 +209,49 @@ def collect_summaries(root: Path) -> list[dict]:
     for path in sorted(root.glob("*/summary.json")):
         found.append(json.loads(path.read_text()))
     return found
+
+
+PLOTTED = (  # (summary key, episode key, label, aggregate)
+    ("dist_m", "dist_m", "DIST ↑ (m)", "mean"),
+    ("jerk", "jerk", "JERK ↓ (m/s³)", "mean"),
+    ("rc", "rc", "RC ↓ (m/s²)", "mean"),
+    ("ct", "ct", "CT ↓ (collisions)", "sum"),
+    ("rct", "rct", "RCT ↓ (rear-end)", "sum"),
+)
+
+
+def plot_runs(root: Path, path: Path) -> Path:
+    """One panel per metric, one bar per run (model, K) under ``root``; means carry their
+    standard error over episodes, sums are counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = []
+    for summary in collect_summaries(root):
+        folder = root / f"{summary['model']}_k{summary['top_k']}"
+        lines = (folder / "episodes.jsonl").read_text().splitlines()
+        runs.append((summary, [json.loads(line) for line in lines if line.strip()]))
+    runs.sort(key=lambda r: (MODEL_ORDER.get(r[0]["model"], 9), r[0]["model"], r[0]["top_k"]))
+    colours = {"cv": "#888888", "hivt": "#e07b00", "pop": "#1f6fd1"}
+    fig, axes = plt.subplots(1, len(PLOTTED), figsize=(3.2 * len(PLOTTED), 3.4))
+    names = [f"{s['model']}\nK={s['top_k']}" for s, _ in runs]
+    for ax, (key, episode_key, label, how) in zip(axes, PLOTTED, strict=True):
+        values, errors = [], []
+        for summary, episodes in runs:
+            per_episode = np.array([e[episode_key] for e in episodes], float)
+            values.append(summary[key])
+            sem = per_episode.std(ddof=1) / np.sqrt(len(per_episode)) if len(per_episode) > 1 else 0
+            errors.append(sem if how == "mean" else 0.0)
+        ax.bar(names, values, yerr=errors, capsize=3,
+               color=[colours.get(s["model"], "#555555") for s, _ in runs])  # fmt: skip
+        ax.set_title(label, fontsize=10)
+        ax.tick_params(axis="x", labelsize=8)
+    episodes = {len(e) for _, e in runs}
+    fig.suptitle(f"SUMO closed loop: {'/'.join(map(str, sorted(episodes)))} scenarios per run "
+                 "(bars: mean ± standard error, or total)", fontsize=10)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
