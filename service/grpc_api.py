@@ -10,6 +10,7 @@ NOT_SERVING until every model is ready, and server reflection lists the services
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import itertools
 import logging
@@ -302,33 +303,49 @@ def frame_error(e: ServiceError) -> pb.FrameError:
 # -- the servicer --------------------------------------------------------------------------
 
 
+class _Outcome:
+    """The status a call ended with, for the metrics."""
+
+    def __init__(self) -> None:
+        self.code = grpc.StatusCode.OK
+
+
+@contextlib.asynccontextmanager
+async def _call_status(
+    servicer: PredictionServicer, method: str, context: grpc.aio.ServicerContext
+) -> AsyncIterator[_Outcome]:
+    """Around every call: the service's errors become status codes, anything else INTERNAL;
+    the call is counted and timed under the code it ended with."""
+    started = time.perf_counter()
+    outcome = _Outcome()
+    try:
+        yield outcome
+    except ServiceError as e:
+        outcome.code = status_code(e)
+        await _abort(context, outcome.code, e)
+    except asyncio.CancelledError:
+        outcome.code = _cancelled_code(context)
+        raise
+    except grpc.aio.AbortError:
+        outcome.code = context.code() or outcome.code
+        raise
+    except Exception:
+        log.exception("internal error in %s", method)
+        outcome.code = grpc.StatusCode.INTERNAL
+        await context.abort(outcome.code, "internal error")
+    finally:
+        servicer._observe(method, outcome.code, time.perf_counter() - started)
+
+
 def _rpc(
     method: Callable[[PredictionServicer, Any, grpc.aio.ServicerContext], Awaitable[R]],
 ) -> Callable[[PredictionServicer, Any, grpc.aio.ServicerContext], Awaitable[R]]:
     """A unary method with the service's errors mapped to status codes, and metrics."""
-    name = method.__name__
 
     @functools.wraps(method)
     async def handler(self: PredictionServicer, request: Any, context: grpc.aio.ServicerContext):
-        started = time.perf_counter()
-        code = grpc.StatusCode.OK
-        try:
+        async with _call_status(self, method.__name__, context):
             return await method(self, request, context)
-        except ServiceError as e:
-            code = status_code(e)
-            await _abort(context, code, e)
-        except asyncio.CancelledError:
-            code = _cancelled_code(context)
-            raise
-        except grpc.aio.AbortError:
-            code = context.code() or grpc.StatusCode.UNKNOWN
-            raise
-        except Exception:
-            log.exception("internal error in %s", name)
-            code = grpc.StatusCode.INTERNAL
-            await context.abort(code, "internal error")
-        finally:
-            self._observe(name, code, time.perf_counter() - started)
 
     return handler
 
@@ -410,35 +427,21 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
     async def StreamPredict(
         self, frames: AsyncIterator[pb.StreamFrame], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamResult]:
-        tenant = self._tenant(context)
         metrics = self.core.metrics
         self.open_streams += 1
         metrics.grpc_streams_open.inc()
-        started = time.perf_counter()
-        code = grpc.StatusCode.OK
         stream = _StreamState()
         try:
-            async for result in self._answer(frames, tenant, stream):
-                yield result
-            if self._draining.is_set():
-                code = grpc.StatusCode.UNAVAILABLE
-                await context.abort(code, SHUTDOWN_MESSAGE)
-        except ServiceError as e:  # the stream as a whole: models not ready
-            code = status_code(e)
-            await _abort(context, code, e)
-        except asyncio.CancelledError:
-            code = _cancelled_code(context)
-            raise
-        except grpc.aio.AbortError:
-            raise
-        except Exception:
-            log.exception("internal error in StreamPredict")
-            code = grpc.StatusCode.INTERNAL
-            await context.abort(code, "internal error")
+            async with _call_status(self, "StreamPredict", context) as outcome:
+                tenant = self._tenant(context)
+                async for result in self._answer(frames, tenant, stream):
+                    yield result
+                if self._draining.is_set():
+                    outcome.code = grpc.StatusCode.UNAVAILABLE
+                    await context.abort(outcome.code, SHUTDOWN_MESSAGE)
         finally:
             self.open_streams -= 1
             metrics.grpc_streams_open.dec()
-            self._observe("StreamPredict", code, time.perf_counter() - started)
 
     async def _answer(
         self, frames: AsyncIterator[pb.StreamFrame], tenant: str, stream: _StreamState

@@ -23,6 +23,16 @@ AV2_DIR = Path(__file__).parent / "fixtures" / "av2"
 AV2_SCENE = AV2_DIR / "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca"  # six agents seen all 11 s
 
 
+def wait_until(condition, timeout_s: float = 10.0) -> bool:
+    """Polls ``condition`` until it holds (True) or ``timeout_s`` passes (False)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -20,7 +20,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-from conftest import LiveServer, av2_agents, av2_map, free_port, serve
+from conftest import LiveServer, av2_agents, av2_map, free_port, serve, wait_until
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from pop.v1 import prediction_pb2 as pb
@@ -371,15 +371,6 @@ def test_a_bad_frame_is_answered_with_an_error_and_changes_nothing(stub, av2_sce
 
 def streams_open(server: LiveServer) -> float:
     return server.metric("pop_grpc_streams_open")
-
-
-def wait_until(condition, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_deadline_exceeded_and_cancelled_streams_leave_nothing_open(live, stub, av2_scene) -> None:

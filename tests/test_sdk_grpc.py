@@ -8,14 +8,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import AV2_SCENE, LiveServer, free_port, serve
+from conftest import AV2_SCENE, LiveServer, free_port, serve, wait_until
 
 from clients.scenes import load_scene, scene_agents, scene_lanes, step_time
 from clients.sdk import Agent, InvalidRequest, NotFound, Point, PredictionClient, Unavailable
@@ -120,15 +119,6 @@ def test_a_session_reconnects_when_its_stream_is_ended_by_the_server(client, liv
         assert session.reconnects == 1
     # the history survived in the track cache, not in the stream
     assert frame.result.by_agent()[focal(scene)].history_steps == 2
-
-
-def wait_until(condition, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_unavailable_is_retried_with_backoff_and_other_errors_are_not() -> None:
