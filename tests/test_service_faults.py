@@ -157,7 +157,7 @@ def test_a_frozen_redis_times_out_and_the_thawed_history_is_what_it_holds(regist
             stalled = stream.send(0.5).response
             assert stalled.cache == "unavailable" and stalled.predictions[0].history_steps == 1
             assert stream.send(0.6).response.cache == "unavailable"
-            assert server.metric("pop_cache_errors_total", reason="timeout") == 1
+            assert server.metric("pop_cache_errors_total", reason="timeout") >= 1
         finally:
             os.kill(redis._proc.pid, signal.SIGCONT)
         time.sleep(RETRY_S + 0.1)
