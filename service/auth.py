@@ -328,7 +328,8 @@ def _guarded(
                 await _abort(context, e)
                 return
             try:
-                async for result in behavior(_checked_frames(requests), context):
+                frames = _checked_frames(requests, limits, tenant)
+                async for result in behavior(frames, context):
                     yield result
             finally:
                 limits.close_stream(tenant)
@@ -337,10 +338,18 @@ def _guarded(
     return handler
 
 
-async def _checked_frames(requests: AsyncIterator[Any]) -> AsyncIterator[Any]:
-    # a frame that does not parse ends the stream with INVALID_ARGUMENT: without its
-    # sequence number it cannot be answered on its own
+async def _checked_frames(
+    requests: AsyncIterator[Any], limits: TenantLimits, tenant: str
+) -> AsyncIterator[Any]:
+    """A stream's frames: each after the first takes a token of the tenant's rate, waiting
+    for it when there is none (the stream slows to the rate; the opening took the first). A
+    frame that does not parse ends the stream with INVALID_ARGUMENT: without its sequence
+    number it cannot be answered on its own."""
+    first = True
     async for request in requests:
         if isinstance(request, _Malformed):
             raise request.error
+        if not first:
+            await limits.frame_token(tenant)
+        first = False
         yield request

@@ -1,9 +1,10 @@
 """Per-tenant limits, shared by both transports of a process (per replica, not fleet wide).
 
 - ``POP_TENANT_RPS`` (with ``POP_TENANT_BURST``): a token bucket per tenant; every HTTP
-  request (open endpoints excepted) and every gRPC call takes one token, a stream takes one
-  when it opens (its frames are bounded by ``POP_TENANT_MAX_STREAMS`` and by being answered
-  one at a time). Past it: HTTP 429 with ``Retry-After``, gRPC RESOURCE_EXHAUSTED.
+  request (open endpoints excepted) and every gRPC call takes one token. Past it: HTTP 429
+  with ``Retry-After``, gRPC RESOURCE_EXHAUSTED. A stream takes one when it opens (refused
+  likewise) and one per later frame, which waits for its token instead: a stream past the
+  rate slows down to it, its frames still answered in order.
 - ``POP_TENANT_MAX_STREAMS``: open gRPC streams per tenant; one more is refused the same way.
 
 Unset, a limit is off. Refused calls run nothing and store nothing.
@@ -11,6 +12,7 @@ Unset, a limit is off. Refused calls run nothing and store nothing.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import threading
 import time
@@ -97,6 +99,13 @@ class TenantLimits:
                 ],
                 retry_after_s=max(1, math.ceil(wait)),
             )
+
+    async def frame_token(self, tenant: str) -> None:
+        """A token for a stream frame: waits for one rather than refusing the frame."""
+        if self.buckets is None:
+            return
+        while (wait := self.buckets.take(tenant)) > 0:
+            await asyncio.sleep(wait)
 
     def open_stream(self, tenant: str) -> None:
         with self._lock:

@@ -356,3 +356,44 @@ def test_checkpoints_are_hashed_before_torch_reads_them_and_loaded_weights_only(
     with pytest.raises(CheckpointError, match="cannot be read"):
         load_checkpoint(path)
     assert [c.get("weights_only") for c in calls] == [True]
+
+
+def test_a_stream_past_its_tenants_rate_waits_for_tokens(registry) -> None:
+    import queue
+    from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import TimeoutError as FutureTimeout
+
+    frames: queue.Queue = queue.Queue()
+
+    def frame(k: int) -> pb.StreamFrame:
+        request = pb.PredictRequest(
+            session_id="throttled",
+            timestamp=0.1 * k,
+            agents=[pb.Agent(id="1", type="vehicle", history=[pb.Point(t=0.1 * k, x=k, y=0)])],
+        )
+        return pb.StreamFrame(sequence=k, request=request)
+
+    # one token per 20 s, burst 2: the opening takes one, the first frame is free, the
+    # second takes the last; the third must wait ~20 s for its token
+    with (
+        serve(registry, tenant_header=TENANT, tenant_rps=0.05, tenant_burst=2) as server,
+        grpc.insecure_channel(server.grpc_target) as channel,
+        ThreadPoolExecutor(1) as pool,
+    ):
+        stub = pb_grpc.PredictionServiceStub(channel)
+        a = ((TENANT.lower(), "a"),)
+        stream = stub.StreamPredict(iter(frames.get, None), metadata=a)
+        for k in (1, 2):
+            frames.put(frame(k))
+            assert next(stream).sequence == k
+        frames.put(frame(3))
+        third = pool.submit(next, stream)
+        with pytest.raises(FutureTimeout):
+            third.result(timeout=1.0)  # held back: no token (a lower bound, safe under load)
+        with pytest.raises(grpc.RpcError) as caught:  # the tenant's bucket is empty
+            stub.ListModels(pb.ListModelsRequest(), metadata=a)
+        assert caught.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert stub.ListModels(pb.ListModelsRequest(), metadata=((TENANT.lower(), "b"),))
+        stream.cancel()
+        with pytest.raises(grpc.RpcError):
+            third.result(timeout=10)
