@@ -94,3 +94,38 @@ def _without_prefix_items(node):
         assert all(i == items[0] for i in items), items  # one type: the rewrite is exact
         out.update(items=items[0], minItems=len(items), maxItems=len(items))
     return out
+
+
+def test_without_a_key_every_operation_but_the_open_ones_is_a_401(fuzzed: LiveServer) -> None:
+    from service.auth import is_open_path
+
+    document = fuzzed.http.get("/openapi.json").json()
+    schema = schemathesis.openapi.from_dict(_without_prefix_items(document))
+    seen: dict[str, set[int]] = {}
+    for operation in (result.ok() for result in schema.get_all_operations()):
+        _statuses(operation, fuzzed.url, seen.setdefault(operation.label, set()))()
+    assert len(seen) >= 10
+    for label, statuses in seen.items():
+        path = label.split(" ", 1)[1]
+        if is_open_path(path):
+            assert max(statuses) < 500, (label, statuses)
+        else:
+            assert statuses == {401}, (label, statuses)
+
+
+def _statuses(operation, url: str, statuses: set[int]):
+    """A few generated calls of ``operation`` without a key, their statuses into ``statuses``."""
+
+    @given(case=operation.as_strategy())
+    @settings(
+        max_examples=5,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        derandomize=True,
+        database=None,
+        phases=[Phase.generate],
+    )
+    def probe(case) -> None:
+        statuses.add(case.call(base_url=url, timeout=30).status_code)
+
+    return probe
