@@ -502,14 +502,17 @@ def _agent_predictions(
     if served is None:
         return []
     traj, prob = served
-    traj = np.round(traj, TRAJECTORY_DECIMALS)
+    traj = np.round(traj, TRAJECTORY_DECIMALS).tolist()
+    prob = prob.tolist()
+    # model_construct: these values come from the model's own arrays, already of the right
+    # types; validating ~200 modes of 60 points again cost more than the forward pass's tail
     return [
-        AgentPrediction(
+        AgentPrediction.model_construct(
             agent_id=built.ids[row],
             history_steps=built.history_steps[built.ids[row]],
             modes=[
-                Mode(probability=float(prob[k, m]), trajectory=traj[k, m].tolist())
-                for m in range(traj.shape[1])
+                Mode.model_construct(probability=p, trajectory=t)
+                for p, t in zip(prob[k], traj[k], strict=True)
             ],
         )
         for k, row in enumerate(built.targets)

@@ -83,9 +83,14 @@ class PredictRequest(_Strict):
     num_modes: int = Field(6, ge=1, le=6)
 
 
+# a response point is [x, y]: a list (not a tuple) so that the core can hand over the
+# model's array.tolist() as it is
+XYOut = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
 class Mode(BaseModel):
     probability: float
-    trajectory: list[tuple[float, float]]
+    trajectory: list[XYOut]
 
 
 class AgentPrediction(BaseModel):
