@@ -122,7 +122,9 @@ def create_app(
     # keys, tenant and per-tenant limits before any body is read (service/auth.py); gRPC
     # shares the same limits through app.state
     app.state.tenants, app.state.limits = Tenants(settings), TenantLimits(settings)
-    app.add_middleware(TenantGate, tenants=app.state.tenants, limits=app.state.limits)
+    app.add_middleware(
+        TenantGate, tenants=app.state.tenants, limits=app.state.limits, metrics=metrics
+    )
     app.add_middleware(RequestMetrics, metrics=metrics)
     _add_error_handlers(app)
 

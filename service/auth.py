@@ -37,6 +37,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.errors import FieldError, MalformedRequest, RequestError, ServiceError
 from service.limits import RateLimited, TenantLimits
+from service.metrics import Metrics
 from service.settings import Settings, SettingsError
 
 DEFAULT_TENANT = "default"
@@ -172,10 +173,13 @@ class TenantGate:
     """HTTP: the caller's tenant into ``scope["state"]["tenant"]``, or 401 / 429 / 422 before
     the route runs and before its body is read."""
 
-    def __init__(self, app: ASGIApp, tenants: Tenants, limits: TenantLimits) -> None:
+    def __init__(
+        self, app: ASGIApp, tenants: Tenants, limits: TenantLimits, metrics: Metrics | None = None
+    ) -> None:
         self.app = app
         self.tenants = tenants
         self.limits = limits
+        self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or is_open_path(scope["path"]):
@@ -186,6 +190,8 @@ class TenantGate:
             tenant = self.tenants.resolve(headers, "headers")
             self.limits.take_request(tenant)
         except ServiceError as e:
+            if self.metrics is not None:
+                self.metrics.refused.labels("http", e.code).inc()
             await _send_error(send, e)
             return
         scope.setdefault("state", {})["tenant"] = tenant
@@ -218,9 +224,12 @@ class GrpcTenantGate(grpc.aio.ServerInterceptor):
     a handler that only aborts, so the servicer never runs (health and reflection pass
     untouched)."""
 
-    def __init__(self, tenants: Tenants, limits: TenantLimits) -> None:
+    def __init__(
+        self, tenants: Tenants, limits: TenantLimits, metrics: Metrics | None = None
+    ) -> None:
         self.tenants = tenants
         self.limits = limits
+        self.metrics = metrics
 
     async def intercept_service(
         self,
@@ -235,8 +244,13 @@ class GrpcTenantGate(grpc.aio.ServerInterceptor):
             tenant = self.tenants.resolve(metadata, "metadata")
             self.limits.take_request(tenant)
         except ServiceError as e:
+            self._count(e)
             return _refusing(handler, e)
-        return _guarded(handler, self.limits, tenant)
+        return _guarded(handler, self.limits, tenant, self._count)
+
+    def _count(self, e: ServiceError) -> None:
+        if self.metrics is not None:
+            self.metrics.refused.labels("grpc", e.code).inc()
 
 
 def tenant_metadata(pairs: Iterable[Any]) -> dict[str, str]:
@@ -301,7 +315,10 @@ def _safe(deserialize: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] 
 
 
 def _guarded(
-    handler: grpc.RpcMethodHandler, limits: TenantLimits, tenant: str
+    handler: grpc.RpcMethodHandler,
+    limits: TenantLimits,
+    tenant: str,
+    count: Callable[[ServiceError], None],
 ) -> grpc.RpcMethodHandler:
     """The servicer's handler behind the malformed-bytes check, streams also behind the
     tenant's open-stream limit."""
@@ -314,6 +331,7 @@ def _guarded(
 
         async def checked(request: Any, context: grpc.aio.ServicerContext) -> Any:
             if isinstance(request, _Malformed):
+                count(request.error)
                 await _abort(context, request.error)
             return await unary(request, context)
 
@@ -325,10 +343,11 @@ def _guarded(
             try:
                 limits.open_stream(tenant)
             except RateLimited as e:
+                count(e)
                 await _abort(context, e)
                 return
             try:
-                frames = _checked_frames(requests, limits, tenant)
+                frames = _checked_frames(requests, limits, tenant, count)
                 async for result in behavior(frames, context):
                     yield result
             finally:
@@ -339,7 +358,10 @@ def _guarded(
 
 
 async def _checked_frames(
-    requests: AsyncIterator[Any], limits: TenantLimits, tenant: str
+    requests: AsyncIterator[Any],
+    limits: TenantLimits,
+    tenant: str,
+    count: Callable[[ServiceError], None],
 ) -> AsyncIterator[Any]:
     """A stream's frames: each after the first takes a token of the tenant's rate, waiting
     for it when there is none (the stream slows to the rate; the opening took the first). A
@@ -348,6 +370,7 @@ async def _checked_frames(
     first = True
     async for request in requests:
         if isinstance(request, _Malformed):
+            count(request.error)
             raise request.error
         if not first:
             await limits.frame_token(tenant)

@@ -558,7 +558,7 @@ class GrpcServer:
         self.health = health.aio.HealthServicer()
         self.server = grpc.aio.server(
             # API keys and per-tenant limits, shared with HTTP when given (service/auth.py)
-            interceptors=[GrpcTenantGate(tenants, limits or TenantLimits(settings))],
+            interceptors=[GrpcTenantGate(tenants, limits or TenantLimits(settings), core.metrics)],
             # past this many open calls (streams included) new ones get RESOURCE_EXHAUSTED
             maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
             options=[

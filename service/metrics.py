@@ -110,6 +110,14 @@ class Metrics:
         self.grpc_streams_open = Gauge(
             "pop_grpc_streams_open", "StreamPredict streams open now", registry=r
         )
+        # service/auth.py: calls refused before anything ran (no key, tenant over a limit)
+        self.refused = Counter(
+            "pop_refused",
+            "calls refused before they ran, by transport and reason (the error code: "
+            "unauthenticated, rate_limited, malformed_request, invalid_request)",
+            ["transport", "reason"],
+            registry=r,
+        )
         self.grpc_frames = Counter(
             "pop_grpc_stream_frames",
             "StreamPredict frames answered, by outcome (ok, error)",

@@ -212,6 +212,7 @@ def test_bytes_that_are_no_message_are_invalid_argument(server, payload) -> None
             raw_call(server, method, payload, streaming)
         assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (method, caught.value)
         assert "not a valid" in caught.value.details()
+    assert server.metric("pop_refused_total", transport="grpc", reason="malformed_request") >= 3
     still_fine(server)
 
 

@@ -122,6 +122,7 @@ def test_a_missing_or_wrong_key_is_a_401_and_runs_nothing(keyed) -> None:
     for path in ("/v1/models", "/v1/ab/report", "/v1/maps/m", "/ui/api/scenes"):
         assert keyed.http.get(path).status_code == 401, path
     assert keyed.metric("pop_inference_duration_seconds_count", model="pop") == inferences
+    assert keyed.metric("pop_refused_total", transport="http", reason="unauthenticated") >= 10
     # the open endpoints stay open
     for path in ("/livez", "/readyz", "/metrics", "/openapi.json", "/docs", "/ui"):
         assert keyed.http.get(path).status_code == 200, path
@@ -176,6 +177,8 @@ def test_grpc_keys_tenants_and_open_services(keyed) -> None:
             with pytest.raises(grpc.RpcError) as refused:
                 list(stub.StreamPredict(iter([pb.StreamFrame(request=one)]), metadata=metadata))
             assert refused.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        refused = keyed.metric("pop_refused_total", transport="grpc", reason="unauthenticated")
+        assert refused >= 12
         assert stub.Predict(one, metadata=(("authorization", "Bearer key-a"),)).predictions
         assert stub.Predict(one, metadata=(("x-api-key", "key-b"),)).predictions
         health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest())
@@ -258,6 +261,8 @@ def test_a_tenant_past_its_rate_gets_429_and_resource_exhausted(registry) -> Non
                 stub.ListModels(pb.ListModelsRequest(), metadata=(("x-api-key", "ka"),))
             assert caught.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
             assert stub.ListModels(pb.ListModelsRequest(), metadata=(("x-api-key", "kb"),))
+        assert server.metric("pop_refused_total", transport="http", reason="rate_limited") == 1
+        assert server.metric("pop_refused_total", transport="grpc", reason="rate_limited") == 1
 
 
 def test_a_tenant_past_its_open_streams_is_refused_and_others_are_not(registry) -> None:
