@@ -345,9 +345,19 @@ def write_results_markdown(
     header_lines: Sequence[str] = (),
     title: str = "Prediction accuracy against observation length",
 ) -> None:
+    """Writes the evaluation; what follows :data:`KEPT_SECTIONS_MARKER` in an existing file
+    (sections other commands write, e.g. the closed-loop experiment) is kept as it is."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(format_results_markdown(results, header_lines, title), encoding="utf-8")
+    text = format_results_markdown(results, header_lines, title)
+    if path.is_file():
+        _, marker, kept = path.read_text(encoding="utf-8").partition(KEPT_SECTIONS_MARKER)
+        if marker:
+            text = text.rstrip("\n") + "\n\n" + marker + kept
+    path.write_text(text, encoding="utf-8")
+
+
+KEPT_SECTIONS_MARKER = "<!-- written by other commands; pop eval keeps what follows -->"
 
 
 def plot_min_ade(

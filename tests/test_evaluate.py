@@ -13,6 +13,7 @@ from model.baselines import ConstantVelocityPredictor
 from model.data.av2 import load_av2_scenario
 from model.evaluate import (
     DEFAULT_LENGTHS,
+    KEPT_SECTIONS_MARKER,
     OBSERVATION_LENGTHS,
     RANDOM,
     EvaluationResults,
@@ -200,6 +201,14 @@ def test_markdown_json_and_plot(av2_scenes: list[Scene], tmp_path: Path) -> None
     full = "| Model | Observed steps | minADE1 | minFDE1 | minADE6 | minFDE6 | MR6 | "
     assert sum(line.startswith(full) for line in lines) == 2
     assert "| oracle | random | 5.00 | 5.00 | 0.00 | 0.00 | 0.000 | 0.81 | 3 |" in lines
+    # a section another command wrote below the marker survives a new evaluation
+    kept = "## Closed loop\n\n| model | DIST |\n"
+    path.write_text(text + "\n" + KEPT_SECTIONS_MARKER + "\n\n" + kept)
+    write_results_markdown([synthetic, real], path, header)
+    again = path.read_text()
+    assert again.startswith(text.rstrip("\n")) and again.endswith(
+        KEPT_SECTIONS_MARKER + "\n\n" + kept
+    )
 
     summary = results_to_dict(real)
     json.dumps(summary, allow_nan=False)
