@@ -16,6 +16,7 @@ from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory
 from clients.sim.runner import (
     collect_summaries,
     markdown_table,
+    paired_table,
     plot_runs,
     run_experiment,
     write_results,
@@ -104,6 +105,9 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
               f"-> {folder}", file=sys.stderr)  # fmt: skip
     summaries = collect_summaries(args.out)
     table = markdown_table(summaries)
+    paired = paired_table(args.out)
+    if paired:
+        table += "\npop − hivt, paired by scenario (mean ± standard error):\n\n" + paired
     (args.out / "table.md").write_text(table)
     (args.out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
     plot_runs(args.out, args.out / "table.png")

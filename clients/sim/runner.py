@@ -255,3 +255,38 @@ def plot_runs(root: Path, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _episodes(root: Path, model: str, k: int) -> dict[str, dict]:
+    path = root / f"{model}_k{k}" / "episodes.jsonl"
+    if not path.is_file():
+        return {}
+    lines = path.read_text().splitlines()
+    return {e["scenario"]["id"]: e for e in (json.loads(line) for line in lines if line.strip())}
+
+
+def paired_table(root: Path, a: str = "pop", b: str = "hivt") -> str:
+    """Model ``a`` against model ``b`` scenario by scenario (the same scenarios, the same
+    seeds): the mean per-scenario difference of each metric with its standard error, and the
+    scenarios where only one of them collided. Scenario-to-scenario spread (DIST ranges over
+    hundreds of metres) cancels in the pairs."""
+    lines = [
+        f"| K | scenarios | Δ DIST (m) | Δ JERK (m/s³) | Δ RC (m/s²) | Δ CT | collided: only {a} "
+        f"| only {b} | both |",
+        "|---:|---:|---:|---:|---:|---:|---|---|---|",
+    ]
+    for k in sorted({s["top_k"] for s in collect_summaries(root)}):
+        ea, eb = _episodes(root, a, k), _episodes(root, b, k)
+        common = sorted(set(ea) & set(eb))
+        if not common:
+            continue
+        cells = []
+        for key in ("dist_m", "jerk", "rc", "ct"):
+            d = np.array([ea[s][key] - eb[s][key] for s in common], float)
+            sem = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+            cells.append(f"{d.mean():+.2f} ± {sem:.2f}")
+        hit_a = {s for s in common if ea[s]["ct"] + ea[s]["rct"] > 0}
+        hit_b = {s for s in common if eb[s]["ct"] + eb[s]["rct"] > 0}
+        only = [", ".join(sorted(x)) or "–" for x in (hit_a - hit_b, hit_b - hit_a, hit_a & hit_b)]
+        lines.append(f"| {k} | {len(common)} | {' | '.join(cells)} | {' | '.join(only)} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
