@@ -244,7 +244,7 @@ def plot_runs(root: Path, path: Path) -> Path:
             values.append(summary[key])
             sem = per_episode.std(ddof=1) / np.sqrt(len(per_episode)) if len(per_episode) > 1 else 0
             errors.append(sem if how == "mean" else 0.0)
-        ax.bar(names, values, yerr=errors, capsize=3,
+        ax.bar(names, values, yerr=errors if how == "mean" else None, capsize=3,
                color=[colours.get(s["model"], "#555555") for s, _ in runs])  # fmt: skip
         ax.set_title(label, fontsize=10)
         ax.tick_params(axis="x", labelsize=8)
