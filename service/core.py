@@ -283,19 +283,6 @@ class PredictionCore:
 
         return Job(entry.name, entry.predictor, prepare, finish)
 
-    def _predict(
-        self,
-        request: PredictRequest,
-        tenant: str,
-        entry: ModelEntry,
-        tracks: dict[str, StoredTrack],
-        cache: CacheStatus,
-    ) -> PredictResponse:
-        """The unbatched path (one request, one forward pass): what a job computes."""
-        built = self._build_scene(request, tenant, tracks, cache)
-        served = self._infer(entry, built, request.num_modes)
-        return self._respond(request, tenant, entry, built, served, cache)
-
     def _respond(
         self,
         request: PredictRequest,
