@@ -169,6 +169,40 @@ class LiveServer:
         return 0.0
 
 
+class ServeProcess:
+    """``python -m service.cli`` (what ``pop serve`` runs) as a process of the test's own, on
+    free loopback ports, its output in ``log_path``; killed on exit if still running."""
+
+    def __init__(self, log_path: Path) -> None:
+        import os
+        import sys
+
+        self.port, self.grpc_port = free_port(), free_port()
+        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
+        self.log_path = log_path
+        self._log = log_path.open("w")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "--port", str(self.port),
+             "--grpc-port", str(self.grpc_port)],
+            cwd=Path(__file__).resolve().parents[1],
+            env={**os.environ, "POP_TORCH_THREADS": "1"},
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )  # fmt: skip
+
+    def log(self) -> str:
+        return self.log_path.read_text()
+
+    def __enter__(self) -> ServeProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._log.close()
+
+
 def serve(registry, **settings) -> LiveServer:
     """A server over the shared models; ``settings`` override Settings' defaults."""
     from service.app import create_app

@@ -6,10 +6,8 @@ deadlines and cancellation, health, reflection, limits, and a SIGTERM drain of a
 from __future__ import annotations
 
 import filecmp
-import os
 import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -20,7 +18,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-from conftest import LiveServer, av2_agents, av2_map, free_port, serve, wait_until
+from conftest import LiveServer, ServeProcess, av2_agents, av2_map, serve, wait_until
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from pop.v1 import prediction_pb2 as pb
@@ -489,19 +487,9 @@ def test_an_unusable_checkpoint_keeps_grpc_not_serving(checkpoint_dir, tmp_path)
 
 
 def test_sigterm_ends_open_streams_cleanly_and_the_process_exits(av2_scene, tmp_path) -> None:
-    port, grpc_port = free_port(), free_port()
-    log = (tmp_path / "serve.log").open("w")
-    env = {**os.environ, "POP_TORCH_THREADS": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "--port", str(port), "--grpc-port", str(grpc_port)],
-        cwd=REPO,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    target = f"127.0.0.1:{grpc_port}"
-    try:
-        assert wait_until(lambda: _serving(target), 60), (tmp_path / "serve.log").read_text()
+    with ServeProcess(tmp_path / "serve.log") as served:
+        proc, target = served.proc, served.grpc_target
+        assert wait_until(lambda: _serving(target), 60), served.log()
         hold = threading.Event()
         scene, focal = av2_scene, focal_id(av2_scene)
 
@@ -524,12 +512,7 @@ def test_sigterm_ends_open_streams_cleanly_and_the_process_exits(av2_scene, tmp_
         assert caught.value.code() == grpc.StatusCode.UNAVAILABLE
         assert "shutting down" in caught.value.details()
         proc.wait(30)
-        assert "Application shutdown complete" in (tmp_path / "serve.log").read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        log.close()
+        assert "Application shutdown complete" in served.log()
 
 
 def _serving(target: str) -> bool:

@@ -12,17 +12,23 @@ import queue
 import shutil
 import signal
 import socket
-import subprocess
-import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import quote
 
 import grpc
 import numpy as np
 import pytest
-from conftest import LiveServer, RedisProcess, free_port, serve, start_redis
+from conftest import (
+    LiveServer,
+    RedisProcess,
+    ServeProcess,
+    free_port,
+    serve,
+    start_redis,
+    wait_until,
+)
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
@@ -209,15 +215,6 @@ def test_a_missing_model_file_keeps_the_service_unready_and_names_it(checkpoint_
         assert models["pop"]["error"] == error and models["hivt"]["ready"]
 
 
-def _wait(condition: Callable[[], bool], timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def _ready(port: int) -> bool:
     import httpx
 
@@ -228,17 +225,9 @@ def _ready(port: int) -> bool:
 
 
 def test_sigterm_lets_an_http_request_in_flight_finish(tmp_path) -> None:
-    port, grpc_port = free_port(), free_port()
-    log = (tmp_path / "serve.log").open("w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "--port", str(port), "--grpc-port", str(grpc_port)],
-        cwd=REPO,
-        env={**os.environ, "POP_TORCH_THREADS": "1"},
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    try:
-        assert _wait(lambda: _ready(port), 90), (tmp_path / "serve.log").read_text()
+    with ServeProcess(tmp_path / "serve.log") as served:
+        proc, port = served.proc, served.port
+        assert wait_until(lambda: _ready(port), 90), served.log()
         import json
 
         payload = json.dumps(
@@ -266,9 +255,4 @@ def test_sigterm_lets_an_http_request_in_flight_finish(tmp_path) -> None:
         assert b'"predictions"' in rest
         # uvicorn re-raises the signal once it has shut down cleanly: -SIGTERM, or 0
         assert proc.wait(30) in (0, -signal.SIGTERM)
-        assert "Application shutdown complete" in (tmp_path / "serve.log").read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        log.close()
+        assert "Application shutdown complete" in served.log()
