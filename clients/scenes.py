@@ -6,7 +6,10 @@ Time: step ``s`` of a scene is ``t = s * TIME_STEP`` seconds.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
+
+import numpy as np
 
 from clients.sdk.types import Agent, Lane, Point
 from model.scene import TIME_STEP, LaneGraph, LaneType, ObjectType, Scene
@@ -28,23 +31,52 @@ def step_time(step: int) -> float:
     return round(step * TIME_STEP, 6)
 
 
-def scene_lanes(lanes: LaneGraph) -> list[Lane]:
+# The public contract's limits on a lane (service/schemas.py ``Lane``, service settings).
+MAX_LANE_ID_CHARS = 64
+MAX_POLYLINE_POINTS = 2000
+
+
+def public_lane_id(lane_id: str) -> str:
+    """An id that fits the contract: SUMO ids of joined OSM junctions run to hundreds of
+    characters (``:cluster_1704693650_...``); longer ones become a prefix plus a hash, which
+    keeps them unique and stable across runs."""
+    if len(lane_id) <= MAX_LANE_ID_CHARS:
+        return lane_id
+    digest = hashlib.sha1(lane_id.encode()).hexdigest()[:16]
+    return f"{lane_id[: MAX_LANE_ID_CHARS - 17]}~{digest}"
+
+
+def scene_lanes(lanes: LaneGraph, decimals: int | None = None) -> list[Lane]:
+    """Every lane as the SDK's ``Lane``, fitted to the contract's limits (ids shortened,
+    polylines thinned past 2,000 points); ``decimals`` rounds the coordinates."""
+    ids = [public_lane_id(str(i)) for i in lanes.ids]
     out = []
-    for i, lane_id in enumerate(lanes.ids):
+    for i, lane_id in enumerate(ids):
         left, right = lanes.left_boundary(i), lanes.right_boundary(i)
         out.append(
             Lane(
-                id=str(lane_id),
-                centerline=lanes.centerline(i),
-                left_boundary=left if len(left) else None,
-                right_boundary=right if len(right) else None,
+                id=lane_id,
+                centerline=_fit(lanes.centerline(i), decimals),
+                left_boundary=_fit(left, decimals) if len(left) else None,
+                right_boundary=_fit(right, decimals) if len(right) else None,
                 type=LaneType(int(lanes.lane_type[i])).name.lower(),
                 is_intersection=bool(lanes.is_intersection[i]),
-                successors=tuple(str(lanes.ids[j]) for j in lanes.successors_of(i)),
-                predecessors=tuple(str(lanes.ids[j]) for j in lanes.predecessors_of(i)),
+                successors=tuple(ids[j] for j in lanes.successors_of(i)),
+                predecessors=tuple(ids[j] for j in lanes.predecessors_of(i)),
             )
         )
     return out
+
+
+def _fit(line: np.ndarray, decimals: int | None) -> list[tuple[float, float]]:
+    # recorded lanes have a few dozen points; thinning only guards the contract's limit
+    step = max(1, -(-(len(line) - 1) // (MAX_POLYLINE_POINTS - 1)))
+    kept = list(line[::step])
+    if (len(line) - 1) % step:
+        kept.append(line[-1])
+    if decimals is None:
+        return [(float(x), float(y)) for x, y in kept]
+    return [(round(float(x), decimals), round(float(y), decimals)) for x, y in kept]
 
 
 def scene_agents(scene: Scene, steps: range, predict: set[str] | None = None) -> list[Agent]:
