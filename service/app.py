@@ -29,6 +29,7 @@ from service.errors import ServiceError, from_pydantic
 from service.limits import TenantLimits
 from service.maps import MapStore
 from service.metrics import Metrics
+from service.parse import parse_json
 from service.registry import ModelRegistry
 from service.schemas import (
     ABReport,
@@ -132,19 +133,33 @@ def create_app(
         # TenantGate resolved it (from the API key, else POP_TENANT_HEADER)
         return getattr(request.state, "tenant", DEFAULT_TENANT)
 
-    @app.post("/v1/predict", response_model=PredictResponse, responses=ERRORS)
-    async def predict(body: PredictRequest, request: Request) -> Response:
+    # predict and compare read their body raw (service/parse.py: a columnar reader, pydantic
+    # for anything unusual) and answer from arrays (service/results.py); the schemas stay the
+    # documented contract, published by hand below
+    @app.post(
+        "/v1/predict",
+        response_model=PredictResponse,
+        responses=ERRORS,
+        openapi_extra=_json_body("PredictRequest"),
+    )
+    async def predict(request: Request) -> Response:
         """Multimodal trajectories for the agents with ``predict: true``."""
-        response = await core.predict(body, tenant_of(request))
-        request.state.model = response.model
-        return _json(response)
+        result = await core.predict(parse_json(await request.body()), tenant_of(request))
+        request.state.model = result.model
+        return Response(result.json(), media_type="application/json")
 
-    @app.post("/v1/compare", response_model=CompareResponse, responses=ERRORS)
-    async def compare(body: PredictRequest, request: Request) -> Response:
+    @app.post(
+        "/v1/compare",
+        response_model=CompareResponse,
+        responses=ERRORS,
+        openapi_extra=_json_body("PredictRequest"),
+    )
+    async def compare(request: Request) -> Response:
         """Both models on the same input, and per agent the distance between their most
         likely trajectories (``model`` is ignored)."""
         request.state.model = "compare"
-        return _json(await core.compare(body, tenant_of(request)))
+        result = await core.compare(parse_json(await request.body()), tenant_of(request))
+        return Response(result.json(), media_type="application/json")
 
     @app.get("/v1/models")
     async def models() -> ModelsResponse:
@@ -154,14 +169,8 @@ def create_app(
         MAPS_PREFIX + "{map_id}",
         response_model=MapInfo,
         responses={201: {"model": MapInfo}, **ERRORS},
-        # the body is read raw and parsed off the event loop; MapIn's schema is published
-        # already, as the type of PredictRequest.map
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/MapIn"}}},
-            }
-        },
+        # the body is read raw and parsed off the event loop
+        openapi_extra=_json_body("MapIn"),
     )
     async def put_map(
         map_id: Annotated[str, Path(min_length=1, max_length=128)], request: Request
@@ -215,13 +224,34 @@ def create_app(
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
     mount_ui(app, tenant_of)  # the A/B viewer: GET /ui and its small API (service/ui)
+    _publish_bodies(app, [PredictRequest, MapIn])
     return app
 
 
-def _json(model: BaseModel) -> Response:
-    # the core built this response from its own schema: serialise it once, not validate it
-    # again (a 256-agent answer holds ~90,000 coordinates)
-    return Response(model.model_dump_json(), media_type="application/json")
+def _json_body(schema: str) -> dict[str, Any]:
+    """OpenAPI of a route that reads its JSON body raw: the schema that body must match."""
+    ref = {"$ref": f"#/components/schemas/{schema}"}
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": ref}}}}
+
+
+def _publish_bodies(app: FastAPI, models: list[type[BaseModel]]) -> None:
+    """Add the schemas of raw-read bodies (and what they refer to) to the OpenAPI document,
+    where FastAPI would have put them for a typed body parameter."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            document = generate()
+            schemas = document.setdefault("components", {}).setdefault("schemas", {})
+            for model in models:
+                schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                for name, definition in schema.pop("$defs", {}).items():
+                    schemas.setdefault(name, definition)
+                schemas[model.__name__] = schema
+            app.openapi_schema = document
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _register_map(

@@ -21,43 +21,39 @@ import numpy as np
 
 from model.metrics import displacement_errors, top_k_modes
 from model.prediction import Prediction
-from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, ObjectType, Scene
+from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, Scene
 from service.ab import OnlineScorer, Router
 from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
 from service.maps import DEFAULT_TENANT, MapStore, bound_lanes, lane_graph, validate_map
 from service.metrics import Metrics
+from service.parse import ParsedRequest
 from service.registry import ModelEntry, ModelRegistry
 from service.resample import (
     TIME_TOL_S,
+    VX,
+    VY,
     T,
     complete_track,
     history_times,
     keep_window,
-    resample,
+    resample_tracks,
 )
+from service.results import AgentModes, CompareResult, ModelResult, PredictResult
 from service.schemas import (
     ABReport,
     AgentDistance,
-    AgentPrediction,
     CacheStatus,
-    CompareResponse,
     MapIn,
     MapInfo,
-    Mode,
     ModelInfo,
-    ModelPredictions,
     ModelsResponse,
-    Point,
-    PredictRequest,
-    PredictResponse,
     Skipped,
 )
 from service.settings import MODEL_NAMES, Settings
 from service.tracks import NO_CUTOFF, StoredTrack, TrackStore, TrackStoreUnavailable, TrackUpdate
 
 R = TypeVar("R")
-TRAJECTORY_DECIMALS = 4  # 0.1 mm: far below any model's error, a third of the JSON size
 
 
 @dataclass
@@ -103,7 +99,7 @@ class PredictionCore:
 
     # -- endpoints -------------------------------------------------------------------------
 
-    async def predict(self, request: PredictRequest, tenant: str) -> PredictResponse:
+    async def predict(self, request: ParsedRequest, tenant: str) -> PredictResult:
         started = time.perf_counter()
         updates = self.validate(request, tenant)
         name = request.model or self.settings.default_model
@@ -117,7 +113,7 @@ class PredictionCore:
         self.scorer.record_request(name, time.perf_counter() - started, tenant)
         return response
 
-    async def compare(self, request: PredictRequest, tenant: str) -> CompareResponse:
+    async def compare(self, request: ParsedRequest, tenant: str) -> CompareResult:
         updates = self.validate(request, tenant)
         entries = [self.registry.get(name) for name in MODEL_NAMES]
         tracks, cache = await self._merge(request, tenant, updates)
@@ -163,7 +159,7 @@ class PredictionCore:
 
     # -- validation ------------------------------------------------------------------------
 
-    def validate(self, request: PredictRequest, tenant: str = DEFAULT_TENANT) -> list[TrackUpdate]:
+    def validate(self, request: ParsedRequest, tenant: str = DEFAULT_TENANT) -> list[TrackUpdate]:
         """Every check that needs no cache and no model; raises :class:`RequestError`.
 
         Returns each agent's points as a track, trimmed like a cached track would be.
@@ -196,46 +192,45 @@ class PredictionCore:
         return [
             TrackUpdate(
                 agent_id=agent.id,
-                object_type=int(ObjectType[agent.type.upper()]),
-                points=keep_window(_points(agent.history), s.max_gap_s, s.max_points),
+                object_type=agent.object_type,
+                points=keep_window(agent.points, s.max_gap_s, s.max_points),
             )
             for agent in request.agents
         ]
 
-    def _history_errors(self, request: PredictRequest, i: int) -> list[FieldError]:
-        agent = request.agents[i]
+    def _history_errors(self, request: ParsedRequest, i: int) -> list[FieldError]:
+        """The history's errors in point order (per point: velocity, then time), found in
+        whole-array passes."""
+        points = request.agents[i].points
         where = f"agents[{i}].history"
-        if len(agent.history) > self.settings.max_points:
+        if len(points) > self.settings.max_points:
             return [
-                FieldError(
-                    where, f"at most {self.settings.max_points} points, got {len(agent.history)}"
-                )
+                FieldError(where, f"at most {self.settings.max_points} points, got {len(points)}")
             ]
-        if not agent.history and request.session_id is None:
+        if not len(points) and request.session_id is None:
             return [FieldError(where, "needs at least one point without a session_id")]
-        errors = []
-        for j, p in enumerate(agent.history):
-            if (p.vx is None) != (p.vy is None):
-                missing = "vy" if p.vy is None else "vx"
-                errors.append(FieldError(f"{where}[{j}].{missing}", "give vx and vy together"))
-            if j and p.t <= agent.history[j - 1].t + TIME_TOL_S:
-                errors.append(
-                    FieldError(
-                        f"{where}[{j}].t",
-                        f"{p.t} is not after the previous point's t {agent.history[j - 1].t} "
-                        f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)",
-                    )
-                )
-            if request.timestamp is not None and p.t > request.timestamp + TIME_TOL_S:
-                errors.append(
-                    FieldError(f"{where}[{j}].t", f"{p.t} is after timestamp {request.timestamp}")
-                )
-        return errors
+        found: list[tuple[int, int, FieldError]] = []
+        no_vx, no_vy = np.isnan(points[:, VX]), np.isnan(points[:, VY])
+        for j in np.flatnonzero(no_vx != no_vy).tolist():
+            missing = "vy" if no_vy[j] else "vx"
+            found.append((j, 0, FieldError(f"{where}[{j}].{missing}", "give vx and vy together")))
+        t = points[:, T].tolist()
+        for j in (np.flatnonzero(np.diff(points[:, T]) <= TIME_TOL_S) + 1).tolist():
+            message = (
+                f"{t[j]} is not after the previous point's t {t[j - 1]} "
+                f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)"
+            )
+            found.append((j, 1, FieldError(f"{where}[{j}].t", message)))
+        if request.timestamp is not None:
+            for j in np.flatnonzero(points[:, T] > request.timestamp + TIME_TOL_S).tolist():
+                message = f"{t[j]} is after timestamp {request.timestamp}"
+                found.append((j, 2, FieldError(f"{where}[{j}].t", message)))
+        return [error for *_, error in sorted(found, key=lambda f: f[:2])]
 
     # -- cache -----------------------------------------------------------------------------
 
     async def _merge(
-        self, request: PredictRequest, tenant: str, updates: list[TrackUpdate]
+        self, request: ParsedRequest, tenant: str, updates: list[TrackUpdate]
     ) -> tuple[dict[str, StoredTrack], CacheStatus]:
         carried = {u.agent_id: StoredTrack(u.object_type, u.points) for u in updates}
         if request.session_id is None:
@@ -260,12 +255,12 @@ class PredictionCore:
 
     def _predict_job(
         self,
-        request: PredictRequest,
+        request: ParsedRequest,
         tenant: str,
         entry: ModelEntry,
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
-    ) -> Job[PredictResponse]:
+    ) -> Job[PredictResult]:
         """The request's model work as a batchable job: scene building, the forward pass
         (shared with the requests queued beside it) and the response, all in the worker."""
         assert entry.predictor is not None  # registry.get() hands out ready entries only
@@ -277,7 +272,7 @@ class PredictionCore:
                 return None
             return built[0].scene, np.asarray(built[0].targets)
 
-        def finish(prediction: Prediction | None) -> PredictResponse:
+        def finish(prediction: Prediction | None) -> PredictResult:
             served = None if prediction is None else _served_modes(prediction, request.num_modes)
             return self._respond(request, tenant, entry, built[0], served, cache)
 
@@ -285,13 +280,13 @@ class PredictionCore:
 
     def _respond(
         self,
-        request: PredictRequest,
+        request: ParsedRequest,
         tenant: str,
         entry: ModelEntry,
         built: _Scene,
         served: tuple[np.ndarray, np.ndarray] | None,
         cache: CacheStatus,
-    ) -> PredictResponse:
+    ) -> PredictResult:
         if request.session_id is not None and built.now is not None:
             # observe first: a prediction is never scored against the history it came from
             self.scorer.observe(tenant, request.session_id, built.now, built.tracks)
@@ -304,7 +299,7 @@ class PredictionCore:
                     [built.ids[r] for r in built.targets],
                     *served,
                 )
-        return PredictResponse(
+        return PredictResult(
             model=entry.name,
             model_version=entry.version or "",
             session_id=request.session_id,
@@ -317,12 +312,12 @@ class PredictionCore:
 
     def _compare(
         self,
-        request: PredictRequest,
+        request: ParsedRequest,
         tenant: str,
         entries: list[ModelEntry],
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
-    ) -> CompareResponse:
+    ) -> CompareResult:
         built = self._build_scene(request, tenant, tracks, cache)
         served = {e.name: self._infer(e, built, request.num_modes) for e in entries}
         distances = []
@@ -340,12 +335,12 @@ class PredictionCore:
                 )
                 for k, r in enumerate(built.targets)
             ]
-        return CompareResponse(
+        return CompareResult(
             session_id=request.session_id,
             timestamp=built.now,
             time_step=TIME_STEP,
             results={
-                e.name: ModelPredictions(
+                e.name: ModelResult(
                     model=e.name,
                     model_version=e.version or "",
                     predictions=_agent_predictions(built, served[e.name]),
@@ -371,7 +366,7 @@ class PredictionCore:
 
     def _build_scene(
         self,
-        request: PredictRequest,
+        request: ParsedRequest,
         tenant: str,
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
@@ -387,17 +382,19 @@ class PredictionCore:
         agents.ids = list(ids)
         completed: dict[str, np.ndarray] = {}
         if now is not None:
-            times = history_times(now)
-            for row, agent_id in enumerate(ids):
-                track = tracks[agent_id]
-                points = track.points[track.points[:, T] <= now + TIME_TOL_S]
-                completed[agent_id] = complete_track(points, s.max_gap_s)
-                grid = resample(completed[agent_id], times, s.max_gap_s, s.max_staleness_s)
-                agents.position[row, :NUM_HISTORY] = grid.position
-                agents.heading[row, :NUM_HISTORY] = grid.heading
-                agents.velocity[row, :NUM_HISTORY] = grid.velocity
-                agents.valid[row, :NUM_HISTORY] = grid.valid
-                agents.object_type[row] = track.object_type
+            for agent_id in ids:
+                points = tracks[agent_id].points
+                completed[agent_id] = complete_track(
+                    points[points[:, T] <= now + TIME_TOL_S], s.max_gap_s
+                )
+            grid = resample_tracks(
+                [completed[a] for a in ids], history_times(now), s.max_gap_s, s.max_staleness_s
+            )
+            agents.position[:, :NUM_HISTORY] = grid.position
+            agents.heading[:, :NUM_HISTORY] = grid.heading
+            agents.velocity[:, :NUM_HISTORY] = grid.velocity
+            agents.valid[:, :NUM_HISTORY] = grid.valid
+            agents.object_type[:] = [tracks[a].object_type for a in ids]
         present = agents.valid[:, NUM_HISTORY - 1]
         targets, skipped = [], []
         for row, agent in enumerate(request.agents):
@@ -426,7 +423,7 @@ class PredictionCore:
             skipped=skipped,
         )
 
-    def _lanes(self, request: PredictRequest, tenant: str, positions: np.ndarray) -> LaneGraph:
+    def _lanes(self, request: ParsedRequest, tenant: str, positions: np.ndarray) -> LaneGraph:
         if request.map is not None:
             graph = lane_graph(request.map)
         elif request.map_id is not None:
@@ -448,32 +445,13 @@ class PredictionCore:
         )
 
 
-def _points(history: list[Point]) -> np.ndarray:
-    """Request points → an (n, 6) track, NaN where heading or velocity was not given."""
-    nan = float("nan")
-    return np.array(
-        [
-            [
-                p.t,
-                p.x,
-                p.y,
-                nan if p.heading is None else p.heading,
-                nan if p.vx is None else p.vx,
-                nan if p.vy is None else p.vy,
-            ]
-            for p in history
-        ],
-        np.float64,
-    ).reshape(-1, 6)
-
-
-def _now_hint(request: PredictRequest) -> float | None:
+def _now_hint(request: ParsedRequest) -> float | None:
     """The prediction time as far as the request alone tells: its timestamp, else its newest
     point (so a replayed request gets the answer it got first, whatever the cache learnt
     since)."""
     if request.timestamp is not None:
         return request.timestamp
-    newest = [a.history[-1].t for a in request.agents if a.history]
+    newest = [float(a.points[-1, T]) for a in request.agents if len(a.points)]
     return max(newest) if newest else None
 
 
@@ -483,24 +461,8 @@ def _served_modes(prediction: Prediction, num_modes: int) -> tuple[np.ndarray, n
     return traj.astype(np.float64), prob
 
 
-def _agent_predictions(
-    built: _Scene, served: tuple[np.ndarray, np.ndarray] | None
-) -> list[AgentPrediction]:
+def _agent_predictions(built: _Scene, served: tuple[np.ndarray, np.ndarray] | None) -> AgentModes:
     if served is None:
-        return []
-    traj, prob = served
-    traj = np.round(traj, TRAJECTORY_DECIMALS).tolist()
-    prob = prob.tolist()
-    # model_construct: these values come from the model's own arrays, already of the right
-    # types; validating ~200 modes of 60 points again cost more than the forward pass's tail
-    return [
-        AgentPrediction.model_construct(
-            agent_id=built.ids[row],
-            history_steps=built.history_steps[built.ids[row]],
-            modes=[
-                Mode.model_construct(probability=p, trajectory=t)
-                for p, t in zip(prob[k], traj[k], strict=True)
-            ],
-        )
-        for k, row in enumerate(built.targets)
-    ]
+        return AgentModes.none()
+    ids = [built.ids[row] for row in built.targets]
+    return AgentModes.of(ids, [built.history_steps[a] for a in ids], *served)

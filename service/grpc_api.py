@@ -1,10 +1,12 @@
 """The gRPC transport (``proto/pop/v1/prediction.proto``): a thin adapter over
 :class:`service.core.PredictionCore`, like the HTTP one.
 
-Messages are turned into the HTTP schemas (``service.schemas``) and validated by the same
-pydantic models and the same core, so both transports accept, reject and answer alike; only
-the status codes differ (:data:`STATUS_CODES`). The standard health service reports
-NOT_SERVING until every model is ready, and server reflection lists the services.
+Messages are turned into the plain values of the HTTP bodies and read by the same parser
+(``service.parse``: the schemas of ``service.schemas`` judge) and the same core, so both
+transports accept, reject and answer alike; only the status codes differ
+(:data:`STATUS_CODES`). Answers are packed from the core's arrays (``service.results``).
+The standard health service reports NOT_SERVING until every model is ready, and server
+reflection lists the services.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
-import itertools
 import logging
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
@@ -38,17 +39,9 @@ from service.errors import (
     from_pydantic,
 )
 from service.limits import TenantLimits
-from service.schemas import (
-    ABReport,
-    AgentPrediction,
-    CompareResponse,
-    MapIn,
-    MapInfo,
-    ModelsResponse,
-    PredictRequest,
-    PredictResponse,
-    Skipped,
-)
+from service.parse import ParsedRequest, parse_body
+from service.results import AgentModes, CompareResult, PredictResult
+from service.schemas import ABReport, MapIn, MapInfo, ModelsResponse, Skipped
 from service.settings import ROUTES, Settings
 
 log = logging.getLogger(__name__)
@@ -82,8 +75,8 @@ def status_code(e: ServiceError) -> grpc.StatusCode:
 # -- messages → schemas --------------------------------------------------------------------
 
 
-def predict_request(message: pb.PredictRequest, prefix: str = "") -> PredictRequest:
-    """A ``PredictRequest`` message as the HTTP schema, validated the same way; field paths
+def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedRequest:
+    """A ``PredictRequest`` message, parsed and validated as an HTTP body is; field paths
     in errors start with ``prefix`` (``"request."`` inside a stream frame)."""
     if message.HasField("model") and message.model not in ROUTES:
         raise NotFound.at(f"{prefix}model", f"unknown model {message.model!r}: use one of {ROUTES}")
@@ -100,9 +93,9 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> PredictRequ
     if errors:
         raise RequestError(errors)
     try:
-        return PredictRequest.model_validate(body)
-    except ValidationError as e:
-        raise _prefixed(from_pydantic(e.errors()), prefix) from e
+        return parse_body(body)
+    except RequestError as e:
+        raise _prefixed(e, prefix) from e
 
 
 def map_in(message: pb.Map) -> MapIn:
@@ -173,20 +166,22 @@ def _present(**fields: Any) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if v is not None}
 
 
-def _predictions(predictions: list[AgentPrediction]) -> list[pb.AgentPrediction]:
+def _predictions(modes: AgentModes) -> list[pb.AgentPrediction]:
+    # packed x0, y0, x1, y1, … per mode, straight from the array (no per-point objects)
+    trajectories = modes.trajectories.reshape(*modes.trajectories.shape[:2], -1).tolist()
+    probabilities = modes.probabilities.tolist()
     return [
         pb.AgentPrediction(
-            agent_id=p.agent_id,
-            history_steps=p.history_steps,
+            agent_id=agent_id,
+            history_steps=steps,
             modes=[
-                pb.Mode(
-                    probability=m.probability,
-                    trajectory=list(itertools.chain.from_iterable(m.trajectory)),
-                )
-                for m in p.modes
+                pb.Mode(probability=p, trajectory=t)
+                for p, t in zip(probabilities[k], trajectories[k], strict=True)
             ],
         )
-        for p in predictions
+        for k, (agent_id, steps) in enumerate(
+            zip(modes.agent_ids, modes.history_steps, strict=True)
+        )
     ]
 
 
@@ -194,7 +189,7 @@ def _skipped(skipped: list[Skipped]) -> list[pb.Skipped]:
     return [pb.Skipped(agent_id=s.agent_id, reason=s.reason) for s in skipped]
 
 
-def predict_response(r: PredictResponse) -> pb.PredictResponse:
+def predict_response(r: PredictResult) -> pb.PredictResponse:
     return pb.PredictResponse(
         model=r.model,
         model_version=r.model_version,
@@ -206,7 +201,7 @@ def predict_response(r: PredictResponse) -> pb.PredictResponse:
     )
 
 
-def compare_response(r: CompareResponse) -> pb.CompareResponse:
+def compare_response(r: CompareResult) -> pb.CompareResponse:
     return pb.CompareResponse(
         time_step=r.time_step,
         results={
@@ -480,7 +475,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
 
     async def _frame(
         self, frame: pb.StreamFrame, tenant: str, stream: _StreamState
-    ) -> PredictResponse:
+    ) -> PredictResult:
         self._check_size(frame.request, "request")
         request = predict_request(frame.request, prefix="request.")
         if request.session_id is None:

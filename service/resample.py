@@ -23,6 +23,7 @@ Rules (README, "Request core"):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,39 +127,71 @@ def resample(
     track: np.ndarray, times: np.ndarray, max_gap_s: float, max_staleness_s: float
 ) -> Resampled:
     """``track`` (completed, see :func:`complete_track`) at ``times`` (sorted)."""
-    m = len(times)
+    out = resample_tracks([track], times, max_gap_s, max_staleness_s)
+    return Resampled(out.position[0], out.heading[0], out.velocity[0], out.valid[0])
+
+
+def resample_tracks(
+    tracks: Sequence[np.ndarray], times: np.ndarray, max_gap_s: float, max_staleness_s: float
+) -> Resampled:
+    """Each of ``tracks`` (completed) at the same ``times``: arrays ``(A, m, …)``.
+
+    One pass for all tracks, not one per track (a request's 32–256 tracks made the scene
+    building a Python loop; docs/performance.md). The tracks are laid end to end on one
+    time axis, each shifted by its index times a span longer than the window of ``times``,
+    so that a single ``searchsorted`` finds every track's neighbours, none from another
+    track. Times far outside the window are clamped to its edges first: that keeps each
+    track's order (ties included) and the keys small enough for exact float arithmetic,
+    and a point more than a gap outside the window can matter only as the nearest one on
+    its side, which a clamped tie still is.
+    """
+    a, m = len(tracks), len(times)
     out = Resampled(
-        position=np.zeros((m, 2)),
-        heading=np.zeros(m),
-        velocity=np.zeros((m, 2)),
-        valid=np.zeros(m, bool),
+        position=np.zeros((a, m, 2)),
+        heading=np.zeros((a, m)),
+        velocity=np.zeros((a, m, 2)),
+        valid=np.zeros((a, m), bool),
     )
-    n = len(track)
-    if n == 0:
+    lengths = np.array([len(track) for track in tracks], np.int64)
+    if a == 0 or m == 0 or not lengths.any():
         return out
-    t = track[:, T]
-    j = np.searchsorted(t, times)  # t[j-1] < time <= t[j]
-    lo = np.clip(j - 1, 0, n - 1)
-    hi = np.clip(j, 0, n - 1)
+    flat = np.concatenate([track for track in tracks if len(track)])
+    t_min = float(times.min())
+    window = float(times.max()) - t_min
+    pad = max_gap_s + max_staleness_s + 1.0  # farther out, a point is never interpolated
+    span = window + 2 * pad + 1.0
+    shift = np.arange(a) * span + pad
+    local = np.clip(flat[:, T] - t_min, -pad, window + pad)
+    key = local + np.repeat(shift, lengths)  # sorted: each track is, and each lies above
+    start = np.concatenate([[0], np.cumsum(lengths)[:-1]])[:, None]  # (A, 1)
+    end = start + lengths[:, None]  # one past each track's last point
+    query = (times - t_min)[None, :] + shift[:, None]  # (A, m)
+    j = np.searchsorted(key, query)  # key[j-1] < query <= key[j]
+    has = (lengths > 0)[:, None]
+    last = np.maximum(end - 1, 0)
+    lo = np.clip(j - 1, start, last)
+    hi = np.clip(j, start, last)
+    t = flat[:, T]
     d_lo, d_hi = np.abs(t[lo] - times), np.abs(t[hi] - times)
-    exact = np.minimum(d_lo, d_hi) <= TIME_TOL_S
+    exact = has & (np.minimum(d_lo, d_hi) <= TIME_TOL_S)
     at = np.where(d_hi <= d_lo, hi, lo)
-    between = ~exact & (j > 0) & (j < n) & (t[hi] - t[lo] <= max_gap_s + TIME_TOL_S)
-    after = ~exact & (times > t[-1]) & (times - t[-1] <= max_staleness_s + TIME_TOL_S)
+    between = has & ~exact & (j > start) & (j < end) & (t[hi] - t[lo] <= max_gap_s + TIME_TOL_S)
+    newest = t[last]  # (A, 1)
+    after = has & ~exact & (times > newest) & (times - newest <= max_staleness_s + TIME_TOL_S)
 
     # exact steps interpolate with weight 0 at their point; extrapolation continues the last
-    a = np.where(between, lo, np.where(exact, at, n - 1))
-    b = np.where(between, hi, a)
+    i = np.where(between, lo, np.where(exact, at, last))
+    k = np.where(between, hi, i)
     with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(between, (times - t[a]) / (t[b] - t[a]), 0.0)
-    xy, vel, head = track[:, X : Y + 1], track[:, VX : VY + 1], track[:, HEADING]
-    position = xy[a] + w[:, None] * (xy[b] - xy[a])
-    position = np.where(after[:, None], xy[-1] + vel[-1] * (times - t[-1])[:, None], position)
-    out.position[:] = position
-    out.velocity[:] = vel[a] + w[:, None] * (vel[b] - vel[a])
-    out.heading[:] = wrap_angle(head[a] + w * wrap_angle(head[b] - head[a]))
-    out.valid[:] = exact | between | after
-    out.position[~out.valid] = 0.0
-    out.velocity[~out.valid] = 0.0
-    out.heading[~out.valid] = 0.0
+        w = np.where(between, (times - t[i]) / (t[k] - t[i]), 0.0)
+    xy, vel, head = flat[:, X : Y + 1], flat[:, VX : VY + 1], flat[:, HEADING]
+    position = xy[i] + w[..., None] * (xy[k] - xy[i])
+    ahead = xy[last] + vel[last] * (times - newest)[..., None]  # (A, m, 2)
+    position = np.where(after[..., None], ahead, position)
+    valid = exact | between | after
+    out.valid[:] = valid
+    out.position[:] = np.where(valid[..., None], position, 0.0)
+    out.velocity[:] = np.where(valid[..., None], vel[i] + w[..., None] * (vel[k] - vel[i]), 0.0)
+    heading = wrap_angle(head[i] + w * wrap_angle(head[k] - head[i]))
+    out.heading[:] = np.where(valid, heading, 0.0)
     return out

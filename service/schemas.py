@@ -18,6 +18,7 @@ from model.scene import LaneType, ObjectType
 MAX_COORD_M = 1e7
 MAX_SPEED_MPS = 1000.0
 MAX_TIME_S = 1e12
+MAX_HEADING = 100.0  # radians: a few turns of slack, not an unbounded float
 
 AgentType = StrEnum("AgentType", [(t.name.lower(), t.name.lower()) for t in ObjectType])
 LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])
@@ -38,7 +39,7 @@ class Point(_Strict):
     t: Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S, description="seconds")]
     x: Coordinate
     y: Coordinate
-    heading: Annotated[float, Field(ge=-100.0, le=100.0)] | None = Field(
+    heading: Annotated[float, Field(ge=-MAX_HEADING, le=MAX_HEADING)] | None = Field(
         None, description="radians CCW from +x; derived from the motion when absent"
     )
     vx: Speed | None = Field(None, description="m/s, world frame; with vy, or neither")
