@@ -40,6 +40,10 @@ class Server(uvicorn.Server):
                 port=port,
                 log_level=log_level,
                 timeout_graceful_shutdown=int(GRACE_S),
+                # the C parser, not h11 (docs/performance.md); the standard event loop, which
+                # grpc.aio is tested on, whether or not uvloop happens to be installed
+                http="httptools",
+                loop="asyncio",
             )
         )
         self.core = app.state.core
