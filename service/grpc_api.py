@@ -39,7 +39,7 @@ from service.errors import (
     from_pydantic,
 )
 from service.limits import TenantLimits
-from service.parse import ParsedRequest, parse_body
+from service.parse import ParsedRequest, parse_body, parse_plain
 from service.results import AgentModes, CompareResult, PredictResult
 from service.schemas import ABReport, MapIn, MapInfo, ModelsResponse, Skipped
 from service.settings import ROUTES, Settings
@@ -92,6 +92,12 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
         body["map_id"] = message.map_id
     if errors:
         raise RequestError(errors)
+    # the points go to the columnar reader as tuples, never as one dict each
+    parsed = parse_plain(body, [_rows(a.history) for a in message.agents])
+    if parsed is not None:
+        return parsed
+    for agent, a in zip(body["agents"], message.agents, strict=True):
+        agent["history"] = [_point(p) for p in a.history]  # for the schema to judge
     try:
         return parse_body(body)
     except RequestError as e:
@@ -110,10 +116,24 @@ def map_in(message: pb.Map) -> MapIn:
 
 
 def _agent(a: pb.Agent) -> dict[str, Any]:
-    agent: dict[str, Any] = {"id": a.id, "type": a.type, "history": [_point(p) for p in a.history]}
+    agent: dict[str, Any] = {"id": a.id, "type": a.type}
     if a.HasField("predict"):
         agent["predict"] = a.predict
     return agent
+
+
+def _rows(history: Sequence[pb.Point]) -> list[tuple]:
+    return [
+        (
+            p.t,
+            p.x,
+            p.y,
+            p.heading if p.HasField("heading") else None,
+            p.vx if p.HasField("vx") else None,
+            p.vy if p.HasField("vy") else None,
+        )
+        for p in history
+    ]
 
 
 def _point(p: pb.Point) -> dict[str, float]:

@@ -122,16 +122,20 @@ class _NotPlain(Exception):
     """The body is not of the plain shape: the schema decides."""
 
 
-def parse_plain(body: Any) -> ParsedRequest | None:
-    """The columnar reader: the parsed request when ``body`` has the plain shape, else None."""
+def parse_plain(body: Any, rows: list[list[tuple]] | None = None) -> ParsedRequest | None:
+    """The columnar reader: the parsed request when ``body`` has the plain shape, else None.
+
+    ``rows``: each agent's points as ``(t, x, y, heading, vx, vy)`` tuples, None where not
+    given, from a transport that holds points in its own form (gRPC); the agents of ``body``
+    then carry no history."""
     try:
-        return _plain(body)
+        return _plain(body, rows)
     # whatever the plain reader trips on, the schema judges (and words the error)
     except (_NotPlain, KeyError, TypeError, ValueError, OverflowError):
         return None
 
 
-def _plain(body: Any) -> ParsedRequest:
+def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
     if type(body) is not dict or not body.keys() <= REQUEST_KEYS:
         raise _NotPlain
     model = body.get("model")
@@ -156,7 +160,10 @@ def _plain(body: Any) -> ParsedRequest:
     if type(agents) is not list or not agents:
         raise _NotPlain
     heads = [_agent(a) for a in agents]
-    rows = [_rows(a.get("history", [])) for a in agents]
+    if rows is None:
+        rows = [_rows(a.get("history", [])) for a in agents]
+    elif len(rows) != len(agents) or any("history" in a for a in agents):
+        raise _NotPlain
     points = np.split(_check(rows), np.cumsum([len(r) for r in rows[:-1]]))
     return ParsedRequest(
         agents=[
