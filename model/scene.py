@@ -357,15 +357,13 @@ def history_lengths(valid_history: np.ndarray) -> np.ndarray:
 
 def _pack_polylines(lines: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
     arrays = [
-        np.zeros((0, 2), np.float32)
-        if line is None
-        else np.asarray(line, np.float32).reshape(-1, 2)
-        for line in lines
+        None if line is None else np.asarray(line, np.float32).reshape(-1, 2) for line in lines
     ]
     offsets = np.zeros(len(arrays) + 1, np.int64)
-    np.cumsum([len(a) for a in arrays], out=offsets[1:])
-    points = np.concatenate(arrays) if arrays else np.zeros((0, 2), np.float32)
-    return points.astype(np.float32), offsets
+    np.cumsum([0 if a is None else len(a) for a in arrays], out=offsets[1:])
+    given = [a for a in arrays if a is not None]  # an unknown line is an empty slice
+    points = np.concatenate(given) if given else np.zeros((0, 2), np.float32)
+    return points.astype(np.float32, copy=False), offsets
 
 
 def _pack_links(links: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 
@@ -59,20 +60,28 @@ def lane_graph(map_in: MapIn) -> LaneGraph:
     def links(ids: list[str]) -> list[int]:
         return [index[i] for i in ids if i in index]
 
-    def line(points: list[tuple[float, float]] | None) -> np.ndarray | None:
-        return None if points is None else np.asarray(points, np.float64).reshape(-1, 2)
-
     lanes = map_in.lanes
     return LaneGraph.from_lists(
         ids=[lane.id for lane in lanes],
-        centerlines=[line(lane.centerline) for lane in lanes],
-        left_boundaries=[line(lane.left_boundary) for lane in lanes],
-        right_boundaries=[line(lane.right_boundary) for lane in lanes],
+        centerlines=_polylines([lane.centerline for lane in lanes]),
+        left_boundaries=_polylines([lane.left_boundary for lane in lanes]),
+        right_boundaries=_polylines([lane.right_boundary for lane in lanes]),
         is_intersection=[lane.is_intersection for lane in lanes],
         lane_type=[int(LaneType[lane.type.upper()]) for lane in lanes],
         successors=[links(lane.successors) for lane in lanes],
         predecessors=[links(lane.predecessors) for lane in lanes],
     )
+
+
+def _polylines(lines: list[list[tuple[float, float]] | None]) -> list[np.ndarray | None]:
+    """Per lane an (n, 2) float32 view of one array built in one call: an inline map is
+    read on every request, and one conversion per lane was most of its cost."""
+    given = [line for line in lines if line is not None]
+    if not given:
+        return [None] * len(lines)
+    flat = np.array(list(chain.from_iterable(given)), np.float32).reshape(-1, 2)
+    views = iter(np.split(flat, np.cumsum([len(line) for line in given[:-1]])))
+    return [None if line is None else next(views) for line in lines]
 
 
 def bound_lanes(graph: LaneGraph, positions: np.ndarray, margin_m: float) -> LaneGraph:
