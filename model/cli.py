@@ -100,6 +100,13 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="scenes per step (per process under torchrun); override the preset",
     )
+    train.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],  # model.train.DEVICES; torch loads lazily
+        default="auto",
+        help="auto (default): a CUDA GPU when torch sees one, else the CPU; under torchrun "
+        "each process takes cuda:LOCAL_RANK (NCCL) or the CPU (gloo)",
+    )
     train.set_defaults(handler=_train)
 
     ev = commands.add_parser("eval", help="accuracy against observation length, docs/results.md")
@@ -157,7 +164,7 @@ def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from model.checkpoint import shipped_checkpoint
-    from model.train import preset, train
+    from model.train import DeviceError, preset, train
 
     config = preset(args.stage, args.preset)
     if args.epochs is not None:
@@ -184,15 +191,19 @@ def _train(args: argparse.Namespace) -> int:
         if sys.argv[0].endswith("pop")
         else (f"pop train {args.stage} --preset {args.preset}")
     )
-    manifest = train(
-        config,
-        args.data_dir or default_data_dir(),
-        run_dir,
-        out,
-        command,
-        teacher_path=teacher,
-        init_path=init,
-    )
+    try:
+        manifest = train(
+            config,
+            args.data_dir or default_data_dir(),
+            run_dir,
+            out,
+            command,
+            teacher_path=teacher,
+            init_path=init,
+            device=args.device,
+        )
+    except DeviceError as e:  # a usage error, not a crash: the message, no traceback
+        raise SystemExit(f"pop train: {e}") from None
     t = manifest["training"]
     print(
         f"{args.stage}: {manifest['parameters']} parameters, {t['steps']} steps, "

@@ -9,13 +9,19 @@ each epoch end, ``metrics.jsonl``), so an interrupted run continues where it sto
 same command is given again. The final weights are exported as a checkpoint with its
 manifest (``model/checkpoints/<stage>.pt`` for the shipped preset).
 
+The loop runs on the CPU or on a CUDA GPU (``--device auto|cpu|cuda``; auto takes the GPU
+when there is one). Only the model, the teacher and each step's batch live on the device:
+features are built on the CPU, and ``state.pt`` and the exported checkpoint hold CPU tensors
+(and are read with ``map_location="cpu"``), so a GPU-trained checkpoint serves on the CPU
+service unchanged and a run can resume on another kind of device.
+
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the same command trains data-parallel with
-DistributedDataParallel over gloo (this loop runs on the CPU): each step's global batch is
-``batch_size × world size`` consecutive scenes of the shuffled plan, rank r takes the r-th
-``batch_size`` of them, gradients are averaged across ranks, and rank 0 alone writes the
-state, the metrics and the checkpoint; every rank resumes from the same ``state.pt`` (a
-shared run directory), which must come from the same world size. Without ``torchrun`` the
-loop is the single-process one, unchanged.
+DistributedDataParallel, over gloo on the CPU and NCCL on GPUs (rank r of a machine uses
+``cuda:LOCAL_RANK``): each step's global batch is ``batch_size × world size`` consecutive
+scenes of the shuffled plan, rank r takes the r-th ``batch_size`` of them, gradients are
+averaged across ranks, and rank 0 alone writes the state, the metrics and the checkpoint;
+every rank resumes from the same ``state.pt`` (a shared run directory), which must come from
+the same world size. Without ``torchrun`` the loop is the single-process one, unchanged.
 
     torchrun --nproc-per-node 2 -m model.cli train hivt --preset tiny --threads 1
 """
@@ -27,8 +33,9 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,6 +45,7 @@ from tqdm import tqdm
 from model.checkpoint import load_checkpoint, save_checkpoint
 from model.data.store import Shard, SplitReader
 from model.features import (
+    Batch,
     FeatureConfig,
     build_features,
     collate,
@@ -55,6 +63,7 @@ from model.observation import MaskConfig, random_observation
 from model.scene import Scene
 
 STAGES = ("hivt", "pop-ssl", "pop")
+DEVICES = ("auto", "cpu", "cuda")
 
 
 @dataclass(frozen=True)
@@ -171,6 +180,29 @@ def prepare_batch(
     return student, collate(teacher_feats) if teacher_view else None
 
 
+def to_device(batch: Batch, device: torch.device) -> Batch:
+    """``batch`` with every tensor on ``device``. For the CPU the tensors are the same
+    objects (``Tensor.to`` returns a tensor already on the device as it is)."""
+    moved = {
+        f.name: getattr(batch, f.name).to(device)
+        for f in fields(batch)
+        if getattr(batch, f.name) is not None
+    }
+    return replace(batch, **moved)
+
+
+def to_cpu(state: Any) -> Any:
+    """A state dict (nested dicts, lists, tuples) with every tensor on the CPU, so that
+    ``state.pt`` does not record the device it was written from."""
+    if isinstance(state, torch.Tensor):
+        return state.detach().cpu()
+    if isinstance(state, dict):
+        return {k: to_cpu(v) for k, v in state.items()}
+    if isinstance(state, list | tuple):
+        return type(state)(to_cpu(v) for v in state)
+    return state
+
+
 def compute_losses(net, batch, config: TrainConfig, teacher=None, teacher_batch=None) -> dict:
     out = net(batch, reconstruct=config.stage == "pop-ssl")
     losses = motion_forecasting_loss(
@@ -197,6 +229,7 @@ def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -
     from model.metrics import MetricAccumulator
 
     net.eval()
+    device = next(net.parameters()).device
     results = {}
     views = {"complete": False, "random": True}
     for view, masked in views.items():
@@ -209,12 +242,12 @@ def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -
             for s in chunk:
                 obs = random_observation(s, mask, rng) if masked else s
                 feats.append(build_features(obs, np.array([s.focal_index]), config.features))
-            batch = collate(feats)
-            out = net(batch)
+            batch = collate(feats)  # on the CPU: the targets are read from it
+            out = net(to_device(batch, device))
             # the agent frame keeps distances, so metrics need no transform back
             acc.add(
-                out.loc[:, 0].numpy(),
-                torch.softmax(out.logits[:, 0], -1).numpy(),
+                out.loc[:, 0].cpu().numpy(),
+                torch.softmax(out.logits[:, 0], -1).cpu().numpy(),
                 batch.future[:, 0].numpy(),
                 batch.future_valid[:, 0].numpy(),
             )
@@ -224,12 +257,42 @@ def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -
     return results
 
 
+class DeviceError(ValueError):
+    """The requested ``--device`` cannot be used here; the message names the flag."""
+
+
+def resolve_device(choice: str, local_rank: int = 0) -> torch.device:
+    """The device of ``--device`` for the process with this ``LOCAL_RANK``: auto is CUDA when
+    torch sees a GPU, else the CPU; CUDA is ``cuda:LOCAL_RANK`` (one GPU per process)."""
+    if choice not in DEVICES:
+        raise DeviceError(f"--device {choice!r}: choose from {', '.join(DEVICES)}")
+    if choice == "auto":
+        choice = "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        # a CPU-only build of torch (torch.version.cuda None) looks the same as no GPU: say which
+        raise DeviceError(
+            f"--device cuda: torch {torch.__version__} sees no CUDA GPU "
+            f"(built with CUDA: {torch.version.cuda or 'no'}); "
+            "use --device cpu, or --device auto to take a GPU only when there is one"
+        )
+    count = torch.cuda.device_count()
+    if local_rank >= count:
+        raise DeviceError(
+            f"--device cuda: LOCAL_RANK {local_rank} needs GPU {local_rank}, this machine "
+            f"has {count}: start at most {count} processes per machine (--nproc-per-node)"
+        )
+    return torch.device("cuda", local_rank)
+
+
 @dataclass(frozen=True)
 class World:
-    """This process's place in a ``torchrun`` job (rank 0 of 1 without one)."""
+    """This process's place in a ``torchrun`` job (rank 0 of 1 without one) and its device."""
 
     rank: int = 0
     size: int = 1
+    device: torch.device = torch.device("cpu")
 
     @property
     def distributed(self) -> bool:
@@ -251,16 +314,24 @@ class World:
         return lo, hi
 
 
-def init_world() -> World:
-    """Join the process group when started by ``torchrun`` (gloo: the loop is on the CPU)."""
+def init_world(device: str = "auto") -> World:
+    """Pick this process's device and, when started by ``torchrun``, join the process group:
+    NCCL between GPUs, gloo between CPU processes."""
+    resolved = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
+    if resolved.type == "cuda":
+        # before any CUDA work, so that NCCL and every implicit allocation use this rank's GPU
+        torch.cuda.set_device(resolved)
     size = int(os.environ.get("WORLD_SIZE", "1"))
     if size <= 1:
-        return World()
+        return World(device=resolved)
     import torch.distributed as dist
 
     if not dist.is_initialized():
-        dist.init_process_group(backend="gloo")
-    return World(rank=dist.get_rank(), size=dist.get_world_size())
+        if resolved.type == "cuda":
+            dist.init_process_group(backend="nccl", device_id=resolved)
+        else:
+            dist.init_process_group(backend="gloo")
+    return World(rank=dist.get_rank(), size=dist.get_world_size(), device=resolved)
 
 
 def dataset_fingerprint(data_dir: Path, split: str) -> str:
@@ -276,9 +347,13 @@ def train(
     teacher_path: Path | None = None,
     init_path: Path | None = None,
     progress: bool = True,
+    device: str = "auto",
 ) -> dict:
-    """Run (or resume) one stage and export its checkpoint; returns the manifest."""
-    world = init_world()
+    """Run (or resume) one stage and export its checkpoint; returns the manifest.
+
+    ``device`` is ``--device`` (auto, cpu or cuda); it is not part of the configuration, so
+    a run started on one kind of device resumes on another."""
+    world = init_world(device)
     try:
         return _train(
             config,
@@ -328,10 +403,14 @@ def _train(
             )
         init = load_checkpoint(init_path)
         net.load_state_dict(init.network.state_dict())
-        teacher = load_checkpoint(teacher_path).network
+        # checkpoints load on the CPU; the teacher runs beside the student, on its device
+        teacher = load_checkpoint(teacher_path).network.to(world.device)
         teacher.eval()  # no dropout in the teacher
         for p in teacher.parameters():
             p.requires_grad_(False)
+    # initialised on the CPU (the same weights for a seed on any device), then moved before
+    # the optimiser is built, so that its state is created on the device too
+    net.to(world.device)
     net.train()
     opt = torch.optim.AdamW(param_groups(net, config.weight_decay), lr=config.lr)
     global_batch = config.batch_size * world.size
@@ -367,15 +446,17 @@ def _train(
         from torch.nn.parallel import DistributedDataParallel
 
         # the heads a stage does not train (reconstruction in hivt/pop) get no gradient
-        model = DistributedDataParallel(net, find_unused_parameters=True)
+        device_ids = [world.device.index] if world.device.type == "cuda" else None
+        model = DistributedDataParallel(net, device_ids=device_ids, find_unused_parameters=True)
 
     def save_state() -> None:
         if not world.writer:
             return
         state = {
             "config": json.loads(json.dumps(config.to_dict())),
-            "model": net.state_dict(),
-            "optimizer": opt.state_dict(),
+            # CPU tensors: the file resumes on any device (the CPU's are not copied)
+            "model": to_cpu(net.state_dict()),
+            "optimizer": to_cpu(opt.state_dict()),
             "scheduler": sched.state_dict(),
             "step": step,
             "elapsed": elapsed,
@@ -408,6 +489,9 @@ def _train(
             seed = [config.seed, epoch, i] + ([world.rank] if world.distributed else [])
             rng = np.random.default_rng(seed)
             batch, teacher_batch = prepare_batch(scenes, config, rng, teacher is not None)
+            batch = to_device(batch, world.device)
+            if teacher_batch is not None:
+                teacher_batch = to_device(teacher_batch, world.device)
             losses = compute_losses(model, batch, config, teacher, teacher_batch)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
@@ -467,6 +551,8 @@ def _train(
         },
         "metrics": {"val": last_val},
     }
+    if world.device.type != "cpu":  # like "processes": only what differs from the default
+        manifest["training"]["device"] = f"cuda ({torch.cuda.get_device_name(world.device)})"
     if world.distributed:
         manifest["training"]["processes"] = world.size
         manifest["training"]["batch_per_process"] = config.batch_size
