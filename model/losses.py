@@ -46,7 +46,7 @@ def laplace_wta(
     dist = torch.linalg.vector_norm(loc - target.unsqueeze(1), dim=-1)  # (N, K, T)
     ade = (dist * m.unsqueeze(1)).sum(-1) / steps.unsqueeze(1)  # (N, K)
     best = ade.argmin(dim=1)
-    idx = torch.arange(len(best))
+    idx = torch.arange(len(best), device=best.device)
     b_loc, b_scale = loc[idx, best], scale[idx, best]  # (N, T, 2)
     # scales are > 1e-3 by construction (ELU + 1 + 1e-3), so the log is always finite
     nll = torch.log(2 * b_scale) + (target - b_loc).abs() / b_scale

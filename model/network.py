@@ -278,7 +278,9 @@ class TrajectoryNetwork(nn.Module):
         tokens = torch.where(patch_valid.unsqueeze(-1), x, tokens)
 
         seq = torch.cat([tokens, self.cls_token.expand(b, a, 1, -1)], dim=2) + self.time_embed
-        pad = torch.cat([~patch_valid, torch.zeros(b, a, 1, dtype=torch.bool)], dim=2)
+        pad = torch.cat(
+            [~patch_valid, torch.zeros(b, a, 1, dtype=torch.bool, device=valid.device)], dim=2
+        )
         # padded agents have no visible patch; let their rows attend to the CLS token only
         out = self.temporal(seq.view(b * a, n + 1, -1), src_key_padding_mask=pad.view(b * a, -1))
         return self.temporal_norm(out[:, -1].view(b, a, -1))

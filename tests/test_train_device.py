@@ -96,13 +96,6 @@ def test_a_batch_moves_whole_and_stays_the_same_on_the_cpu() -> None:
     assert batch.recon_target is not None and teacher_batch.recon_target is None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RuntimeError,
-    reason="model/network.py encode_agents builds its padding mask with torch.zeros(b, a, 1, "
-    "dtype=torch.bool) on the CPU whatever the batch's device, so a CUDA forward fails in "
-    "torch.cat; the fix is device=valid.device (network.py is outside this change)",
-)
 def test_the_forward_pass_creates_nothing_off_the_batch_device() -> None:
     from model.network import TrajectoryNetwork
 
