@@ -34,7 +34,7 @@ from service.resample import (
     VX,
     VY,
     T,
-    complete_track,
+    complete_tracks,
     history_times,
     keep_window,
     resample_tracks,
@@ -171,6 +171,7 @@ class PredictionCore:
             )
         errors: list[FieldError] = []
         seen: dict[str, int] = {}
+        history_errors = self._history_errors(request)
         for i, agent in enumerate(request.agents):
             where = f"agents[{i}]"
             if agent.id in seen:
@@ -180,7 +181,7 @@ class PredictionCore:
                     )
                 )
             seen.setdefault(agent.id, i)
-            errors += self._history_errors(request, i)
+            errors += history_errors.get(i, [])
         if request.map is not None and request.map_id is not None:
             errors.append(FieldError("map_id", "give either map or map_id, not both"))
         if request.map is not None:
@@ -198,34 +199,55 @@ class PredictionCore:
             for agent in request.agents
         ]
 
-    def _history_errors(self, request: ParsedRequest, i: int) -> list[FieldError]:
-        """The history's errors in point order (per point: velocity, then time), found in
-        whole-array passes."""
-        points = request.agents[i].points
-        where = f"agents[{i}].history"
-        if len(points) > self.settings.max_points:
-            return [
-                FieldError(where, f"at most {self.settings.max_points} points, got {len(points)}")
-            ]
-        if not len(points) and request.session_id is None:
-            return [FieldError(where, "needs at least one point without a session_id")]
-        found: list[tuple[int, int, FieldError]] = []
+    def _history_errors(self, request: ParsedRequest) -> dict[int, list[FieldError]]:
+        """Per agent with any, its history's errors in point order (per point: velocity, then
+        time), found in a few passes over every agent's points at once."""
+        max_points = self.settings.max_points
+        out: dict[int, list[FieldError]] = {}
+        for i, agent in enumerate(request.agents):
+            n = len(agent.points)
+            if n > max_points:
+                out[i] = [
+                    FieldError(f"agents[{i}].history", f"at most {max_points} points, got {n}")
+                ]
+            elif not n and request.session_id is None:
+                message = "needs at least one point without a session_id"
+                out[i] = [FieldError(f"agents[{i}].history", message)]
+        points = np.concatenate([a.points for a in request.agents])
+        lengths = [len(a.points) for a in request.agents]
+        agent_of = np.repeat(np.arange(len(lengths)), lengths)
+        t = points[:, T]
         no_vx, no_vy = np.isnan(points[:, VX]), np.isnan(points[:, VY])
-        for j in np.flatnonzero(no_vx != no_vy).tolist():
-            missing = "vy" if no_vy[j] else "vx"
-            found.append((j, 0, FieldError(f"{where}[{j}].{missing}", "give vx and vy together")))
-        t = points[:, T].tolist()
-        for j in (np.flatnonzero(np.diff(points[:, T]) <= TIME_TOL_S) + 1).tolist():
-            message = (
-                f"{t[j]} is not after the previous point's t {t[j - 1]} "
-                f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)"
-            )
-            found.append((j, 1, FieldError(f"{where}[{j}].t", message)))
+        found = [(g, 0) for g in np.flatnonzero(no_vx != no_vy).tolist()]
+        not_after = (np.diff(t) <= TIME_TOL_S) & (agent_of[1:] == agent_of[:-1])
+        found += [(g, 1) for g in (np.flatnonzero(not_after) + 1).tolist()]
         if request.timestamp is not None:
-            for j in np.flatnonzero(points[:, T] > request.timestamp + TIME_TOL_S).tolist():
-                message = f"{t[j]} is after timestamp {request.timestamp}"
-                found.append((j, 2, FieldError(f"{where}[{j}].t", message)))
-        return [error for *_, error in sorted(found, key=lambda f: f[:2])]
+            found += [(g, 2) for g in np.flatnonzero(t > request.timestamp + TIME_TOL_S).tolist()]
+        if not found:
+            return out
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).tolist()
+        for g, kind in sorted(found):  # global index order is agent, then point order
+            i = int(agent_of[g])
+            if i in out and out[i][0].field == f"agents[{i}].history":
+                continue  # a history refused whole reports only that
+            j = g - starts[i]
+            where = f"agents[{i}].history[{j}]"
+            if kind == 0:
+                error = FieldError(
+                    f"{where}.{'vy' if no_vy[g] else 'vx'}", "give vx and vy together"
+                )
+            elif kind == 1:
+                error = FieldError(
+                    f"{where}.t",
+                    f"{float(t[g])} is not after the previous point's t {float(t[g - 1])} "
+                    f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)",
+                )
+            else:
+                error = FieldError(
+                    f"{where}.t", f"{float(t[g])} is after timestamp {request.timestamp}"
+                )
+            out.setdefault(i, []).append(error)
+        return out
 
     # -- cache -----------------------------------------------------------------------------
 
@@ -382,11 +404,8 @@ class PredictionCore:
         agents.ids = list(ids)
         completed: dict[str, np.ndarray] = {}
         if now is not None:
-            for agent_id in ids:
-                points = tracks[agent_id].points
-                completed[agent_id] = complete_track(
-                    points[points[:, T] <= now + TIME_TOL_S], s.max_gap_s
-                )
+            until_now = [tracks[a].points[tracks[a].points[:, T] <= now + TIME_TOL_S] for a in ids]
+            completed = dict(zip(ids, complete_tracks(until_now, s.max_gap_s), strict=True))
             grid = resample_tracks(
                 [completed[a] for a in ids], history_times(now), s.max_gap_s, s.max_staleness_s
             )

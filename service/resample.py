@@ -88,17 +88,30 @@ def merge_tracks(old: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, int]:
 
 def complete_track(track: np.ndarray, max_gap_s: float) -> np.ndarray:
     """A copy with every missing heading and velocity derived from the positions."""
-    out = track.copy()
+    return complete_tracks([track], max_gap_s)[0]
+
+
+def complete_tracks(tracks: Sequence[np.ndarray], max_gap_s: float) -> list[np.ndarray]:
+    """:func:`complete_track` of each track, in passes over all their points at once: the
+    tracks are laid end to end, and neither a neighbour for a velocity nor a heading to
+    carry over is taken across the seam between two tracks."""
+    lengths = [len(track) for track in tracks]
+    if not any(lengths):
+        return [track.copy() for track in tracks]
+    out = np.concatenate(tracks)
     n = len(out)
-    if n == 0:
-        return out
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    first = np.zeros(n, bool)
+    first[starts[np.asarray(lengths) > 0]] = True
+    last = np.roll(first, -1)  # the point before each track's first is its track's last
+    last[-1] = True
     t, pos = out[:, T], out[:, X : Y + 1]
     missing_v = np.isnan(out[:, VX : VY + 1]).any(axis=1)
     if missing_v.any():
         j = np.arange(n)
-        gap = np.diff(t)
-        prev_ok = np.concatenate([[False], gap <= max_gap_s])
-        next_ok = np.concatenate([gap <= max_gap_s, [False]])
+        close = np.diff(t) <= max_gap_s
+        prev_ok = np.concatenate([[False], close]) & ~first
+        next_ok = np.concatenate([close, [False]]) & ~last
         lo = np.where(prev_ok, j - 1, j)
         hi = np.where(next_ok, j + 1, j)
         dt = t[hi] - t[lo]
@@ -114,13 +127,18 @@ def complete_track(track: np.ndarray, max_gap_s: float) -> np.ndarray:
         known = ~np.isnan(heading)
         if known.any() and not known.all():
             idx = np.arange(n)
+            start = np.maximum.accumulate(np.where(first, idx, 0))  # each point's track start
+            end = np.minimum.accumulate(np.where(last, idx, n - 1)[::-1])[::-1]
             last_known = np.maximum.accumulate(np.where(known, idx, -1))
             next_known = np.minimum.accumulate(np.where(known, idx, n)[::-1])[::-1]
-            fill = np.where(last_known >= 0, last_known, next_known)
-            heading[:] = heading[fill]
+            fill = np.where(
+                last_known >= start, last_known, np.where(next_known <= end, next_known, -1)
+            )
+            has = fill >= 0
+            heading[has] = heading[fill[has]]
         heading[np.isnan(heading)] = 0.0
     out[:, HEADING] = wrap_angle(heading)
-    return out
+    return np.split(out, np.cumsum(lengths)[:-1])
 
 
 def resample(

@@ -25,7 +25,13 @@ from scenes import request as standard_request  # noqa: E402
 
 from service.errors import ServiceError, from_pydantic  # noqa: E402
 from service.parse import ParsedRequest, from_schema, parse_body, parse_json, parse_plain  # noqa: E402
-from service.resample import complete_track, history_times, resample, resample_tracks  # noqa: E402
+from service.resample import (  # noqa: E402
+    complete_track,
+    complete_tracks,
+    history_times,
+    resample,
+    resample_tracks,
+)
 from service.results import AgentModes, PredictResult  # noqa: E402
 from service.schemas import PredictRequest, PredictResponse, Skipped  # noqa: E402
 
@@ -188,6 +194,25 @@ def test_batched_resampling_keeps_every_track_to_itself() -> None:
     assert valid_steps > 1000  # the tracks do reach the window, so values were compared
 
 
+def test_batched_completion_keeps_every_track_to_itself() -> None:
+    """Missing velocities and headings are derived per track, never from a neighbour in the
+    track laid before or after it (empty tracks and lone points among them)."""
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        tracks = []
+        for _ in range(int(rng.integers(1, 7))):
+            n = int(rng.choice([0, 1, 2, 5, 20]))
+            points = np.full((n, 6), np.nan)
+            points[:, 0] = np.sort(rng.uniform(0, 6, n))
+            points[:, 1:3] = rng.normal(0, 5, (n, 2))
+            points[rng.random(n) < 0.3, 3] = rng.normal()
+            with_v = rng.random(n) < 0.4
+            points[with_v, 4:6] = rng.normal(0, 2, (int(with_v.sum()), 2))
+            tracks.append(points)
+        for track, together in zip(tracks, complete_tracks(tracks, 0.5), strict=True):
+            np.testing.assert_array_equal(together, complete_track(track.copy(), 0.5))
+
+
 def test_the_json_answer_is_the_documented_schema() -> None:
     rng = np.random.default_rng(0)
     traj, prob = rng.normal(0, 50, (3, 6, 60, 2)), rng.dirichlet(np.ones(6), 3)
@@ -206,10 +231,51 @@ def test_the_json_answer_is_the_documented_schema() -> None:
     assert set(value) == set(PredictResponse.model_fields)
     answer = PredictResponse.model_validate_json(raw)
     assert set(value["predictions"][0]) == set(type(answer.predictions[0]).model_fields)
-    assert set(value["predictions"][0]["modes"][0]) == set(
-        answer.predictions[0].modes[0].model_fields
-    )
+    mode = answer.predictions[0].modes[0]
+    assert set(value["predictions"][0]["modes"][0]) == set(type(mode).model_fields)
     got = np.array([[m.trajectory for m in p.modes] for p in answer.predictions])
     np.testing.assert_array_equal(got, np.round(traj, 4))
     assert [p.history_steps for p in answer.predictions] == [50, 3, 1]
     assert answer.skipped[0].agent_id == "d"
+
+
+def test_history_errors_in_order_and_never_across_agents() -> None:
+    from service.app import create_app
+    from service.settings import Settings
+
+    core = create_app(Settings(max_points=4)).state.core
+
+    def agent(name: str, points: list[dict]) -> dict:
+        return {"id": name, "type": "vehicle", "history": points}
+
+    body = {
+        "timestamp": 1.0,
+        "agents": [
+            agent("a", [{"t": 0.5, "x": 0, "y": 0}, {"t": 0.9, "x": 0, "y": 0, "vx": 1.0}]),
+            # starts before "a" ends: no error, the agents' points are not one sequence
+            agent(
+                "b",
+                [
+                    {"t": 0.1, "x": 0, "y": 0},
+                    {"t": 0.1, "x": 1, "y": 0},
+                    {"t": 1.5, "x": 2, "y": 0, "vy": 0.0},
+                ],
+            ),  # fmt: skip
+            agent("a", [{"t": 0.0, "x": 0, "y": 0}]),
+            agent("c", [{"t": 0.1 * i, "x": 0, "y": 0} for i in range(5)]),
+        ],
+    }
+    with pytest.raises(ServiceError) as e:
+        core.validate(parse_body(body))
+    assert _errors(e.value) == [
+        ("agents[0].history[1].vy", "give vx and vy together"),
+        (
+            "agents[1].history[1].t",
+            "0.1 is not after the previous point's t 0.1 "
+            "(t must increase strictly, by more than 1 ms)",
+        ),
+        ("agents[1].history[2].vx", "give vx and vy together"),
+        ("agents[1].history[2].t", "1.5 is after timestamp 1.0"),
+        ("agents[2].id", "duplicate id 'a' (agents[0])"),
+        ("agents[3].history", "at most 4 points, got 5"),
+    ]
