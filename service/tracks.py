@@ -73,12 +73,18 @@ class MergeResult:
     held_before: bool  # the store contributed: a named agent was held, or context came back
 
 
-class TrackStoreUnavailable(Exception):
-    """The store could not answer in time; ``reason`` labels the metric."""
+class StoreUnavailable(Exception):
+    """A Redis-backed store could not answer in time; ``reason`` labels the metric."""
+
+    what = "store"
 
     def __init__(self, reason: str, detail: str = "") -> None:
         self.reason = reason
-        super().__init__(f"track store unavailable ({reason}){': ' + detail if detail else ''}")
+        super().__init__(f"{self.what} unavailable ({reason}){': ' + detail if detail else ''}")
+
+
+class TrackStoreUnavailable(StoreUnavailable):
+    what = "track store"
 
 
 class TrackStore(Protocol):
@@ -261,13 +267,87 @@ return out
 """
 
 
-class RedisTrackStore:
-    """Redis backend: one round trip per request, per-call timeout, and a short back-off.
+class RedisScripts:
+    """A Redis client for Lua scripts that fails fast: per-call timeout, no client retries,
+    and a short back-off. Shared by the track store and the A/B scoreboard.
 
-    After a failure the store answers "unavailable" at once for ``retry_s`` instead of
-    making every request wait for a dead or stalled server; then it tries again, and
-    redis-py reconnects by itself.
+    After a failure every call raises ``unavailable`` at once for ``retry_s`` instead of
+    making each caller wait for a dead or stalled server; then it tries again, and redis-py
+    reconnects by itself. With ``cluster`` the client is redis-py's cluster client: it
+    discovers the nodes from the URL's node and sends each call to the node that owns its
+    keys' slot (every call here keeps its keys in one slot).
     """
+
+    def __init__(
+        self,
+        url: str,
+        timeout_s: float,
+        retry_s: float,
+        cluster: bool = False,
+        unavailable: type[StoreUnavailable] = StoreUnavailable,
+    ) -> None:
+        from redis.asyncio.retry import Retry
+        from redis.backoff import NoBackoff
+
+        self.timeout_s = timeout_s
+        self.retry_s = retry_s
+        self.unavailable = unavailable
+        # no client-side retries: the caller answers without Redis instead
+        options: dict[str, Any] = {
+            "socket_timeout": timeout_s,
+            "socket_connect_timeout": timeout_s,
+            "retry": Retry(NoBackoff(), 0),
+            "decode_responses": True,
+        }
+        if cluster:
+            from redis.asyncio.cluster import RedisCluster
+            from redis.exceptions import RedisClusterException
+
+            try:  # connects lazily, like the plain client: a cluster down at start only degrades
+                self.client: Any = RedisCluster.from_url(url, **options)
+            except RedisClusterException as e:  # e.g. a database other than 0
+                raise ValueError(str(e)) from e
+        else:
+            from redis.asyncio import Redis
+
+            self.client = Redis.from_url(url, **options)
+        self._retry_at = 0.0
+
+    def script(self, lua: str) -> Callable[..., Awaitable[Any]]:
+        return self.client.register_script(lua)
+
+    async def call(self, script: Callable[..., Awaitable[Any]], keys: list[str], args: list) -> Any:
+        from redis.exceptions import ConnectionError as RedisConnectionError
+        from redis.exceptions import RedisError
+        from redis.exceptions import TimeoutError as RedisTimeoutError
+
+        if time.monotonic() < self._retry_at:
+            raise self.unavailable("backoff", "waiting before reconnecting")
+        try:
+            return await asyncio.wait_for(script(keys=keys, args=args), self.timeout_s)
+        except (TimeoutError, RedisTimeoutError) as e:
+            reason, error = "timeout", e
+        except (RedisConnectionError, OSError) as e:
+            reason, error = "connection", e
+        except RedisError as e:  # the cluster client's errors are RedisErrors too
+            reason, error = "error", e
+        self._retry_at = time.monotonic() + self.retry_s
+        log.warning("%s %s: %s", self.unavailable.what, reason, error)
+        raise self.unavailable(reason, str(error)) from error
+
+    async def ping(self) -> bool:
+        try:
+            return bool(await asyncio.wait_for(self.client.ping(), self.timeout_s))
+        except Exception:
+            return False
+
+    async def close(self) -> None:
+        await self.client.aclose()
+
+
+class RedisTrackStore:
+    """Redis backend: one round trip per request, per-call timeout, and a short back-off
+    (:class:`RedisScripts`); ``cluster`` for a Redis Cluster (``POP_REDIS_CLUSTER``)."""
 
     kind = "redis"
 
@@ -280,28 +360,17 @@ class RedisTrackStore:
         timeout_s: float,
         retry_s: float,
         prefix: str = "pop",
+        cluster: bool = False,
     ) -> None:
-        from redis.asyncio import Redis
-        from redis.asyncio.retry import Retry
-        from redis.backoff import NoBackoff
-
         self.ttl_s = ttl_s
         self.max_gap_s = max_gap_s
         self.max_points = max_points
         self.timeout_s = timeout_s
         self.retry_s = retry_s
         self.prefix = prefix
-        # no client-side retries: the request is answered without the cache instead
-        self._redis = Redis.from_url(
-            url,
-            socket_timeout=timeout_s,
-            socket_connect_timeout=timeout_s,
-            retry=Retry(NoBackoff(), 0),
-            decode_responses=True,
-        )
-        self._merge = self._redis.register_script(MERGE_LUA)
-        self._read = self._redis.register_script(SESSION_LUA)
-        self._retry_at = 0.0
+        self._redis = RedisScripts(url, timeout_s, retry_s, cluster, TrackStoreUnavailable)
+        self._merge = self._redis.script(MERGE_LUA)
+        self._read = self._redis.script(SESSION_LUA)
 
     def keys(self, tenant: str, session: str) -> tuple[str, str]:
         """(index key, track key prefix) of a session."""
@@ -327,7 +396,7 @@ class RedisTrackStore:
             args += [field, int(update.object_type), len(update.points)]
             for row in update.points:
                 args += [repr(float(row[T])), encode_point(row)]
-        held, named, context = await self._call(self._merge, keys, args)
+        held, named, context = await self._redis.call(self._merge, keys, args)
         tracks = {
             u.agent_id: StoredTrack(u.object_type, decode_points(p))
             for u, p in zip(updates, named, strict=True)
@@ -340,41 +409,17 @@ class RedisTrackStore:
 
     async def session(self, tenant: str, session: str) -> dict[str, StoredTrack]:
         index, track_prefix = self.keys(tenant, session)
-        flat = await self._call(self._read, [index], [track_prefix])
+        flat = await self._redis.call(self._read, [index], [track_prefix])
         return {
             unquote(flat[i]): StoredTrack(int(flat[i + 1]), decode_points(flat[i + 2]))
             for i in range(0, len(flat), 3)
         }
 
     async def ping(self) -> bool:
-        try:
-            return bool(await asyncio.wait_for(self._redis.ping(), self.timeout_s))
-        except Exception:
-            return False
+        return await self._redis.ping()
 
     async def close(self) -> None:
-        await self._redis.aclose()
-
-    async def _call(
-        self, script: Callable[..., Awaitable[Any]], keys: list[str], args: list
-    ) -> Any:
-        from redis.exceptions import ConnectionError as RedisConnectionError
-        from redis.exceptions import RedisError
-        from redis.exceptions import TimeoutError as RedisTimeoutError
-
-        if time.monotonic() < self._retry_at:
-            raise TrackStoreUnavailable("backoff", "waiting before reconnecting")
-        try:
-            return await asyncio.wait_for(script(keys=keys, args=args), self.timeout_s)
-        except (TimeoutError, RedisTimeoutError) as e:
-            reason, error = "timeout", e
-        except (RedisConnectionError, OSError) as e:
-            reason, error = "connection", e
-        except RedisError as e:
-            reason, error = "error", e
-        self._retry_at = time.monotonic() + self.retry_s
-        log.warning("track store %s: %s", reason, error)
-        raise TrackStoreUnavailable(reason, str(error)) from error
+        await self._redis.close()
 
 
 def encode_point(row: np.ndarray) -> str:
