@@ -1,4 +1,4 @@
-"""A/B routing and online scoring.
+"""A/B routing and online scoring, shared across replicas through Redis.
 
 Routing: weighted, sticky per session (the session's hash picks the arm, so every request
 of a session meets the same model and a weight change only moves the sessions at the
@@ -10,30 +10,86 @@ resampling as the request core, without extrapolation), and once the session's t
 passed the end of the prediction's horizon (or the prediction expires or is evicted), it is
 scored on the observed steps with ``model.metrics``: ADE/FDE of the best mode (the AV2
 minADE/minFDE, best by FDE) and of the most likely one. A prediction with no observed
-future step is counted as unscorable. Scores live in this process, per tenant (a tenant's
-report counts only its own requests and predictions); Prometheus sums the histograms across
-replicas and tenants.
+future step is counted as unscorable. A tenant's report counts only its own requests and
+predictions.
+
+Where things live, and why (issue 8: one replica's report covers the fleet; issue 6: the
+hot path costs one Redis round trip per request, the track merge, and no more):
+
+- **Pending predictions stay in the replica that served them.** They are large (K × 60 × 2
+  floats each, 3,840 of them for one 64-agent stream) and their truth comes from the
+  session's tracks, which the replica reads anyway to answer the request: whichever replica
+  serves a session's later frames, the shared tracks fill the pending predictions of the
+  replica that made them when that replica next serves the session. Per session they are
+  stacked arrays (:class:`_Rows`), so a frame fills, scores and records with a few numpy
+  calls per agent instead of a Python object per prediction.
+- **Finished scores, request counts and latencies are tallied locally** (under a lock, no
+  I/O) and published as deltas by a background task every ``flush_s`` (1 s), before every
+  report, and at shutdown: one ``EVALSHA`` per tenant per flush, whatever the request rate.
+  The report publishes this replica's deltas, then reads the shared totals: the fleet's
+  requests, scores and (a bounded window of) latencies, and the sum of every live replica's
+  pending count. Other replicas' last second may be missing from it (eventual consistency
+  within one flush interval).
+- **Each publication is applied once.** A publication carries the replica's sequence number;
+  Redis keeps the last one applied per replica and ignores a retry of it (a timeout may hide
+  a call that ran), so a replica resends the same publication until one call succeeds.
+- **Pending counts are per-replica entries** (server time, sequence, counts), summed only
+  while fresh (``PENDING_TTL_S``): a replica that dies stops counting.
+- **Redis down**: requests never wait for it (nothing on the hot path talks to it); deltas
+  wait locally for the next successful flush (latencies bounded by the window) and the
+  report falls back to this replica's own view, with ``scope: "unavailable"``.
+
+Redis layout, per tenant, ``T`` the URL-quoted tenant and ``{ab:T}`` the cluster hash tag
+(so each call's keys are in one slot), every key expiring ``SHARED_TTL_S`` after the
+tenant's last publication::
+
+    pop:ab:{ab:T}:tot          HASH  "<model>:requests|scored|unscorable" (int),
+                                     "<model>:min_ade|min_fde|top_ade|top_fde" (float sums)
+    pop:ab:{ab:T}:rep          HASH  replica -> "<server ms> <last seq> <model>=<pending>,..."
+    pop:ab:{ab:T}:lat:<model>  LIST  the fleet's newest LATENCY_WINDOW latencies (s)
+
+Without ``REDIS_URL`` the scoreboard is in the process (:class:`MemoryScoreBoard`) and the
+report is that process's, as before. Prometheus still has each replica's histograms.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
+import logging
 import random
 import threading
 import time
+import uuid
 from collections import OrderedDict, deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal, Protocol
+from urllib.parse import quote, unquote
 
 import numpy as np
 
 from model.metrics import agent_metrics
+from model.scene import NUM_FUTURE
 from service.metrics import Metrics
-from service.resample import TIME_TOL_S, T, future_times, resample
+from service.resample import TIME_TOL_S, T, X, Y, future_times
 from service.schemas import ABReport, ArmReport, LatencyMs
+from service.tracks import RedisScripts, StoreUnavailable
 
-LATENCY_WINDOW = 10_000  # latencies kept per arm for the percentiles
+if TYPE_CHECKING:
+    from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+LATENCY_WINDOW = 10_000  # latencies kept per arm (per tenant) for the percentiles
 DEFAULT_TENANT = "default"
+SCORES = ("min_ade", "min_fde", "top_ade", "top_fde")
+COUNTS = ("requests", "scored", "unscorable")
+FLUSH_S = 1.0  # how often a replica publishes its tallies
+PENDING_TTL_S = 10.0  # a replica's pending count is summed this long after its last flush
+SHARED_TTL_S = 7 * 24 * 3600.0  # a tenant's shared totals live this long after its last flush
+Scope = Literal["local", "shared", "unavailable"]
 
 
 class Router:
@@ -55,19 +111,292 @@ class Router:
         ]
 
 
+# -- tallies and scoreboards -----------------------------------------------------------------
+
+
 @dataclass
-class _Pending:
-    session: tuple[str, str]
-    agent_id: str
-    model: str
-    now: float  # session time the prediction was made at
-    end: float  # session time at which the horizon has passed
-    created: float  # clock()
-    times: np.ndarray  # (T,) future grid times
-    trajectories: np.ndarray  # (K, T, 2)
-    probabilities: np.ndarray  # (K,)
-    truth: np.ndarray  # (T, 2)
-    seen: np.ndarray  # (T,) bool
+class Tally:
+    """One arm's additive totals: counts, score sums, the newest latencies (s)."""
+
+    requests: int = 0
+    scored: int = 0
+    unscorable: int = 0
+    sums: dict[str, float] = field(default_factory=lambda: dict.fromkeys(SCORES, 0.0))
+    latencies: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_WINDOW))
+
+    def add(self, other: Tally) -> None:
+        self.requests += other.requests
+        self.scored += other.scored
+        self.unscorable += other.unscorable
+        for name in SCORES:
+            self.sums[name] += other.sums[name]
+        self.latencies.extend(other.latencies)
+
+
+class ScoreBoardUnavailable(StoreUnavailable):
+    what = "A/B scoreboard"
+
+
+class ScoreBoard(Protocol):
+    """Where replicas' tallies meet. ``publish`` applies a replica's publication once (a
+    repeated ``seq`` adds nothing, but still refreshes its pending counts); ``read`` gives a
+    tenant's totals per model and the pending counts summed over the live replicas."""
+
+    kind: str
+
+    async def publish(
+        self,
+        replica: str,
+        seq: int,
+        tenant: str,
+        deltas: Mapping[str, Tally],
+        pending: Mapping[str, int],
+    ) -> None: ...
+
+    async def read(
+        self, tenant: str, models: Sequence[str]
+    ) -> tuple[dict[str, Tally], dict[str, int]]: ...
+
+    async def close(self) -> None: ...
+
+
+class MemoryScoreBoard:
+    """The scoreboard of one process (no ``REDIS_URL``); scorers sharing one instance share
+    their totals, like replicas sharing a Redis."""
+
+    kind = "memory"
+
+    def __init__(
+        self, pending_ttl_s: float = PENDING_TTL_S, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.pending_ttl_s = pending_ttl_s
+        self._clock = clock
+        self._totals: dict[tuple[str, str], Tally] = {}
+        # (tenant, replica) -> (written, last seq applied, pending per model)
+        self._replicas: dict[tuple[str, str], tuple[float, int, dict[str, int]]] = {}
+
+    async def publish(
+        self,
+        replica: str,
+        seq: int,
+        tenant: str,
+        deltas: Mapping[str, Tally],
+        pending: Mapping[str, int],
+    ) -> None:
+        _, last, _ = self._replicas.get((tenant, replica), (0.0, -1, {}))
+        if seq > last:
+            for model, delta in deltas.items():
+                self._totals.setdefault((tenant, model), Tally()).add(delta)
+            last = seq
+        self._replicas[(tenant, replica)] = (self._clock(), last, dict(pending))
+
+    async def read(
+        self, tenant: str, models: Sequence[str]
+    ) -> tuple[dict[str, Tally], dict[str, int]]:
+        totals: dict[str, Tally] = {}
+        for (t, model), tally in self._totals.items():
+            if t == tenant:
+                totals[model] = copy = Tally()
+                copy.add(tally)
+        pending: dict[str, int] = {}
+        now = self._clock()
+        for (t, _), (written, _, counts) in self._replicas.items():
+            if t == tenant and now - written <= self.pending_ttl_s:
+                for model, n in counts.items():
+                    pending[model] = pending.get(model, 0) + n
+        return totals, pending
+
+    async def close(self) -> None:
+        return None
+
+
+PUBLISH_LUA = """
+-- KEYS: the totals hash, the replicas hash, then the latency lists ARGV fills.
+-- ARGV: replica, seq, ttl_ms, window, pending ("<model>=<n>,..."), then the number of
+-- integer fields and their (field, increment) pairs, the same for float fields, then per
+-- latency list the number of values and the values.
+local tot, rep = KEYS[1], KEYS[2]
+local replica, seq = ARGV[1], tonumber(ARGV[2])
+local ttl, window = tonumber(ARGV[3]), tonumber(ARGV[4])
+local clock = redis.call('TIME')
+local now_ms = tonumber(clock[1]) * 1000 + math.floor(tonumber(clock[2]) / 1000)
+local last = -1
+local old = redis.call('HGET', rep, replica)
+if old then last = tonumber(string.match(old, '^%d+ (%-?%d+)')) end
+if seq > last then
+  -- a publication not applied yet (a retry after a timeout that hid a success is not)
+  last = seq
+  local a = 6
+  local n = tonumber(ARGV[a])
+  a = a + 1
+  for i = 1, n do
+    redis.call('HINCRBY', tot, ARGV[a], ARGV[a + 1])
+    a = a + 2
+  end
+  n = tonumber(ARGV[a])
+  a = a + 1
+  for i = 1, n do
+    redis.call('HINCRBYFLOAT', tot, ARGV[a], ARGV[a + 1])
+    a = a + 2
+  end
+  for k = 3, #KEYS do
+    n = tonumber(ARGV[a])
+    a = a + 1
+    -- in chunks: unpack() of thousands of values overflows Lua's C stack
+    for i = a, a + n - 1, 1000 do
+      redis.call('RPUSH', KEYS[k], unpack(ARGV, i, math.min(i + 999, a + n - 1)))
+    end
+    a = a + n
+    redis.call('LTRIM', KEYS[k], -window, -1)
+    redis.call('PEXPIRE', KEYS[k], ttl)
+  end
+  if redis.call('EXISTS', tot) == 1 then redis.call('PEXPIRE', tot, ttl) end
+end
+redis.call('HSET', rep, replica, now_ms .. ' ' .. last .. ' ' .. ARGV[5])
+redis.call('PEXPIRE', rep, ttl)
+return 1
+"""
+
+READ_LUA = """
+-- KEYS: the totals hash, the replicas hash, then the latency lists to read.
+-- ARGV: pending_ttl_ms, ttl_ms. Returns the totals, the lists, and the pending counts of
+-- the replicas that published within pending_ttl_ms; forgets replicas silent past ttl_ms.
+local clock = redis.call('TIME')
+local now_ms = tonumber(clock[1]) * 1000 + math.floor(tonumber(clock[2]) / 1000)
+local pending_ttl, ttl = tonumber(ARGV[1]), tonumber(ARGV[2])
+local pending = {}
+local entries = redis.call('HGETALL', KEYS[2])
+for i = 1, #entries, 2 do
+  local written, counts = string.match(entries[i + 1], '^(%d+) %-?%d+ (.*)$')
+  local age = now_ms - tonumber(written)
+  if age > ttl then
+    redis.call('HDEL', KEYS[2], entries[i])
+  elseif age <= pending_ttl then
+    pending[#pending + 1] = counts
+  end
+end
+local lists = {}
+for k = 3, #KEYS do lists[#lists + 1] = redis.call('LRANGE', KEYS[k], 0, -1) end
+return {redis.call('HGETALL', KEYS[1]), lists, pending}
+"""
+
+
+class RedisScoreBoard:
+    """The fleet's scoreboard in Redis (or a Redis Cluster): one ``EVALSHA`` per publication
+    and per read, each on one tenant's keys (one slot)."""
+
+    kind = "redis"
+
+    def __init__(
+        self,
+        url: str,
+        timeout_s: float,
+        retry_s: float,
+        cluster: bool = False,
+        prefix: str = "pop",
+        pending_ttl_s: float = PENDING_TTL_S,
+        ttl_s: float = SHARED_TTL_S,
+    ) -> None:
+        self.prefix = prefix
+        self.pending_ttl_s = pending_ttl_s
+        self.ttl_s = ttl_s
+        self._redis = RedisScripts(url, timeout_s, retry_s, cluster, ScoreBoardUnavailable)
+        self._publish = self._redis.script(PUBLISH_LUA)
+        self._read = self._redis.script(READ_LUA)
+
+    def keys(self, tenant: str) -> tuple[str, str, str]:
+        """(totals key, replicas key, latency list prefix) of a tenant."""
+        base = f"{self.prefix}:ab:{{ab:{quote(tenant, safe='')}}}"
+        return f"{base}:tot", f"{base}:rep", f"{base}:lat:"
+
+    async def publish(
+        self,
+        replica: str,
+        seq: int,
+        tenant: str,
+        deltas: Mapping[str, Tally],
+        pending: Mapping[str, int],
+    ) -> None:
+        tot, rep, lat = self.keys(tenant)
+        keys = [tot, rep]
+        ints: list[str | int] = []
+        floats: list[str] = []
+        lists: list[str | int] = []
+        for model, delta in deltas.items():
+            m = quote(model, safe="")
+            for name in COUNTS:
+                if value := getattr(delta, name):
+                    ints += [f"{m}:{name}", value]
+            for name in SCORES:
+                if delta.sums[name]:
+                    floats += [f"{m}:{name}", repr(delta.sums[name])]
+            if delta.latencies:
+                keys.append(lat + m)
+                lists += [len(delta.latencies), *map(repr, delta.latencies)]
+        args = [
+            replica,
+            seq,
+            _ms(self.ttl_s),
+            LATENCY_WINDOW,
+            _encode_counts(pending),
+            len(ints) // 2,
+            *ints,
+            len(floats) // 2,
+            *floats,
+            *lists,
+        ]
+        await self._redis.call(self._publish, keys, args)
+
+    async def read(
+        self, tenant: str, models: Sequence[str]
+    ) -> tuple[dict[str, Tally], dict[str, int]]:
+        tot, rep, lat = self.keys(tenant)
+        models = list(models)
+        keys = [tot, rep] + [lat + quote(m, safe="") for m in models]
+        flat, lists, entries = await self._redis.call(
+            self._read, keys, [_ms(self.pending_ttl_s), _ms(self.ttl_s)]
+        )
+        totals: dict[str, Tally] = {}
+        for i in range(0, len(flat), 2):
+            model, _, name = flat[i].rpartition(":")
+            tally = totals.setdefault(unquote(model), Tally())
+            if name in SCORES:
+                tally.sums[name] = float(flat[i + 1])
+            elif name in COUNTS:
+                setattr(tally, name, int(flat[i + 1]))
+        for model, values in zip(models, lists, strict=True):
+            if values:
+                totals.setdefault(model, Tally()).latencies.extend(map(float, values))
+        pending: dict[str, int] = {}
+        for entry in entries:
+            for model, n in _decode_counts(entry).items():
+                pending[model] = pending.get(model, 0) + n
+        return totals, pending
+
+    async def ping(self) -> bool:
+        return await self._redis.ping()
+
+    async def close(self) -> None:
+        await self._redis.close()
+
+
+def _ms(seconds: float) -> int:
+    return max(1, round(seconds * 1000))
+
+
+def _encode_counts(counts: Mapping[str, int]) -> str:
+    return ",".join(f"{quote(m, safe='')}={n}" for m, n in sorted(counts.items()))
+
+
+def _decode_counts(raw: str) -> dict[str, int]:
+    out = {}
+    for part in filter(None, raw.split(",")):
+        model, _, n = part.partition("=")
+        out[unquote(model)] = int(n)
+    return out
+
+
+# -- pending predictions ---------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -81,19 +410,148 @@ class HeldPrediction:
     probabilities: np.ndarray  # (K,)
 
 
+class _Block:
+    """The predictions of one ``record`` call (one frame of a session, one model, one
+    ``num_modes``), stacked: a frame fills, scores and records them with a few numpy calls
+    instead of a Python object per prediction, and they usually finish together (same
+    horizon, same creation time), so finishing drops the block without copying anything."""
+
+    def __init__(
+        self,
+        session: tuple[str, str],
+        model: str,
+        now: float,
+        created: float,
+        agents: np.ndarray,
+        trajectories: np.ndarray,
+        probabilities: np.ndarray,
+    ) -> None:
+        count = len(agents)
+        self.id = -1  # the scorer's key of it
+        self.session = session
+        self.model = model
+        self.now = now
+        self.created = created  # clock()
+        self.times = future_times(now)  # (60,)
+        self.end = float(self.times[-1])
+        self.agents = agents  # (N,) indices into the session's agent ids
+        self.trajectories = trajectories  # (N, K, 60, 2)
+        self.probabilities = probabilities  # (N, K)
+        self.truth = np.zeros((count, NUM_FUTURE, 2))
+        self.seen = np.zeros((count, NUM_FUTURE), bool)
+        self.live = np.ones(count, bool)
+        self.live_count = count
+
+
 @dataclass
-class _Arm:
-    requests: int = 0
-    scored: int = 0
-    unscorable: int = 0
-    sums: dict[str, float] = field(
-        default_factory=lambda: dict.fromkeys(("min_ade", "min_fde", "top_ade", "top_fde"), 0.0)
-    )
-    latencies: deque = field(default_factory=lambda: deque(maxlen=LATENCY_WINDOW))
+class _Session:
+    blocks: list[_Block] = field(default_factory=list)  # in record order
+    agent_ids: list[str] = field(default_factory=list)
+    agent_index: dict[str, int] = field(default_factory=dict)
+
+    def index(self, agent_ids: Sequence[str]) -> np.ndarray:
+        if len(self.agent_ids) > 2 * max(64, len(agent_ids)):
+            self._forget_agents()
+        for agent_id in agent_ids:
+            if agent_id not in self.agent_index:
+                self.agent_index[agent_id] = len(self.agent_ids)
+                self.agent_ids.append(agent_id)
+        return np.array([self.agent_index[a] for a in agent_ids], np.int64)
+
+    def _forget_agents(self) -> None:
+        """Drop the ids no pending prediction names any more (agents come and go)."""
+        used = sorted({int(i) for b in self.blocks for i in b.agents[b.live]})
+        remap = np.full(len(self.agent_ids), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        self.agent_ids = [self.agent_ids[i] for i in used]
+        self.agent_index = {a: i for i, a in enumerate(self.agent_ids)}
+        for b in self.blocks:
+            b.agents = remap[b.agents]  # dead rows may get -1: they are never read again
+
+    def fill(self, tracks: Mapping[str, np.ndarray], max_gap_s: float) -> None:
+        """Record the truth of the pending steps that the tracks now cover.
+
+        Only steps not yet seen and not after the agent's newest point can change
+        (resampling is pointwise with no staleness, and a seen step is never revised), so a
+        stream frame interpolates its few new steps, not every pending step again, and all
+        agents' in one batch (:func:`_positions`).
+        """
+        newest = np.full(len(self.agent_ids) + 1, -np.inf)  # the last one: forgotten ids
+        held: list[np.ndarray | None] = []
+        for i, agent_id in enumerate(self.agent_ids):
+            track = tracks.get(agent_id)
+            held.append(track if track is not None and len(track) else None)
+            if held[-1] is not None:
+                newest[i] = track[-1, T]
+        reach = newest.max() + TIME_TOL_S
+        # the newest blocks have no step observed yet; the others are stacked, so that the
+        # steps to fill are found in one pass over the session, not one per block
+        blocks = [b for b in self.blocks if b.times[0] <= reach]
+        if not blocks:
+            return
+        counts = np.array([len(b.agents) for b in blocks])
+        agents = np.concatenate([b.agents for b in blocks])
+        times = np.repeat(np.stack([b.times for b in blocks]), counts, axis=0)
+        todo = ~np.concatenate([b.seen for b in blocks])
+        todo &= times <= newest[agents][:, None] + TIME_TOL_S
+        todo &= np.concatenate([b.live for b in blocks])[:, None]
+        rows, cols = np.nonzero(todo)  # rows ascending: block by block
+        if not len(rows):
+            return
+        order = np.argsort(agents[rows], kind="stable")
+        ids, first = np.unique(agents[rows][order], return_index=True)
+        position, valid = _positions(
+            [held[i] for i in ids.tolist()], first, times[rows, cols][order], max_gap_s
+        )
+        got = np.empty(len(rows), bool)
+        got[order] = valid
+        xy = np.empty((len(rows), 2))
+        xy[order] = position
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        bounds = np.searchsorted(rows, offsets)
+        for k, b in enumerate(blocks):
+            part = slice(bounds[k], bounds[k + 1])
+            ok = got[part]
+            r, c = rows[part][ok] - offsets[k], cols[part][ok]
+            b.truth[r, c] = xy[part][ok]
+            b.seen[r, c] = True
+
+
+def _positions(
+    tracks: Sequence[np.ndarray], first: np.ndarray, times: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``resample(track, times, max_gap_s, 0.0)``'s positions and validity for many tracks
+    in one batch: the queries are grouped by track, group g (track g) starting at
+    ``first[g]``. The same float operations as :func:`service.resample.resample`, so the
+    same bits (``tests/test_service_scoring_fast.py``); one call per frame instead of one
+    per agent, which was most of the scorer's cost at 64 agents."""
+    lengths = np.array([len(t) for t in tracks], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    t = np.concatenate([track[:, T] for track in tracks])
+    xy = np.concatenate([track[:, X : Y + 1] for track in tracks])
+    group = np.repeat(np.arange(len(tracks)), np.diff(np.append(first, len(times))))
+    j = np.empty(len(times), np.int64)
+    for g, (lo, hi) in enumerate(zip(first, [*first[1:], len(times)], strict=True)):
+        j[lo:hi] = np.searchsorted(tracks[g][:, T], times[lo:hi])  # t[j-1] < time <= t[j]
+    n, base = lengths[group], offsets[group]
+    lo = base + np.clip(j - 1, 0, n - 1)
+    hi = base + np.clip(j, 0, n - 1)
+    d_lo, d_hi = np.abs(t[lo] - times), np.abs(t[hi] - times)
+    exact = np.minimum(d_lo, d_hi) <= TIME_TOL_S
+    at = np.where(d_hi <= d_lo, hi, lo)
+    # no extrapolation (staleness 0): a time past the newest point is seen only if exact
+    between = ~exact & (j > 0) & (j < n) & (t[hi] - t[lo] <= max_gap_s + TIME_TOL_S)
+    a = np.where(between, lo, at)
+    b = np.where(between, hi, a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(between, (times - t[a]) / (t[b] - t[a]), 0.0)
+    position = xy[a] + w[:, None] * (xy[b] - xy[a])
+    return position, exact | between
 
 
 class OnlineScorer:
-    """Thread-safe: called from the inference worker, read by the report endpoint."""
+    """Thread-safe: called from the inference worker, read by the report endpoint; its
+    tallies reach ``board`` from the event loop (:meth:`start`, :meth:`flush`)."""
 
     def __init__(
         self,
@@ -101,24 +559,41 @@ class OnlineScorer:
         ttl_s: float,
         max_pending: int,
         max_gap_s: float,
+        board: ScoreBoard | None = None,
+        flush_s: float = FLUSH_S,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.metrics = metrics
         self.ttl_s = ttl_s
         self.max_pending = max_pending
         self.max_gap_s = max_gap_s
+        self.board: ScoreBoard = board or MemoryScoreBoard()
+        self.flush_s = flush_s
+        self.replica = uuid.uuid4().hex  # this scorer's name on the board
         self._clock = clock
         self._lock = threading.Lock()
-        self._next_id = 0
-        self._pending: OrderedDict[int, _Pending] = OrderedDict()  # oldest first
-        self._by_agent: dict[tuple[str, str], dict[str, list[int]]] = {}
-        self._arms: dict[tuple[str, str], _Arm] = {}  # (tenant, model)
+        self._sessions: dict[tuple[str, str], _Session] = {}
+        self._blocks: OrderedDict[int, _Block] = OrderedDict()  # every session's, oldest first
+        self._next_block = 0
+        self._pending: dict[tuple[str, str], int] = {}  # (tenant, model) -> pending rows
+        self._total_pending = 0
+        self._local: dict[tuple[str, str], Tally] = {}  # this replica's totals, for fallback
+        self._unsent: dict[tuple[str, str], Tally] = {}  # not yet published
+        # the publication being sent: resent as is until one call succeeds (see module doc)
+        self._inflight: tuple[int, dict[str, dict[str, Tally]]] | None = None
+        self._seq = 0
+        self._published_pending: dict[str, dict[str, int]] = {}
+        self._flush_lock: asyncio.Lock | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    # -- hot path (no I/O) -----------------------------------------------------------------
 
     def record_request(self, model: str, latency_s: float, tenant: str = DEFAULT_TENANT) -> None:
         with self._lock:
-            arm = self._arms.setdefault((tenant, model), _Arm())
-            arm.requests += 1
-            arm.latencies.append(latency_s)
+            for tallies in (self._local, self._unsent):
+                tally = tallies.setdefault((tenant, model), Tally())
+                tally.requests += 1
+                tally.latencies.append(latency_s)
 
     def record(
         self,
@@ -130,28 +605,32 @@ class OnlineScorer:
         trajectories: np.ndarray,  # (N, K, T, 2)
         probabilities: np.ndarray,  # (N, K)
     ) -> None:
+        if not agent_ids:
+            return
         key = (tenant, session)
-        times = future_times(now)
+        trajectories = np.array(trajectories, np.float64)  # a copy: the caller keeps its own
+        probabilities = np.array(probabilities, np.float64)
         with self._lock:
-            for i, agent_id in enumerate(agent_ids):
-                pending = _Pending(
-                    session=key,
-                    agent_id=agent_id,
-                    model=model,
-                    now=float(now),
-                    end=float(times[-1]),
-                    created=self._clock(),
-                    times=times,
-                    trajectories=np.asarray(trajectories[i], np.float64),
-                    probabilities=np.asarray(probabilities[i], np.float64),
-                    truth=np.zeros((len(times), 2)),
-                    seen=np.zeros(len(times), bool),
+            entry = self._sessions.setdefault(key, _Session())
+            block = _Block(
+                key,
+                model,
+                float(now),
+                self._clock(),
+                entry.index(agent_ids),
+                trajectories,
+                probabilities,
+            )
+            entry.blocks.append(block)
+            block.id = self._next_block
+            self._next_block += 1
+            self._blocks[block.id] = block
+            self._count_pending(tenant, model, len(agent_ids))
+            while self._total_pending > self.max_pending:
+                # the oldest first, as many as needed
+                self._finish(
+                    next(iter(self._blocks.values())), self._total_pending - self.max_pending
                 )
-                self._pending[self._next_id] = pending
-                self._by_agent.setdefault(key, {}).setdefault(agent_id, []).append(self._next_id)
-                self._next_id += 1
-            while len(self._pending) > self.max_pending:
-                self._finish(next(iter(self._pending)))
 
     def observe(
         self, tenant: str, session: str, session_time: float, tracks: Mapping[str, np.ndarray]
@@ -160,134 +639,254 @@ class OnlineScorer:
         key = (tenant, session)
         with self._lock:
             self._expire()
-            agents = self._by_agent.get(key, {})
-            finished: list[int] = []
-            for agent_id, ids in agents.items():
-                track = tracks.get(agent_id)
-                if track is not None and len(track):
-                    self._fill([self._pending[i] for i in ids], track)
-                finished += [i for i in ids if self._pending[i].end <= session_time + TIME_TOL_S]
-            for i in finished:
-                self._finish(i)
-
-    def _fill(self, pending: list[_Pending], track: np.ndarray) -> None:
-        """Record the truth of the pending predictions' steps that ``track`` now covers.
-
-        Only steps not yet seen and not after the track's newest point can change (resampling
-        is pointwise with no staleness, and a seen step is never revised), so a frame of a
-        stream resamples its few new steps, not every pending step again: O(new steps), not
-        O(pending × 60) (docs/performance.md: this was most of a 64-agent stream frame).
-        """
-        times = np.stack([p.times for p in pending])  # (P, 60)
-        seen = np.stack([p.seen for p in pending])
-        rows, cols = np.nonzero(~seen & (times <= track[-1, T] + TIME_TOL_S))
-        if not len(rows):
-            return
-        got = resample(track, times[rows, cols], self.max_gap_s, 0.0)
-        ok = np.flatnonzero(got.valid)
-        for r, c, xy in zip(rows[ok].tolist(), cols[ok].tolist(), got.position[ok], strict=True):
-            pending[r].truth[c] = xy
-            pending[r].seen[c] = True
+            entry = self._sessions.get(key)
+            if entry is None:
+                return
+            entry.fill(tracks, self.max_gap_s)
+            for block in [b for b in entry.blocks if b.end <= session_time + TIME_TOL_S]:
+                self._finish(block)
 
     def latest(self, tenant: str, session: str) -> list[HeldPrediction]:
         """Per agent and model of a session, the newest prediction held (read only: nothing
         is scored or expired), for the viewer's live view."""
         with self._lock:
-            newest: dict[tuple[str, str], _Pending] = {}
-            for ids in self._by_agent.get((tenant, session), {}).values():
-                for i in ids:
-                    p = self._pending[i]
-                    held = newest.get((p.agent_id, p.model))
-                    if held is None or p.now > held.now:
-                        newest[(p.agent_id, p.model)] = p
+            entry = self._sessions.get((tenant, session))
+            newest: dict[tuple[str, str], tuple[_Block, int]] = {}
+            for block in entry.blocks if entry is not None else []:
+                for row in np.flatnonzero(block.live).tolist():
+                    key = (entry.agent_ids[block.agents[row]], block.model)
+                    held = newest.get(key)
+                    if held is None or block.now > held[0].now:
+                        newest[key] = (block, row)
             return [
                 HeldPrediction(
-                    p.agent_id, p.model, p.now, p.trajectories.copy(), p.probabilities.copy()
+                    agent_id,
+                    model,
+                    block.now,
+                    block.trajectories[row].copy(),
+                    block.probabilities[row].copy(),
                 )
-                for p in newest.values()
+                for (agent_id, model), (block, row) in newest.items()
             ]
 
     def pending_count(self) -> int:
         with self._lock:
-            return len(self._pending)
+            return self._total_pending
 
-    def report(
+    # -- the shared view (event loop) ------------------------------------------------------
+
+    def start(self) -> None:
+        """Publish every ``flush_s`` from the running event loop until :meth:`close`."""
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._publish_forever())
+
+    async def close(self) -> None:
+        """Stop publishing, publish what is left, close the board."""
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        await self.flush()
+        await self.board.close()
+
+    async def flush(self) -> bool:
+        """Publish this replica's tallies and pending counts; False if the board failed
+        (the tallies then wait for the next flush)."""
+        if self._flush_lock is None:
+            self._flush_lock = asyncio.Lock()
+        async with self._flush_lock:
+            # twice: a publication left over from a failed flush first, then the new one
+            for _ in range(2):
+                with self._lock:
+                    if self._inflight is None:
+                        deltas: dict[str, dict[str, Tally]] = {}
+                        for (tenant, model), tally in self._unsent.items():
+                            deltas.setdefault(tenant, {})[model] = tally
+                        self._unsent = {}
+                        self._seq += 1
+                        self._inflight = (self._seq, deltas)
+                    seq, deltas = self._inflight
+                    pending: dict[str, dict[str, int]] = {}
+                    for (tenant, model), n in self._pending.items():
+                        if n:
+                            pending.setdefault(tenant, {})[model] = n
+                    published = self._published_pending
+                    # with deltas, with pending predictions (a heartbeat that keeps their
+                    # count fresh on the board), or whose pending count changed (to zero)
+                    tenants = set(deltas) | set(pending)
+                    tenants |= {t for t in published if published[t] != pending.get(t, {})}
+                    if not tenants:
+                        self._inflight = None
+                        return True
+                results = await asyncio.gather(
+                    *(
+                        self.board.publish(
+                            self.replica, seq, t, deltas.get(t, {}), pending.get(t, {})
+                        )
+                        for t in sorted(tenants)
+                    ),
+                    return_exceptions=True,
+                )
+                failed = [r for r in results if isinstance(r, BaseException)]
+                for error in failed:
+                    if not isinstance(error, StoreUnavailable):
+                        raise error
+                if failed:
+                    return False
+                with self._lock:
+                    self._inflight = None
+                    for t in tenants:
+                        self._published_pending[t] = pending.get(t, {})
+            return True
+
+    async def report(
         self,
         weights: Mapping[str, float],
         versions: Mapping[str, str | None],
         tenant: str = DEFAULT_TENANT,
     ) -> ABReport:
-        """The report of one tenant's requests and predictions."""
-        with self._lock:
-            pending_by_model: dict[str, int] = {}
-            for p in self._pending.values():
-                if p.session[0] == tenant:
-                    pending_by_model[p.model] = pending_by_model.get(p.model, 0) + 1
-            models = {model for t, model in self._arms if t == tenant}
-            arms = []
-            for name in sorted(set(weights) | models):
-                arm = self._arms.get((tenant, name), _Arm())
-                lat = np.asarray(arm.latencies, np.float64) * 1000
+        """The report of one tenant's requests and predictions: the fleet's, from the board,
+        or this replica's own when the board cannot be reached (``scope``)."""
+        models = sorted(set(weights) | set(versions))
+        scope: Scope = "local" if self.board.kind == "memory" else "shared"
+        try:
+            if not await self.flush():
+                raise ScoreBoardUnavailable("publish")
+            totals, pending = await self.board.read(tenant, models)
+        except StoreUnavailable:
+            scope = "unavailable"
+            with self._lock:
+                totals = {m: _copy(t) for (te, m), t in self._local.items() if te == tenant}
+                pending = {m: n for (te, m), n in self._pending.items() if te == tenant}
+        arms = [
+            _arm_report(name, totals.get(name, Tally()), pending.get(name, 0), weights, versions)
+            for name in sorted(set(weights) | set(totals) | {m for m, n in pending.items() if n})
+        ]
+        return ABReport(weights=dict(weights), arms=arms, scope=scope)
 
-                def mean(metric: str, arm: _Arm = arm) -> float | None:
-                    return arm.sums[metric] / arm.scored if arm.scored else None
+    async def _publish_forever(self) -> None:
+        while True:
+            await asyncio.sleep(self.flush_s)
+            try:
+                await self.flush()
+            except Exception:  # never let the publisher die: the next tick tries again
+                log.exception("publishing A/B tallies failed")
 
-                def pct(q: float, lat: np.ndarray = lat) -> float | None:
-                    return float(np.percentile(lat, q)) if len(lat) else None
+    # -- internals (lock held) -------------------------------------------------------------
 
-                arms.append(
-                    ArmReport(
-                        model=name,
-                        model_version=versions.get(name),
-                        weight=float(weights.get(name, 0.0)),
-                        requests=arm.requests,
-                        scored_predictions=arm.scored,
-                        pending_predictions=pending_by_model.get(name, 0),
-                        unscorable_predictions=arm.unscorable,
-                        mean_min_ade=mean("min_ade"),
-                        mean_min_fde=mean("min_fde"),
-                        mean_top_ade=mean("top_ade"),
-                        mean_top_fde=mean("top_fde"),
-                        latency_ms=LatencyMs(p50=pct(50), p90=pct(90), p99=pct(99)),
-                    )
-                )
-        return ABReport(weights=dict(weights), arms=arms)
+    def _count_pending(self, tenant: str, model: str, n: int) -> None:
+        self._pending[(tenant, model)] = self._pending.get((tenant, model), 0) + n
+        self._total_pending += n
 
     def _expire(self) -> None:
         now = self._clock()
-        while self._pending:
-            oldest_id, oldest = next(iter(self._pending.items()))
+        while self._blocks:
+            oldest = next(iter(self._blocks.values()))
             if now - oldest.created < self.ttl_s:
                 return
-            self._finish(oldest_id)
+            self._finish(oldest)
 
-    def _finish(self, pending_id: int) -> None:
-        """Score (or count as unscorable) and forget one pending prediction; lock held."""
-        p = self._pending.pop(pending_id)
-        agents = self._by_agent[p.session]
-        agents[p.agent_id].remove(pending_id)
-        if not agents[p.agent_id]:
-            del agents[p.agent_id]
-        if not agents:
-            del self._by_agent[p.session]
-        arm = self._arms.setdefault((p.session[0], p.model), _Arm())
-        if not p.seen.any():
-            arm.unscorable += 1
-            return
-        best = agent_metrics(
-            p.trajectories, p.probabilities, p.truth, p.seen, k=len(p.probabilities)
-        )
-        top = agent_metrics(p.trajectories, p.probabilities, p.truth, p.seen, k=1)
-        scores = {
-            "min_ade": float(best["minADE"]),
-            "min_fde": float(best["minFDE"]),
-            "top_ade": float(top["minADE"]),
-            "top_fde": float(top["minFDE"]),
-        }
-        arm.scored += 1
-        for name, value in scores.items():
-            arm.sums[name] += value
-        self.metrics.online_ade.labels(p.model, "best").observe(scores["min_ade"])
-        self.metrics.online_ade.labels(p.model, "top").observe(scores["top_ade"])
-        self.metrics.online_fde.labels(p.model, "best").observe(scores["min_fde"])
-        self.metrics.online_fde.labels(p.model, "top").observe(scores["top_fde"])
+    def _finish(self, block: _Block, limit: int | None = None) -> None:
+        """Score (or count as unscorable) and forget the block's live predictions, or only
+        its ``limit`` first ones (eviction)."""
+        rows = np.flatnonzero(block.live)[:limit]
+        tenant = block.session[0]
+        self._count_pending(tenant, block.model, -len(rows))
+        scorable = rows[block.seen[rows].any(axis=1)]
+        tallies = [
+            t.setdefault((tenant, block.model), Tally()) for t in (self._local, self._unsent)
+        ]
+        if len(scorable):
+            scores = _scores(block, scorable)
+            sums = {name: float(values.sum()) for name, values in scores.items()}
+            for tally in tallies:
+                tally.scored += len(scorable)
+                for name in SCORES:
+                    tally.sums[name] += sums[name]
+            self._observe_metrics(block.model, scores)
+        for tally in tallies:
+            tally.unscorable += len(rows) - len(scorable)
+        block.live[rows] = False
+        block.live_count -= len(rows)
+        if block.live_count == 0:
+            entry = self._sessions[block.session]
+            entry.blocks.remove(block)
+            del self._blocks[block.id]
+            if not entry.blocks:
+                del self._sessions[block.session]
+
+    def _observe_metrics(self, model: str, scores: Mapping[str, np.ndarray]) -> None:
+        m = self.metrics
+        for histogram, mode, name in (
+            (m.online_ade, "best", "min_ade"),
+            (m.online_ade, "top", "top_ade"),
+            (m.online_fde, "best", "min_fde"),
+            (m.online_fde, "top", "top_fde"),
+        ):
+            child = histogram.labels(model, mode)
+            for value in scores[name].tolist():
+                child.observe(value)
+
+
+def _scores(block: _Block, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The scores of a block's ``rows`` (each with a seen step), in one batch."""
+    traj, prob = block.trajectories[rows], block.probabilities[rows]
+    truth, seen = block.truth[rows], block.seen[rows]
+    best = agent_metrics(traj, prob, truth, seen, k=prob.shape[1])
+    top = agent_metrics(traj, prob, truth, seen, k=1)
+    return {
+        "min_ade": best["minADE"],
+        "min_fde": best["minFDE"],
+        "top_ade": top["minADE"],
+        "top_fde": top["minFDE"],
+    }
+
+
+def _copy(tally: Tally) -> Tally:
+    out = Tally()
+    out.add(tally)
+    return out
+
+
+def _arm_report(
+    name: str,
+    tally: Tally,
+    pending: int,
+    weights: Mapping[str, float],
+    versions: Mapping[str, str | None],
+) -> ArmReport:
+    lat = np.asarray(tally.latencies, np.float64) * 1000
+
+    def mean(metric: str) -> float | None:
+        return tally.sums[metric] / tally.scored if tally.scored else None
+
+    def pct(q: float) -> float | None:
+        return float(np.percentile(lat, q)) if len(lat) else None
+
+    return ArmReport(
+        model=name,
+        model_version=versions.get(name),
+        weight=float(weights.get(name, 0.0)),
+        requests=tally.requests,
+        scored_predictions=tally.scored,
+        pending_predictions=pending,
+        unscorable_predictions=tally.unscorable,
+        mean_min_ade=mean("min_ade"),
+        mean_min_fde=mean("min_fde"),
+        mean_top_ade=mean("top_ade"),
+        mean_top_fde=mean("top_fde"),
+        latency_ms=LatencyMs(p50=pct(50), p90=pct(90), p99=pct(99)),
+    )
+
+
+def make_board(settings: Settings) -> ScoreBoard:
+    """Redis when ``REDIS_URL`` is set (the fleet shares one report), else this process's."""
+    if not settings.redis_url:
+        return MemoryScoreBoard()
+    return RedisScoreBoard(
+        settings.redis_url,
+        settings.redis_timeout_s,
+        settings.redis_retry_s,
+        settings.redis_cluster,
+    )

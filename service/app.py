@@ -67,6 +67,7 @@ def make_store(settings: Settings) -> TrackStore:
             max_points=settings.max_points,
             timeout_s=settings.redis_timeout_s,
             retry_s=settings.redis_retry_s,
+            cluster=settings.redis_cluster,
         )
     except ValueError as e:  # redis-py's verdict on a malformed URL
         raise SettingsError(f"REDIS_URL={settings.redis_url!r}: {e}") from e
@@ -104,10 +105,12 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         loading = asyncio.create_task(load_models())
+        core.scorer.start()  # publishes the A/B tallies every second (service/ab.py)
         try:
             yield
         finally:
             loading.cancel()  # a load still running in the worker thread just finishes
+            await core.scorer.close()  # the last tallies, once gRPC and HTTP have drained
             await store.close()
             executor.shutdown(wait=False, cancel_futures=True)
 
@@ -186,7 +189,7 @@ def create_app(
     async def ab_report(request: Request) -> ABReport:
         """Per arm: requests, scored predictions, mean errors, latency percentiles (of the
         caller's tenant)."""
-        return core.ab_report(tenant_of(request))
+        return await core.ab_report(tenant_of(request))
 
     @app.get("/livez")
     async def livez() -> dict[str, str]:

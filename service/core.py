@@ -22,7 +22,7 @@ import numpy as np
 from model.metrics import displacement_errors, top_k_modes
 from model.prediction import Prediction
 from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, ObjectType, Scene
-from service.ab import OnlineScorer, Router
+from service.ab import OnlineScorer, Router, make_board
 from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
 from service.maps import DEFAULT_TENANT, MapStore, bound_lanes, lane_graph, validate_map
@@ -98,7 +98,11 @@ class PredictionCore:
         )
         self.router = Router(settings.ab_weights)
         self.scorer = OnlineScorer(
-            metrics, settings.score_ttl_s, settings.score_max_pending, settings.max_gap_s
+            metrics,
+            settings.score_ttl_s,
+            settings.score_max_pending,
+            settings.max_gap_s,
+            make_board(settings),
         )
 
     # -- endpoints -------------------------------------------------------------------------
@@ -157,9 +161,9 @@ class PredictionCore:
     def delete_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> None:
         self.maps.delete(map_id, tenant)
 
-    def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
+    async def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
         versions = {name: e.version for name, e in self.registry.entries.items()}
-        return self.scorer.report(self.router.weights, versions, tenant)
+        return await self.scorer.report(self.router.weights, versions, tenant)
 
     # -- validation ------------------------------------------------------------------------
 

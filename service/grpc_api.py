@@ -420,7 +420,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
 
     @_rpc
     async def GetABReport(self, request: pb.GetABReportRequest, context: grpc.aio.ServicerContext):
-        return ab_report(self.core.ab_report(self._tenant(context)))
+        return ab_report(await self.core.ab_report(self._tenant(context)))
 
     # -- streaming -------------------------------------------------------------------------
 

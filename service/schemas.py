@@ -188,6 +188,11 @@ class ArmReport(BaseModel):
 class ABReport(BaseModel):
     weights: dict[str, float]
     arms: list[ArmReport]
+    scope: Literal["local", "shared", "unavailable"] = Field(
+        "local",
+        description="local: this process's requests (no REDIS_URL); shared: every replica's "
+        "on the same Redis; unavailable: Redis could not be reached, so this replica's own",
+    )
 
 
 class ErrorDetail(BaseModel):

@@ -36,6 +36,9 @@ class Settings:
     redis_url: str | None = None
     redis_timeout_s: float = 0.25
     redis_retry_s: float = 1.0
+    # REDIS_URL names one node of a Redis Cluster: the client finds the others and sends each
+    # call to its slot's node (tracks and A/B scores; docs/operations.md, "Scale-out")
+    redis_cluster: bool = False
     track_ttl_s: float = 30.0
     tenant_header: str | None = None
     max_agents: int = 256
@@ -77,7 +80,8 @@ class Settings:
                 raise SettingsError(f"{_ENV[name]}={getattr(self, name)}: not a TCP port")
         for f in fields(self):
             value = getattr(self, f.name)
-            numeric = isinstance(value, int | float) and f.name not in (
+            numeric = isinstance(value, int | float) and not isinstance(value, bool)
+            numeric = numeric and f.name not in (
                 "port",
                 "grpc_port",
                 "max_staleness_s",
@@ -128,10 +132,20 @@ def _optional_str(raw: str) -> str | None:
     return raw or None
 
 
+def _bool(raw: str) -> bool:
+    value = raw.strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise ValueError("use true or false")
+
+
 _ENV = {f.name: f"POP_{f.name.upper()}" for f in fields(Settings)}
 _ENV["redis_url"] = "REDIS_URL"
 _PARSE_BY_TYPE: dict[str, Callable[[str], Any]] = {
     "str": str,
+    "bool": _bool,
     "int": int,
     "float": float,
     "str | None": _optional_str,

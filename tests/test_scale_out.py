@@ -1,10 +1,11 @@
-"""Scale-out: replicas share a session's tracks through one Redis, and the Redis key layout
-is cluster-safe (every key of one request hashes to one slot).
+"""Scale-out: replicas share a session's tracks and the A/B report through one Redis, the
+Redis key layout is cluster-safe (every key of one call hashes to one slot), and with
+``POP_REDIS_CLUSTER`` real servers run on a real Redis Cluster.
 
 Two replicas here are two LiveServers in this process over the shared models (separate app
 state: their own A/B scorer, map registry, inference worker); a session's frames alternate
-between them. What replicas do *not* share is measured: online scores and registered maps
-are per replica (service/ab.py, service/maps.py).
+between them. What replicas do *not* share is measured too: registered maps are per replica
+(service/maps.py), and pending predictions stay in the replica that made them (service/ab.py).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import av2_agents, av2_map, serve
+from conftest import av2_agents, av2_map, serve, wait_until
 
 STEPS = 80  # frames streamed; predictions made up to step STEPS - 61 get scored
 SESSION = "scale-out-1"
@@ -34,8 +35,20 @@ def stream(servers, scene, full: set[str]) -> tuple[list[dict], list[dict]]:
             "agents": av2_agents(scene, range(step, step + 1), full),
         }
         responses.append(server.predict(body))
-    reports = [s.http.get("/v1/ab/report").json() for s in servers]
-    return responses, reports
+    return responses, settled_reports(servers, STEPS)
+
+
+def settled_reports(servers, requests: int) -> list[dict]:
+    """Every replica's report once each shows ``requests`` requests: a replica publishes its
+    tallies every second, so another replica's report sees them within about that."""
+    reports: list[dict] = []
+
+    def settled() -> bool:
+        reports[:] = [s.http.get("/v1/ab/report").json() for s in servers]
+        return all(sum(a["requests"] for a in r["arms"]) == requests for r in reports)
+
+    assert wait_until(settled, 15), reports
+    return reports
 
 
 def arm_of(report: dict, model: str) -> dict:
@@ -88,36 +101,32 @@ def test_maps_are_per_replica(runs) -> None:
     assert runs["map_on_other_before"] == 404
 
 
-def test_each_replica_scores_its_own_predictions_from_the_shared_tracks(runs) -> None:
-    """What holds today: together, the replicas score as many predictions as one replica,
-    with the same mean errors (each fills its pending predictions from the shared tracks)."""
+def test_one_replicas_report_sees_the_predictions_of_both(runs) -> None:
+    """Each replica's report covers both: every request, and the predictions both scored
+    (each from the shared tracks) or still hold; the two reports are the same."""
     one, (report_one,) = runs["one"]
     _, reports = runs["two"]
     model = one[0]["model"]
     single = arm_of(report_one, model)
-    parts = [arm_of(r, model) for r in reports]
-    assert sum(p["requests"] for p in parts) == single["requests"] == STEPS
-    scored = sum(p["scored_predictions"] for p in parts)
-    pending = sum(p["pending_predictions"] for p in parts)
-    assert scored + pending == single["scored_predictions"] + single["pending_predictions"]
-    # a replica scores a prediction only on its own later requests: the one that served the
-    # last frames leaves at most a frame's predictions more pending
-    assert single["scored_predictions"] - scored <= len(one[-1]["predictions"])
-    ade = sum(p["mean_min_ade"] * p["scored_predictions"] for p in parts) / scored
-    assert ade == pytest.approx(single["mean_min_ade"], rel=0.05)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="online scores are per replica in memory (service/ab.py OnlineScorer): a replica's "
-    "/v1/ab/report counts only the requests it served; Prometheus sums the histograms across "
-    "replicas, the JSON report does not",
-)
-def test_one_replicas_report_sees_the_predictions_of_both(runs) -> None:
-    one, _ = runs["one"]
-    _, reports = runs["two"]
-    model = one[0]["model"]
-    assert arm_of(reports[0], model)["requests"] == STEPS
+    assert report_one["scope"] == "shared"
+    for report in reports:
+        assert report["scope"] == "shared"
+        arm = arm_of(report, model)
+        assert arm["requests"] == single["requests"] == STEPS
+        assert (
+            arm["scored_predictions"] + arm["pending_predictions"]
+            == single["scored_predictions"] + single["pending_predictions"]
+        )
+        # a replica scores a prediction on its own later requests only: the one that served
+        # the last frames leaves at most a frame's predictions more pending than one replica
+        assert (
+            0
+            <= single["scored_predictions"] - arm["scored_predictions"]
+            <= len(one[-1]["predictions"])
+        )
+        assert arm["mean_min_ade"] == pytest.approx(single["mean_min_ade"], rel=0.05)
+    first, second = ({a["model"]: a for a in r["arms"]} for r in reports)
+    assert first == second
 
 
 # -- Redis Cluster ------------------------------------------------------------------------
