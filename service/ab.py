@@ -585,6 +585,7 @@ class OnlineScorer:
         self._published_pending: dict[str, dict[str, int]] = {}
         self._flush_lock: asyncio.Lock | None = None
         self._task: asyncio.Task[None] | None = None
+        self._closed = False
 
     # -- hot path (no I/O) -----------------------------------------------------------------
 
@@ -681,7 +682,9 @@ class OnlineScorer:
             self._task = asyncio.get_running_loop().create_task(self._publish_forever())
 
     async def close(self) -> None:
-        """Stop publishing, publish what is left, close the board."""
+        """Stop publishing, publish what is left, close the board. The pending predictions
+        go with this process, so its last publication counts none."""
+        self._closed = True
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -696,10 +699,11 @@ class OnlineScorer:
         if self._flush_lock is None:
             self._flush_lock = asyncio.Lock()
         async with self._flush_lock:
-            # twice: a publication left over from a failed flush first, then the new one
+            # a publication left over from a failed flush first, then a new one
             for _ in range(2):
                 with self._lock:
-                    if self._inflight is None:
+                    leftover = self._inflight is not None
+                    if not leftover:
                         deltas: dict[str, dict[str, Tally]] = {}
                         for (tenant, model), tally in self._unsent.items():
                             deltas.setdefault(tenant, {})[model] = tally
@@ -709,7 +713,7 @@ class OnlineScorer:
                     seq, deltas = self._inflight
                     pending: dict[str, dict[str, int]] = {}
                     for (tenant, model), n in self._pending.items():
-                        if n:
+                        if n and not self._closed:
                             pending.setdefault(tenant, {})[model] = n
                     published = self._published_pending
                     # with deltas, with pending predictions (a heartbeat that keeps their
@@ -738,6 +742,8 @@ class OnlineScorer:
                     self._inflight = None
                     for t in tenants:
                         self._published_pending[t] = pending.get(t, {})
+                if not leftover:
+                    return True
             return True
 
     async def report(
