@@ -23,6 +23,10 @@ Redis layout, with ``T`` and ``S`` the URL-quoted tenant and session (so no id c
 
 One request = one ``EVALSHA`` of :data:`MERGE_LUA` (append, dedupe, trim, expire and read
 every agent, atomically).
+
+With ``POP_REDIS_CLUSTER`` the client is redis-py's asyncio ``RedisCluster``
+(:class:`RedisScripts`): every call's keys carry one hash tag, so each call runs on the node
+that owns the session's slot, still in one round trip once the client knows the slot map.
 """
 
 from __future__ import annotations

@@ -171,9 +171,10 @@ class LiveServer:
 
 class ServeProcess:
     """``python -m service.cli`` (what ``pop serve`` runs) as a process of the test's own, on
-    free loopback ports, its output in ``log_path``; killed on exit if still running."""
+    free loopback ports, its output in ``log_path``, ``env`` added to the environment;
+    killed on exit if still running."""
 
-    def __init__(self, log_path: Path) -> None:
+    def __init__(self, log_path: Path, env: dict[str, str] | None = None) -> None:
         import os
         import sys
 
@@ -185,7 +186,7 @@ class ServeProcess:
             [sys.executable, "-m", "service.cli", "--port", str(self.port),
              "--grpc-port", str(self.grpc_port)],
             cwd=Path(__file__).resolve().parents[1],
-            env={**os.environ, "POP_TORCH_THREADS": "1"},
+            env={**os.environ, "POP_TORCH_THREADS": "1", **(env or {})},
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )  # fmt: skip

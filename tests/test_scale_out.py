@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import av2_agents, av2_map, serve, wait_until
+from conftest import ServeProcess, av2_agents, av2_map, serve, wait_until
 
 STEPS = 80  # frames streamed; predictions made up to step STEPS - 61 get scored
 SESSION = "scale-out-1"
@@ -219,7 +219,7 @@ def _owner(ports: list[int], key: str) -> int:
     raise AssertionError(f"no node serves slot {slot}")
 
 
-def _store(port: int):
+def _store(port: int, cluster: bool = False):
     from service.tracks import RedisTrackStore
 
     return RedisTrackStore(
@@ -229,13 +229,16 @@ def _store(port: int):
         max_points=1000,
         timeout_s=2.0,
         retry_s=0.01,
+        cluster=cluster,
     )
 
 
-async def _merge_on(port: int, tenant: str, session: str, agents: list[str], t: float):
+async def _merge_on(
+    port: int, tenant: str, session: str, agents: list[str], t: float, cluster: bool = False
+):
     from service.tracks import NO_CUTOFF, TrackUpdate
 
-    store = _store(port)
+    store = _store(port, cluster)
     try:
         updates = [
             TrackUpdate(a, 0, np.array([[t, float(i), 0.0, 0.0, 1.0, 0.0]]))
@@ -272,7 +275,7 @@ def test_every_key_of_a_request_is_in_one_cluster_slot(cluster) -> None:
 
 
 def test_a_non_owner_node_redirects_and_the_store_degrades(cluster) -> None:
-    """The client is a plain (not cluster-aware) Redis client: pointed at a node that does
+    """Without cluster mode the client is a plain Redis client: pointed at a node that does
     not own the session's slot, the merge gets MOVED and the request is answered without
     the cache (TrackStoreUnavailable), never wrongly."""
     import asyncio
@@ -288,3 +291,98 @@ def test_a_non_owner_node_redirects_and_the_store_degrades(cluster) -> None:
     from redis.exceptions import MovedError
 
     assert e.value.reason == "error" and isinstance(e.value.__cause__, MovedError)
+
+
+def _sessions_on_every_node(ports: list[int], tenant: str, prefix: str) -> dict[int, str]:
+    """Per master, a session name whose slot it owns."""
+    out: dict[int, str] = {}
+    for k in range(1000):
+        index, _ = _store(ports[0]).keys(tenant, f"{prefix}{k}")
+        out.setdefault(_owner(ports, index), f"{prefix}{k}")
+        if len(out) == len(ports):
+            return out
+    raise AssertionError("no session name for some node")
+
+
+def test_a_cluster_client_follows_the_slots_from_any_node(cluster) -> None:
+    """With cluster mode the same merge, sent through a node that owns none of the
+    sessions, lands on each session's owner: no MOVED, the history accumulates."""
+    import asyncio
+
+    import redis
+
+    sessions = _sessions_on_every_node(cluster, "default", "client-")
+    entry = cluster[0]
+    for owner, session in sessions.items():
+        first = asyncio.run(_merge_on(entry, "default", session, ["car-1"], 0.0, cluster=True))
+        second = asyncio.run(_merge_on(entry, "default", session, ["car-1"], 0.1, cluster=True))
+        assert not first.held_before and second.held_before
+        assert second.tracks["car-1"].points[:, 0].tolist() == [0.0, 0.1]
+        index, _ = _store(entry).keys("default", session)
+        assert redis.Redis(port=owner).exists(index) == 1
+
+
+def test_replicas_on_a_cluster_share_tracks_on_every_node_and_one_ab_report(
+    cluster, tmp_path
+) -> None:
+    """Two real ``pop serve`` processes with ``POP_REDIS_CLUSTER=true`` and ``REDIS_URL``
+    naming one node: sessions whose keys live on each of the three nodes, their frames
+    alternating between the replicas, get cache hits and the whole history; each replica's
+    A/B report (its keys on a node of their own) sums both replicas' requests."""
+    import httpx
+    import redis
+
+    env = {
+        "REDIS_URL": f"redis://127.0.0.1:{cluster[1]}/0",
+        "POP_REDIS_CLUSTER": "true",
+        "POP_DEFAULT_MODEL": "ab",
+    }
+    sessions = _sessions_on_every_node(cluster, "default", "replicas-")
+    frames = 4
+    with (
+        ServeProcess(tmp_path / "a.log", env) as a,
+        ServeProcess(tmp_path / "b.log", env) as b,
+    ):
+        clients = [httpx.Client(base_url=f"http://127.0.0.1:{s.port}", timeout=30) for s in (a, b)]
+
+        def ready(client: httpx.Client) -> bool:
+            try:
+                return client.get("/readyz").status_code == 200
+            except httpx.TransportError:
+                return False
+
+        assert wait_until(lambda: all(ready(c) for c in clients), 120), a.log() + b.log()
+        for client in clients:
+            assert client.get("/readyz").json()["track_store"] == {
+                "kind": "redis",
+                "reachable": True,
+            }
+        for k in range(frames):
+            for session in sessions.values():
+                point = {"t": 0.1 * k, "x": 10.0 * 0.1 * k, "y": 0.0, "vx": 10.0, "vy": 0.0}
+                body = {
+                    "session_id": session,
+                    "agents": [{"id": "car", "type": "vehicle", "history": [point]}],
+                }
+                r = clients[k % 2].post("/v1/predict", json=body)
+                assert r.status_code == 200, r.text
+                answer = r.json()
+                assert answer["cache"] == ("miss" if k == 0 else "hit"), (session, k)
+                assert answer["predictions"][0]["history_steps"] == k + 1
+        for owner, session in sessions.items():
+            index, _ = _store(owner).keys("default", session)
+            assert redis.Redis(port=owner).exists(index) == 1, (owner, session)
+        board_key = "pop:ab:{ab:default}:tot"
+        reports: list[dict] = []
+
+        def settled() -> bool:
+            reports[:] = [c.get("/v1/ab/report").json() for c in clients]
+            return all(sum(x["requests"] for x in r["arms"]) == frames * 3 for r in reports)
+
+        assert wait_until(settled, 15), reports
+        for report in reports:
+            assert report["scope"] == "shared"
+        assert reports[0]["arms"] == reports[1]["arms"]
+        assert redis.Redis(port=_owner(cluster, board_key)).exists(board_key) == 1
+        for client in clients:
+            client.close()

@@ -37,22 +37,35 @@ def test_settings_default_to_a_laptop_and_read_the_environment() -> None:
         "POP_TRACK_TTL_S": "2.5",
         "POP_MAX_AGENTS": "16",
         "POP_TENANT_HEADER": "X-Tenant",
+        "POP_REDIS_CLUSTER": "true",
     }
     s = Settings.from_env(env, port=9001)
     assert s.port == 9001 and s.redis_url == "redis://example:6379/1"
     assert s.checkpoint_path("hivt") == Path("/ckpt/hivt.pt")
     assert dict(s.ab_weights) == {"hivt": 1.0, "pop": 3.0} and s.default_model == "ab"
     assert (s.track_ttl_s, s.max_agents, s.tenant_header) == (2.5, 16, "X-Tenant")
+    assert s.redis_cluster and not defaults.redis_cluster
+    assert not Settings.from_env({"POP_REDIS_CLUSTER": "0"}).redis_cluster
     for bad in (
         {"POP_PORT": "eighty"},
         {"POP_AB_WEIGHTS": "hivt"},
         {"POP_AB_WEIGHTS": "gpt=1"},
         {"POP_DEFAULT_MODEL": "best"},
         {"POP_TRACK_TTL_S": "0"},
+        {"POP_REDIS_CLUSTER": "maybe"},
     ):
         with pytest.raises(SettingsError) as e:
             Settings.from_env(bad)
         assert next(iter(bad)) in str(e.value)
+
+
+def test_a_cluster_url_with_a_database_is_refused_at_startup() -> None:
+    """Redis Cluster has database 0 only: the server does not start, naming REDIS_URL."""
+    from service.app import create_app
+
+    with pytest.raises(SettingsError) as e:
+        create_app(Settings(redis_url="redis://127.0.0.1:7000/2", redis_cluster=True))
+    assert "REDIS_URL" in str(e.value)
 
 
 def test_serve_plugs_into_the_pop_command() -> None:
