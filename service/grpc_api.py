@@ -288,6 +288,7 @@ def ab_report(r: ABReport) -> pb.ABReport:
             )
             for a in r.arms
         ],
+        scope=r.scope,
     )
 
 

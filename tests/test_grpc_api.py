@@ -192,6 +192,7 @@ def test_models_maps_and_ab_report(stub, av2_scene) -> None:
     )
     report = stub.GetABReport(pb.GetABReportRequest())
     assert {a.model for a in report.arms} == {"hivt", "pop"}
+    assert report.scope == "local"  # no REDIS_URL: this process's report
 
 
 def test_reflection_lists_the_services(live) -> None:

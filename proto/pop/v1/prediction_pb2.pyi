@@ -312,7 +312,7 @@ class ArmReport(_message.Message):
     def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., weight: _Optional[float] = ..., requests: _Optional[int] = ..., scored_predictions: _Optional[int] = ..., pending_predictions: _Optional[int] = ..., unscorable_predictions: _Optional[int] = ..., mean_min_ade: _Optional[float] = ..., mean_min_fde: _Optional[float] = ..., mean_top_ade: _Optional[float] = ..., mean_top_fde: _Optional[float] = ..., latency_ms: _Optional[_Union[LatencyMs, _Mapping]] = ...) -> None: ...
 
 class ABReport(_message.Message):
-    __slots__ = ("weights", "arms")
+    __slots__ = ("weights", "arms", "scope")
     class WeightsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -322,9 +322,11 @@ class ABReport(_message.Message):
         def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     ARMS_FIELD_NUMBER: _ClassVar[int]
+    SCOPE_FIELD_NUMBER: _ClassVar[int]
     weights: _containers.ScalarMap[str, float]
     arms: _containers.RepeatedCompositeFieldContainer[ArmReport]
-    def __init__(self, weights: _Optional[_Mapping[str, float]] = ..., arms: _Optional[_Iterable[_Union[ArmReport, _Mapping]]] = ...) -> None: ...
+    scope: str
+    def __init__(self, weights: _Optional[_Mapping[str, float]] = ..., arms: _Optional[_Iterable[_Union[ArmReport, _Mapping]]] = ..., scope: _Optional[str] = ...) -> None: ...
 
 class StreamFrame(_message.Message):
     __slots__ = ("sequence", "request")
