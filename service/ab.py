@@ -373,9 +373,6 @@ class RedisScoreBoard:
                 pending[model] = pending.get(model, 0) + n
         return totals, pending
 
-    async def ping(self) -> bool:
-        return await self._redis.ping()
-
     async def close(self) -> None:
         await self._redis.close()
 
@@ -448,10 +445,12 @@ class _Session:
     blocks: list[_Block] = field(default_factory=list)  # in record order
     agent_ids: list[str] = field(default_factory=list)
     agent_index: dict[str, int] = field(default_factory=dict)
+    forget_at: int = 128  # ids held before the ones no longer pending are dropped
 
     def index(self, agent_ids: Sequence[str]) -> np.ndarray:
-        if len(self.agent_ids) > 2 * max(64, len(agent_ids)):
+        if len(self.agent_ids) > self.forget_at:
             self._forget_agents()
+            self.forget_at = 2 * max(64, len(self.agent_ids))  # amortised: O(1) per id
         for agent_id in agent_ids:
             if agent_id not in self.agent_index:
                 self.agent_index[agent_id] = len(self.agent_ids)
@@ -460,10 +459,10 @@ class _Session:
 
     def _forget_agents(self) -> None:
         """Drop the ids no pending prediction names any more (agents come and go)."""
-        used = sorted({int(i) for b in self.blocks for i in b.agents[b.live]})
+        used = np.unique(np.concatenate([b.agents[b.live] for b in self.blocks]))
         remap = np.full(len(self.agent_ids), -1, np.int64)
         remap[used] = np.arange(len(used))
-        self.agent_ids = [self.agent_ids[i] for i in used]
+        self.agent_ids = [self.agent_ids[i] for i in used.tolist()]
         self.agent_index = {a: i for i, a in enumerate(self.agent_ids)}
         for b in self.blocks:
             b.agents = remap[b.agents]  # dead rows may get -1: they are never read again

@@ -110,6 +110,27 @@ def fixed_stream(scorer, clock: list[float]) -> None:
             scorer.record_request(model, 0.001 * (k % 17 + 1), "acme")
 
 
+def churn_stream(scorer, clock: list[float]) -> None:
+    """One session whose agents come and go: each is seen for 2 s, a new one every frame,
+    so the session names hundreds of agents over its life."""
+    rng = np.random.default_rng(5)
+    for k in range(260):
+        clock[0] += 0.1
+        now = round(k * 0.1, 6)
+        tracks = {}
+        for a in range(max(0, k - 19), k + 1):
+            t = np.arange(a, k + 1) * 0.1
+            pts = np.full((len(t), 6), np.nan)
+            pts[:, 0], pts[:, 1], pts[:, 2] = t, 9.0 * (t - a * 0.1), float(a)
+            tracks[f"a{a}"] = complete_track(pts, GAP)
+        ids = list(tracks)
+        traj = rng.normal(0, 1.0, (len(ids), 6, 60, 2))
+        traj += np.stack([tracks[i][-1, 1:3] for i in ids])[:, None, None, :]
+        scorer.observe("acme", "churn", now, tracks)
+        scorer.record("acme", "churn", "pop", now, ids, traj, rng.dirichlet(np.ones(6), len(ids)))
+        scorer.record_request("pop", 0.002, "acme")
+
+
 # (ttl_s, max_pending) -> model -> (scored, pending, unscorable, min_ade, min_fde, top_ade,
 # top_fde), reported by the scorer of one _Pending object per prediction on fixed_stream
 PINNED = {
@@ -145,3 +166,20 @@ def test_the_stacked_scorer_reports_the_numbers_of_the_one_by_one_scorer(
         got = [arm.mean_min_ade, arm.mean_min_fde, arm.mean_top_ade, arm.mean_top_fde]
         np.testing.assert_allclose(got, means, rtol=0, atol=1e-9)
     assert asyncio.run(scorer.report({"pop": 1.0}, {}, "other")).arms[0].requests == 0
+
+
+def test_a_session_of_agents_that_come_and_go_scores_as_before() -> None:
+    from service.ab import OnlineScorer
+
+    clock = [0.0]
+    scorer = OnlineScorer(Metrics(), 120.0, 100_000, GAP, clock=lambda: clock[0])
+    churn_stream(scorer, clock)
+    # the ids no pending prediction names any more were forgotten on the way
+    assert len(scorer._sessions[("acme", "churn")].agent_ids) < 200
+    [arm] = asyncio.run(scorer.report({"pop": 1.0}, {}, "acme")).arms
+    # from the scorer of one _Pending object per prediction, on the same stream
+    assert (arm.scored_predictions, arm.pending_predictions) == (3629, 1200)
+    assert arm.unscorable_predictions == 181
+    got = [arm.mean_min_ade, arm.mean_min_fde, arm.mean_top_ade, arm.mean_top_fde]
+    want = [5.037067654829411, 8.01616322271153, 5.2417563767946955, 9.2514596350464]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
