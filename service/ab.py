@@ -17,15 +17,19 @@ Where things live, and why (issue 8: one replica's report covers the fleet; issu
 hot path costs one Redis round trip per request, the track merge, and no more):
 
 - **Pending predictions stay in the replica that served them.** They are large (K × 60 × 2
-  floats each, 3,840 of them for one 64-agent stream) and their truth comes from the
+  floats each, 3,840 of them for one 64-agent stream: ~22 MB) and their truth comes from the
   session's tracks, which the replica reads anyway to answer the request: whichever replica
   serves a session's later frames, the shared tracks fill the pending predictions of the
-  replica that made them when that replica next serves the session. Per session they are
-  stacked arrays (:class:`_Rows`), so a frame fills, scores and records with a few numpy
-  calls per agent instead of a Python object per prediction.
+  replica that made them when that replica next serves the session. Keeping them in Redis
+  would cost megabytes and a round trip per frame. Each ``record`` call is one
+  :class:`_Block` of stacked arrays, so a frame fills (one batched interpolation for all
+  agents), scores (one ``agent_metrics`` batch) and drops its predictions with a few numpy
+  calls instead of a Python object per prediction. ``POP_SCORE_MAX_PENDING`` and
+  ``POP_SCORE_TTL_S`` bound each replica's.
 - **Finished scores, request counts and latencies are tallied locally** (under a lock, no
   I/O) and published as deltas by a background task every ``flush_s`` (1 s), before every
-  report, and at shutdown: one ``EVALSHA`` per tenant per flush, whatever the request rate.
+  report, and at shutdown: one ``EVALSHA`` per tenant per flush, whatever the request rate
+  (incrementing Redis per request would add a round trip to every request).
   The report publishes this replica's deltas, then reads the shared totals: the fleet's
   requests, scores and (a bounded window of) latencies, and the sum of every live replica's
   pending count. Other replicas' last second may be missing from it (eventual consistency
@@ -49,7 +53,9 @@ tenant's last publication::
     pop:ab:{ab:T}:lat:<model>  LIST  the fleet's newest LATENCY_WINDOW latencies (s)
 
 Without ``REDIS_URL`` the scoreboard is in the process (:class:`MemoryScoreBoard`) and the
-report is that process's, as before. Prometheus still has each replica's histograms.
+report is that process's, as before; with ``POP_REDIS_CLUSTER`` the client is a cluster
+client (:class:`service.tracks.RedisScripts`). Prometheus still has each replica's
+histograms.
 """
 
 from __future__ import annotations
@@ -329,10 +335,11 @@ class RedisScoreBoard:
                     ints += [f"{m}:{name}", value]
             for name in SCORES:
                 if delta.sums[name]:
-                    floats += [f"{m}:{name}", repr(delta.sums[name])]
+                    floats += [f"{m}:{name}", repr(float(delta.sums[name]))]
             if delta.latencies:
                 keys.append(lat + m)
-                lists += [len(delta.latencies), *map(repr, delta.latencies)]
+                # repr of a float round-trips exactly (and a numpy scalar's would not parse)
+                lists += [len(delta.latencies), *(repr(float(v)) for v in delta.latencies)]
         args = [
             replica,
             seq,
