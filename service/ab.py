@@ -593,6 +593,17 @@ class OnlineScorer:
         self._task: asyncio.Task[None] | None = None
         self._closed = False
 
+    @classmethod
+    def from_settings(cls, metrics: Metrics, settings: Settings) -> OnlineScorer:
+        """The service's scorer: shared through Redis when ``REDIS_URL`` is set."""
+        return cls(
+            metrics,
+            settings.score_ttl_s,
+            settings.score_max_pending,
+            settings.max_gap_s,
+            make_board(settings),
+        )
+
     # -- hot path (no I/O) -----------------------------------------------------------------
 
     def record_request(self, model: str, latency_s: float, tenant: str = DEFAULT_TENANT) -> None:

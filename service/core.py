@@ -22,7 +22,7 @@ import numpy as np
 from model.metrics import displacement_errors, top_k_modes
 from model.prediction import Prediction
 from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, ObjectType, Scene
-from service.ab import OnlineScorer, Router, make_board
+from service.ab import OnlineScorer, Router
 from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
 from service.maps import DEFAULT_TENANT, MapStore, bound_lanes, lane_graph, validate_map
@@ -97,13 +97,7 @@ class PredictionCore:
             max_queue=settings.max_queue,
         )
         self.router = Router(settings.ab_weights)
-        self.scorer = OnlineScorer(
-            metrics,
-            settings.score_ttl_s,
-            settings.score_max_pending,
-            settings.max_gap_s,
-            make_board(settings),
-        )
+        self.scorer = OnlineScorer.from_settings(metrics, settings)
 
     # -- endpoints -------------------------------------------------------------------------
 
