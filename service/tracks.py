@@ -322,7 +322,11 @@ class RedisScripts:
 
     async def call(self, script: Callable[..., Awaitable[Any]], keys: list[str], args: list) -> Any:
         from redis.exceptions import ConnectionError as RedisConnectionError
-        from redis.exceptions import RedisError
+        from redis.exceptions import (
+            RedisClusterException,
+            RedisClusterUnreachableError,
+            RedisError,
+        )
         from redis.exceptions import TimeoutError as RedisTimeoutError
 
         if time.monotonic() < self._retry_at:
@@ -331,9 +335,11 @@ class RedisScripts:
             return await asyncio.wait_for(script(keys=keys, args=args), self.timeout_s)
         except (TimeoutError, RedisTimeoutError) as e:
             reason, error = "timeout", e
-        except (RedisConnectionError, OSError) as e:
+        except (RedisConnectionError, RedisClusterUnreachableError, OSError) as e:
             reason, error = "connection", e
-        except RedisError as e:  # the cluster client's errors are RedisErrors too
+        # the cluster client's own errors (no node reachable, a slot not covered) are no
+        # RedisErrors: without them here a cluster outage would be a 500, not a miss
+        except (RedisError, RedisClusterException) as e:
             reason, error = "error", e
         self._retry_at = time.monotonic() + self.retry_s
         log.warning("%s %s: %s", self.unavailable.what, reason, error)

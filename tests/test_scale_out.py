@@ -322,6 +322,34 @@ def test_a_cluster_client_follows_the_slots_from_any_node(cluster) -> None:
         assert redis.Redis(port=owner).exists(index) == 1
 
 
+def test_a_cluster_client_with_no_node_up_degrades_and_backs_off() -> None:
+    """The cluster client's own errors (no node reachable) are an unavailable store, like a
+    plain client's connection error: the request is answered without the cache."""
+    import asyncio
+
+    from conftest import free_port
+
+    from service.ab import RedisScoreBoard, ScoreBoardUnavailable, Tally
+    from service.tracks import TrackStoreUnavailable
+
+    port = free_port()
+    with pytest.raises(TrackStoreUnavailable) as down:
+        asyncio.run(_merge_on(port, "default", "s", ["car-1"], 0.0, cluster=True))
+    assert down.value.reason == "connection"
+
+    async def publish() -> None:
+        board = RedisScoreBoard(f"redis://127.0.0.1:{port}/0", 0.5, 10.0, cluster=True)
+        try:
+            for reason in ("connection", "backoff"):
+                with pytest.raises(ScoreBoardUnavailable) as e:
+                    await board.publish("r", 1, "default", {"pop": Tally(requests=1)}, {})
+                assert e.value.reason == reason
+        finally:
+            await board.close()
+
+    asyncio.run(publish())
+
+
 def test_replicas_on_a_cluster_share_tracks_on_every_node_and_one_ab_report(
     cluster, tmp_path
 ) -> None:
