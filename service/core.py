@@ -93,9 +93,7 @@ class PredictionCore:
             max_queue=settings.max_queue,
         )
         self.router = Router(settings.ab_weights)
-        self.scorer = OnlineScorer(
-            metrics, settings.score_ttl_s, settings.score_max_pending, settings.max_gap_s
-        )
+        self.scorer = OnlineScorer.from_settings(metrics, settings)
 
     # -- endpoints -------------------------------------------------------------------------
 
@@ -153,9 +151,9 @@ class PredictionCore:
     def delete_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> None:
         self.maps.delete(map_id, tenant)
 
-    def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
+    async def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
         versions = {name: e.version for name, e in self.registry.entries.items()}
-        return self.scorer.report(self.router.weights, versions, tenant)
+        return await self.scorer.report(self.router.weights, versions, tenant)
 
     # -- validation ------------------------------------------------------------------------
 

@@ -303,6 +303,7 @@ def ab_report(r: ABReport) -> pb.ABReport:
             )
             for a in r.arms
         ],
+        scope=r.scope,
     )
 
 
@@ -435,7 +436,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
 
     @_rpc
     async def GetABReport(self, request: pb.GetABReportRequest, context: grpc.aio.ServicerContext):
-        return ab_report(self.core.ab_report(self._tenant(context)))
+        return ab_report(await self.core.ab_report(self._tenant(context)))
 
     # -- streaming -------------------------------------------------------------------------
 

@@ -1,10 +1,11 @@
-"""Scale-out: replicas share a session's tracks through one Redis, and the Redis key layout
-is cluster-safe (every key of one request hashes to one slot).
+"""Scale-out: replicas share a session's tracks and the A/B report through one Redis, the
+Redis key layout is cluster-safe (every key of one call hashes to one slot), and with
+``POP_REDIS_CLUSTER`` real servers run on a real Redis Cluster.
 
 Two replicas here are two LiveServers in this process over the shared models (separate app
 state: their own A/B scorer, map registry, inference worker); a session's frames alternate
-between them. What replicas do *not* share is measured: online scores and registered maps
-are per replica (service/ab.py, service/maps.py).
+between them. What replicas do *not* share is measured too: registered maps are per replica
+(service/maps.py), and pending predictions stay in the replica that made them (service/ab.py).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import av2_agents, av2_map, serve
+from conftest import ServeProcess, av2_agents, av2_map, serve, wait_until
 
 STEPS = 80  # frames streamed; predictions made up to step STEPS - 61 get scored
 SESSION = "scale-out-1"
@@ -34,8 +35,20 @@ def stream(servers, scene, full: set[str]) -> tuple[list[dict], list[dict]]:
             "agents": av2_agents(scene, range(step, step + 1), full),
         }
         responses.append(server.predict(body))
-    reports = [s.http.get("/v1/ab/report").json() for s in servers]
-    return responses, reports
+    return responses, settled_reports(servers, STEPS)
+
+
+def settled_reports(servers, requests: int) -> list[dict]:
+    """Every replica's report once each shows ``requests`` requests: a replica publishes its
+    tallies every second, so another replica's report sees them within about that."""
+    reports: list[dict] = []
+
+    def settled() -> bool:
+        reports[:] = [s.http.get("/v1/ab/report").json() for s in servers]
+        return all(sum(a["requests"] for a in r["arms"]) == requests for r in reports)
+
+    assert wait_until(settled, 15), reports
+    return reports
 
 
 def arm_of(report: dict, model: str) -> dict:
@@ -88,36 +101,32 @@ def test_maps_are_per_replica(runs) -> None:
     assert runs["map_on_other_before"] == 404
 
 
-def test_each_replica_scores_its_own_predictions_from_the_shared_tracks(runs) -> None:
-    """What holds today: together, the replicas score as many predictions as one replica,
-    with the same mean errors (each fills its pending predictions from the shared tracks)."""
+def test_one_replicas_report_sees_the_predictions_of_both(runs) -> None:
+    """Each replica's report covers both: every request, and the predictions both scored
+    (each from the shared tracks) or still hold; the two reports are the same."""
     one, (report_one,) = runs["one"]
     _, reports = runs["two"]
     model = one[0]["model"]
     single = arm_of(report_one, model)
-    parts = [arm_of(r, model) for r in reports]
-    assert sum(p["requests"] for p in parts) == single["requests"] == STEPS
-    scored = sum(p["scored_predictions"] for p in parts)
-    pending = sum(p["pending_predictions"] for p in parts)
-    assert scored + pending == single["scored_predictions"] + single["pending_predictions"]
-    # a replica scores a prediction only on its own later requests: the one that served the
-    # last frames leaves at most a frame's predictions more pending
-    assert single["scored_predictions"] - scored <= len(one[-1]["predictions"])
-    ade = sum(p["mean_min_ade"] * p["scored_predictions"] for p in parts) / scored
-    assert ade == pytest.approx(single["mean_min_ade"], rel=0.05)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="online scores are per replica in memory (service/ab.py OnlineScorer): a replica's "
-    "/v1/ab/report counts only the requests it served; Prometheus sums the histograms across "
-    "replicas, the JSON report does not",
-)
-def test_one_replicas_report_sees_the_predictions_of_both(runs) -> None:
-    one, _ = runs["one"]
-    _, reports = runs["two"]
-    model = one[0]["model"]
-    assert arm_of(reports[0], model)["requests"] == STEPS
+    assert report_one["scope"] == "shared"
+    for report in reports:
+        assert report["scope"] == "shared"
+        arm = arm_of(report, model)
+        assert arm["requests"] == single["requests"] == STEPS
+        assert (
+            arm["scored_predictions"] + arm["pending_predictions"]
+            == single["scored_predictions"] + single["pending_predictions"]
+        )
+        # a replica scores a prediction on its own later requests only: the one that served
+        # the last frames leaves at most a frame's predictions more pending than one replica
+        assert (
+            0
+            <= single["scored_predictions"] - arm["scored_predictions"]
+            <= len(one[-1]["predictions"])
+        )
+        assert arm["mean_min_ade"] == pytest.approx(single["mean_min_ade"], rel=0.05)
+    first, second = ({a["model"]: a for a in r["arms"]} for r in reports)
+    assert first == second
 
 
 # -- Redis Cluster ------------------------------------------------------------------------
@@ -210,7 +219,7 @@ def _owner(ports: list[int], key: str) -> int:
     raise AssertionError(f"no node serves slot {slot}")
 
 
-def _store(port: int):
+def _store(port: int, cluster: bool = False):
     from service.tracks import RedisTrackStore
 
     return RedisTrackStore(
@@ -220,13 +229,16 @@ def _store(port: int):
         max_points=1000,
         timeout_s=2.0,
         retry_s=0.01,
+        cluster=cluster,
     )
 
 
-async def _merge_on(port: int, tenant: str, session: str, agents: list[str], t: float):
+async def _merge_on(
+    port: int, tenant: str, session: str, agents: list[str], t: float, cluster: bool = False
+):
     from service.tracks import NO_CUTOFF, TrackUpdate
 
-    store = _store(port)
+    store = _store(port, cluster)
     try:
         updates = [
             TrackUpdate(a, 0, np.array([[t, float(i), 0.0, 0.0, 1.0, 0.0]]))
@@ -263,7 +275,7 @@ def test_every_key_of_a_request_is_in_one_cluster_slot(cluster) -> None:
 
 
 def test_a_non_owner_node_redirects_and_the_store_degrades(cluster) -> None:
-    """The client is a plain (not cluster-aware) Redis client: pointed at a node that does
+    """Without cluster mode the client is a plain Redis client: pointed at a node that does
     not own the session's slot, the merge gets MOVED and the request is answered without
     the cache (TrackStoreUnavailable), never wrongly."""
     import asyncio
@@ -279,3 +291,126 @@ def test_a_non_owner_node_redirects_and_the_store_degrades(cluster) -> None:
     from redis.exceptions import MovedError
 
     assert e.value.reason == "error" and isinstance(e.value.__cause__, MovedError)
+
+
+def _sessions_on_every_node(ports: list[int], tenant: str, prefix: str) -> dict[int, str]:
+    """Per master, a session name whose slot it owns."""
+    out: dict[int, str] = {}
+    for k in range(1000):
+        index, _ = _store(ports[0]).keys(tenant, f"{prefix}{k}")
+        out.setdefault(_owner(ports, index), f"{prefix}{k}")
+        if len(out) == len(ports):
+            return out
+    raise AssertionError("no session name for some node")
+
+
+def test_a_cluster_client_follows_the_slots_from_any_node(cluster) -> None:
+    """With cluster mode the same merge, sent through a node that owns none of the
+    sessions, lands on each session's owner: no MOVED, the history accumulates."""
+    import asyncio
+
+    import redis
+
+    sessions = _sessions_on_every_node(cluster, "default", "client-")
+    entry = cluster[0]
+    for owner, session in sessions.items():
+        first = asyncio.run(_merge_on(entry, "default", session, ["car-1"], 0.0, cluster=True))
+        second = asyncio.run(_merge_on(entry, "default", session, ["car-1"], 0.1, cluster=True))
+        assert not first.held_before and second.held_before
+        assert second.tracks["car-1"].points[:, 0].tolist() == [0.0, 0.1]
+        index, _ = _store(entry).keys("default", session)
+        assert redis.Redis(port=owner).exists(index) == 1
+
+
+def test_a_cluster_client_with_no_node_up_degrades_and_backs_off() -> None:
+    """The cluster client's own errors (no node reachable) are an unavailable store, like a
+    plain client's connection error: the request is answered without the cache."""
+    import asyncio
+
+    from conftest import free_port
+
+    from service.ab import RedisScoreBoard, ScoreBoardUnavailable, Tally
+    from service.tracks import TrackStoreUnavailable
+
+    port = free_port()
+    with pytest.raises(TrackStoreUnavailable) as down:
+        asyncio.run(_merge_on(port, "default", "s", ["car-1"], 0.0, cluster=True))
+    assert down.value.reason == "connection"
+
+    async def publish() -> None:
+        board = RedisScoreBoard(f"redis://127.0.0.1:{port}/0", 0.5, 10.0, cluster=True)
+        try:
+            for reason in ("connection", "backoff"):
+                with pytest.raises(ScoreBoardUnavailable) as e:
+                    await board.publish("r", 1, "default", {"pop": Tally(requests=1)}, {})
+                assert e.value.reason == reason
+        finally:
+            await board.close()
+
+    asyncio.run(publish())
+
+
+def test_replicas_on_a_cluster_share_tracks_on_every_node_and_one_ab_report(
+    cluster, tmp_path
+) -> None:
+    """Two real ``pop serve`` processes with ``POP_REDIS_CLUSTER=true`` and ``REDIS_URL``
+    naming one node: sessions whose keys live on each of the three nodes, their frames
+    alternating between the replicas, get cache hits and the whole history; each replica's
+    A/B report (its keys on a node of their own) sums both replicas' requests."""
+    import httpx
+    import redis
+
+    env = {
+        "REDIS_URL": f"redis://127.0.0.1:{cluster[1]}/0",
+        "POP_REDIS_CLUSTER": "true",
+        "POP_DEFAULT_MODEL": "ab",
+    }
+    sessions = _sessions_on_every_node(cluster, "default", "replicas-")
+    frames = 4
+    with (
+        ServeProcess(tmp_path / "a.log", env) as a,
+        ServeProcess(tmp_path / "b.log", env) as b,
+    ):
+        clients = [httpx.Client(base_url=f"http://127.0.0.1:{s.port}", timeout=30) for s in (a, b)]
+
+        def ready(client: httpx.Client) -> bool:
+            try:
+                return client.get("/readyz").status_code == 200
+            except httpx.TransportError:
+                return False
+
+        assert wait_until(lambda: all(ready(c) for c in clients), 120), a.log() + b.log()
+        for client in clients:
+            assert client.get("/readyz").json()["track_store"] == {
+                "kind": "redis",
+                "reachable": True,
+            }
+        for k in range(frames):
+            for session in sessions.values():
+                point = {"t": 0.1 * k, "x": 10.0 * 0.1 * k, "y": 0.0, "vx": 10.0, "vy": 0.0}
+                body = {
+                    "session_id": session,
+                    "agents": [{"id": "car", "type": "vehicle", "history": [point]}],
+                }
+                r = clients[k % 2].post("/v1/predict", json=body)
+                assert r.status_code == 200, r.text
+                answer = r.json()
+                assert answer["cache"] == ("miss" if k == 0 else "hit"), (session, k)
+                assert answer["predictions"][0]["history_steps"] == k + 1
+        for owner, session in sessions.items():
+            index, _ = _store(owner).keys("default", session)
+            assert redis.Redis(port=owner).exists(index) == 1, (owner, session)
+        board_key = "pop:ab:{ab:default}:tot"
+        reports: list[dict] = []
+
+        def settled() -> bool:
+            reports[:] = [c.get("/v1/ab/report").json() for c in clients]
+            return all(sum(x["requests"] for x in r["arms"]) == frames * 3 for r in reports)
+
+        assert wait_until(settled, 15), reports
+        for report in reports:
+            assert report["scope"] == "shared"
+        assert reports[0]["arms"] == reports[1]["arms"]
+        assert redis.Redis(port=_owner(cluster, board_key)).exists(board_key) == 1
+        for client in clients:
+            client.close()
