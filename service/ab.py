@@ -79,7 +79,7 @@ import numpy as np
 from model.metrics import agent_metrics
 from model.scene import NUM_FUTURE
 from service.metrics import Metrics
-from service.resample import TIME_TOL_S, T, X, Y, future_times
+from service.resample import TIME_TOL_S, T, future_times, resample_queries
 from service.schemas import ABReport, ArmReport, LatencyMs
 from service.tracks import RedisScripts, StoreUnavailable
 
@@ -480,7 +480,7 @@ class _Session:
         Only steps not yet seen and not after the agent's newest point can change
         (resampling is pointwise with no staleness, and a seen step is never revised), so a
         stream frame interpolates its few new steps, not every pending step again, and all
-        agents' in one batch (:func:`_positions`).
+        agents' in one batch (:func:`service.resample.resample_queries`).
         """
         newest = np.full(len(self.agent_ids) + 1, -np.inf)  # the last one: forgotten ids
         held: list[np.ndarray | None] = []
@@ -506,9 +506,12 @@ class _Session:
             return
         order = np.argsort(agents[rows], kind="stable")
         ids, first = np.unique(agents[rows][order], return_index=True)
-        position, valid = _positions(
-            [held[i] for i in ids.tolist()], first, times[rows, cols][order], max_gap_s
+        # no extrapolation (staleness 0): a time past the newest point is seen only if exact
+        group = np.repeat(np.arange(len(ids)), np.diff(np.append(first, len(rows))))
+        got_now = resample_queries(
+            [held[i] for i in ids.tolist()], group, times[rows, cols][order], max_gap_s, 0.0
         )
+        position, valid = got_now.position, got_now.valid
         got = np.empty(len(rows), bool)
         got[order] = valid
         xy = np.empty((len(rows), 2))
@@ -521,38 +524,6 @@ class _Session:
             r, c = rows[part][ok] - offsets[k], cols[part][ok]
             b.truth[r, c] = xy[part][ok]
             b.seen[r, c] = True
-
-
-def _positions(
-    tracks: Sequence[np.ndarray], first: np.ndarray, times: np.ndarray, max_gap_s: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """``resample(track, times, max_gap_s, 0.0)``'s positions and validity for many tracks
-    in one batch: the queries are grouped by track, group g (track g) starting at
-    ``first[g]``. The same float operations as :func:`service.resample.resample`, so the
-    same bits (``tests/test_service_scoring_fast.py``); one call per frame instead of one
-    per agent, which was most of the scorer's cost at 64 agents."""
-    lengths = np.array([len(t) for t in tracks], np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    t = np.concatenate([track[:, T] for track in tracks])
-    xy = np.concatenate([track[:, X : Y + 1] for track in tracks])
-    group = np.repeat(np.arange(len(tracks)), np.diff(np.append(first, len(times))))
-    j = np.empty(len(times), np.int64)
-    for g, (lo, hi) in enumerate(zip(first, [*first[1:], len(times)], strict=True)):
-        j[lo:hi] = np.searchsorted(tracks[g][:, T], times[lo:hi])  # t[j-1] < time <= t[j]
-    n, base = lengths[group], offsets[group]
-    lo = base + np.clip(j - 1, 0, n - 1)
-    hi = base + np.clip(j, 0, n - 1)
-    d_lo, d_hi = np.abs(t[lo] - times), np.abs(t[hi] - times)
-    exact = np.minimum(d_lo, d_hi) <= TIME_TOL_S
-    at = np.where(d_hi <= d_lo, hi, lo)
-    # no extrapolation (staleness 0): a time past the newest point is seen only if exact
-    between = ~exact & (j > 0) & (j < n) & (t[hi] - t[lo] <= max_gap_s + TIME_TOL_S)
-    a = np.where(between, lo, at)
-    b = np.where(between, hi, a)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(between, (times - t[a]) / (t[b] - t[a]), 0.0)
-    position = xy[a] + w[:, None] * (xy[b] - xy[a])
-    return position, exact | between
 
 
 class OnlineScorer:

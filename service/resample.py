@@ -144,48 +144,69 @@ def complete_tracks(tracks: Sequence[np.ndarray], max_gap_s: float) -> list[np.n
 def resample(
     track: np.ndarray, times: np.ndarray, max_gap_s: float, max_staleness_s: float
 ) -> Resampled:
-    """``track`` (completed, see :func:`complete_track`) at ``times`` (sorted)."""
-    out = resample_tracks([track], times, max_gap_s, max_staleness_s)
-    return Resampled(out.position[0], out.heading[0], out.velocity[0], out.valid[0])
+    """``track`` (completed, see :func:`complete_track`) at ``times``."""
+    return resample_queries(
+        [track], np.zeros(len(times), np.int64), times, max_gap_s, max_staleness_s
+    )
 
 
 def resample_tracks(
     tracks: Sequence[np.ndarray], times: np.ndarray, max_gap_s: float, max_staleness_s: float
 ) -> Resampled:
-    """Each of ``tracks`` (completed) at the same ``times``: arrays ``(A, m, …)``.
-
-    One pass for all tracks, not one per track (a request's 32–256 tracks made the scene
-    building a Python loop; docs/performance.md). The tracks are laid end to end on one
-    time axis, each shifted by its index times a span longer than the window of ``times``,
-    so that a single ``searchsorted`` finds every track's neighbours, none from another
-    track. Times far outside the window are clamped to its edges first: that keeps each
-    track's order (ties included) and the keys small enough for exact float arithmetic,
-    and a point more than a gap outside the window can matter only as the nearest one on
-    its side, which a clamped tie still is.
-    """
+    """Each of ``tracks`` (completed) at the same ``times``: arrays ``(A, m, …)``."""
     a, m = len(tracks), len(times)
+    flat = resample_queries(
+        tracks, np.repeat(np.arange(a), m), np.tile(times, a), max_gap_s, max_staleness_s
+    )
+    return Resampled(
+        position=flat.position.reshape(a, m, 2),
+        heading=flat.heading.reshape(a, m),
+        velocity=flat.velocity.reshape(a, m, 2),
+        valid=flat.valid.reshape(a, m),
+    )
+
+
+def resample_queries(
+    tracks: Sequence[np.ndarray],
+    track_of: np.ndarray,
+    times: np.ndarray,
+    max_gap_s: float,
+    max_staleness_s: float,
+) -> Resampled:
+    """Query ``q`` is track ``track_of[q]`` (completed) at ``times[q]``: arrays ``(Q, …)``.
+
+    One pass for all tracks, not one per track (a request's 32–256 tracks, and a scored
+    stream's pending steps, made resampling a Python loop; docs/performance.md). The tracks
+    are laid end to end on one time axis, each shifted by its index times a span longer
+    than the window of ``times``, so that a single ``searchsorted`` finds every query's
+    neighbours, none from another track. Times far outside the window are clamped to its
+    edges first: that keeps each track's order (ties included) and the keys small enough
+    for exact float arithmetic, and a point more than a gap outside the window can matter
+    only as the nearest one on its side, which a clamped tie still is.
+    """
+    q = len(times)
     out = Resampled(
-        position=np.zeros((a, m, 2)),
-        heading=np.zeros((a, m)),
-        velocity=np.zeros((a, m, 2)),
-        valid=np.zeros((a, m), bool),
+        position=np.zeros((q, 2)),
+        heading=np.zeros(q),
+        velocity=np.zeros((q, 2)),
+        valid=np.zeros(q, bool),
     )
     lengths = np.array([len(track) for track in tracks], np.int64)
-    if a == 0 or m == 0 or not lengths.any():
+    if q == 0 or not lengths.any():
         return out
     flat = np.concatenate([track for track in tracks if len(track)])
     t_min = float(times.min())
     window = float(times.max()) - t_min
     pad = max_gap_s + max_staleness_s + 1.0  # farther out, a point is never interpolated
     span = window + 2 * pad + 1.0
-    shift = np.arange(a) * span + pad
+    shift = np.arange(len(tracks)) * span + pad
     local = np.clip(flat[:, T] - t_min, -pad, window + pad)
     key = local + np.repeat(shift, lengths)  # sorted: each track is, and each lies above
-    start = np.concatenate([[0], np.cumsum(lengths)[:-1]])[:, None]  # (A, 1)
-    end = start + lengths[:, None]  # one past each track's last point
-    query = (times - t_min)[None, :] + shift[:, None]  # (A, m)
-    j = np.searchsorted(key, query)  # key[j-1] < query <= key[j]
-    has = (lengths > 0)[:, None]
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    start, n = starts[track_of], lengths[track_of]
+    end = start + n  # one past the query's track's last point
+    j = np.searchsorted(key, times - t_min + shift[track_of])  # key[j-1] < query <= key[j]
+    has = n > 0
     last = np.maximum(end - 1, 0)
     lo = np.clip(j - 1, start, last)
     hi = np.clip(j, start, last)
@@ -194,7 +215,7 @@ def resample_tracks(
     exact = has & (np.minimum(d_lo, d_hi) <= TIME_TOL_S)
     at = np.where(d_hi <= d_lo, hi, lo)
     between = has & ~exact & (j > start) & (j < end) & (t[hi] - t[lo] <= max_gap_s + TIME_TOL_S)
-    newest = t[last]  # (A, 1)
+    newest = t[last]
     after = has & ~exact & (times > newest) & (times - newest <= max_staleness_s + TIME_TOL_S)
 
     # exact steps interpolate with weight 0 at their point; extrapolation continues the last
@@ -203,13 +224,12 @@ def resample_tracks(
     with np.errstate(invalid="ignore", divide="ignore"):
         w = np.where(between, (times - t[i]) / (t[k] - t[i]), 0.0)
     xy, vel, head = flat[:, X : Y + 1], flat[:, VX : VY + 1], flat[:, HEADING]
-    position = xy[i] + w[..., None] * (xy[k] - xy[i])
-    ahead = xy[last] + vel[last] * (times - newest)[..., None]  # (A, m, 2)
-    position = np.where(after[..., None], ahead, position)
+    position = xy[i] + w[:, None] * (xy[k] - xy[i])
+    ahead = xy[last] + vel[last] * (times - newest)[:, None]
+    position = np.where(after[:, None], ahead, position)
     valid = exact | between | after
     out.valid[:] = valid
-    out.position[:] = np.where(valid[..., None], position, 0.0)
-    out.velocity[:] = np.where(valid[..., None], vel[i] + w[..., None] * (vel[k] - vel[i]), 0.0)
-    heading = wrap_angle(head[i] + w * wrap_angle(head[k] - head[i]))
-    out.heading[:] = np.where(valid, heading, 0.0)
+    out.position[:] = np.where(valid[:, None], position, 0.0)
+    out.velocity[:] = np.where(valid[:, None], vel[i] + w[:, None] * (vel[k] - vel[i]), 0.0)
+    out.heading[:] = np.where(valid, wrap_angle(head[i] + w * wrap_angle(head[k] - head[i])), 0.0)
     return out

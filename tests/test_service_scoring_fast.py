@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.metrics import Metrics
-from service.resample import complete_track, future_times, resample
+from service.resample import complete_track, future_times, resample, resample_queries
 
 GAP = 0.5
 
@@ -29,22 +29,21 @@ def jittered_track(rng: np.random.Generator, steps: int, drop: float = 0.25) -> 
     return points
 
 
-def test_batched_positions_are_the_bits_of_resample() -> None:
-    from service.ab import _positions
-
+def test_grouped_queries_are_the_bits_of_one_track_resample() -> None:
+    """The scorer fills each agent's pending steps (times of its own) in one
+    ``resample_queries`` call per frame; per track that is ``resample``, bit for bit."""
     rng = np.random.default_rng(7)
     tracks = [complete_track(jittered_track(rng, int(rng.integers(1, 80))), GAP) for _ in range(9)]
     queries = [np.sort(rng.uniform(-0.5, 9.0, int(rng.integers(1, 200)))) for _ in tracks]
     # exact hits, within and just past the tolerance, and beyond the newest point
     queries[0] = np.concatenate([tracks[0][:, 0], tracks[0][:, 0] + 0.0009, [1e3]])
-    first = np.cumsum([0] + [len(q) for q in queries[:-1]])
-    position, valid = _positions(tracks, first, np.concatenate(queries), GAP)
+    group = np.repeat(np.arange(len(tracks)), [len(q) for q in queries])
+    got = resample_queries(tracks, group, np.concatenate(queries), GAP, 0.0)
     for g, (track, times) in enumerate(zip(tracks, queries, strict=True)):
-        part = slice(first[g], first[g] + len(times))
         want = resample(track, times, GAP, 0.0)
-        np.testing.assert_array_equal(valid[part], want.valid)
-        np.testing.assert_array_equal(position[part][want.valid], want.position[want.valid])
-    assert valid.any() and not valid.all()
+        np.testing.assert_array_equal(got.valid[group == g], want.valid)
+        np.testing.assert_array_equal(got.position[group == g], want.position)
+    assert got.valid.any() and not got.valid.all()
 
 
 def test_incremental_fill_matches_the_full_resample() -> None:
