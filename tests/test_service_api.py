@@ -403,7 +403,10 @@ def test_redis_cache_metrics_and_one_round_trip_per_request(redis, redis_server)
     sent = [
         line for line in monitor.communicate(timeout=5)[0].splitlines()[1:] if " lua] " not in line
     ]
-    assert len(sent) == 5 and all('"evalsha"' in line.lower() for line in sent), sent
+    # the A/B scoreboard's once-a-second publication (service/ab.py) may fall in the window:
+    # it is no request's; every other command is one request's one script call
+    merges = [line for line in sent if "pop:ab:" not in line]
+    assert len(merges) == 5 and all('"evalsha"' in line.lower() for line in merges), sent
     assert redis.metric("pop_cache_lookups_total", result="hit") == hits + 5
     assert redis.http.get("/readyz").json()["track_store"] == {"kind": "redis", "reachable": True}
 
