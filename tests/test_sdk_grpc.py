@@ -74,7 +74,8 @@ def test_grpc_and_http_clients_return_the_same_typed_results(live, client, scene
     client.delete_map(map_id)
     with pytest.raises(NotFound):
         client.get_map(map_id)
-    assert {a.model for a in client.ab_report().arms} == {"hivt", "pop"}
+    report = client.ab_report()
+    assert {a.model for a in report.arms} == {"hivt", "pop"} and report.scope == "local"
 
 
 def test_an_invalid_request_names_the_field(client) -> None:

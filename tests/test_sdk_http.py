@@ -173,6 +173,7 @@ def test_models_and_ab_report(client, registry) -> None:
     report = client.ab_report()
     assert set(report.by_model()) == {"hivt", "pop"} and report.weights == models.ab_weights
     assert all(arm.requests >= 0 for arm in report.arms)
+    assert report.scope == "local"  # the fixture's server runs without Redis
 
 
 def test_maps_put_get_delete(client, av2_scene) -> None:

@@ -210,6 +210,7 @@ def ab_report(r: pb.ABReport) -> ABReport:
             )
             for a in r.arms
         ),
+        scope=r.scope or "local",  # empty from servers before the field existed
     )
 
 

@@ -441,6 +441,9 @@ class ABReport:
 
     weights: dict[str, float]
     arms: tuple[ArmReport, ...]
+    # local: one process's requests; shared: every replica's on the same Redis; unavailable:
+    # Redis could not be reached, so the answering replica's own
+    scope: str = "local"
 
     def by_model(self) -> dict[str, ArmReport]:
         return {a.model: a for a in self.arms}
@@ -450,6 +453,7 @@ class ABReport:
         return cls(
             weights={k: float(v) for k, v in data["weights"].items()},
             arms=tuple(ArmReport.from_json(a) for a in data["arms"]),
+            scope=str(data.get("scope", "local")),  # absent from servers before it existed
         )
 
 
