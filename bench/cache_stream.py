@@ -8,6 +8,8 @@ Starts its own ``redis-server`` on a free port (so its command statistics are th
 alone) and real ``python -m service.cli`` servers; the streaming server is pinned to one core
 with ``taskset``. Each request or frame carries one new point per agent under a session, as a
 driving stack streaming at 10 Hz would send it; the map is registered once and named by id.
+Round trips count the service's calls to Redis, less the A/B scoreboard's once-a-second
+publications (its own metric, shown apart) and new pooled connections' handshakes.
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ from pop.v1 import prediction_pb2_grpc as pb_grpc
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_speed import table  # noqa: E402
 from scenes import lanes, tracks  # noqa: E402
-from servers import ServerProcess, free_port  # noqa: E402
+from servers import ServerProcess, free_port, metric  # noqa: E402
 
 # commands a client sends itself; the ones a Lua script runs inside Redis are data commands
 CLIENT_COMMANDS = ("evalsha", "eval", "script", "ping", "hello", "client", "select", "info")
+HANDSHAKE = ("hello", "client", "select")  # a new pooled connection's, not a request's
 
 
 def start_redis() -> tuple[subprocess.Popen, int]:
@@ -59,6 +62,17 @@ def command_stats(client: redis.Redis) -> dict[str, tuple[int, float]]:
     """command → (calls, total µs)."""
     stats = client.info("commandstats")
     return {k.removeprefix("cmdstat_"): (v["calls"], v["usec"]) for k, v in stats.items()}
+
+
+def snapshot(client: redis.Redis, server: ServerProcess) -> tuple[dict, float]:
+    """Redis's command statistics and, at the same moment, the service's count of A/B
+    scoreboard publications (a publication between the two reads would be miscounted)."""
+    while True:
+        published = metric(server.metrics(), "pop_ab_publications_total", outcome="ok")
+        stats = command_stats(client)
+        time.sleep(0.05)  # a publication Redis ran just before is counted by then
+        if metric(server.metrics(), "pop_ab_publications_total", outcome="ok") == published:
+            return stats, published
 
 
 def _minus(a: tuple[int, float], b: tuple[int, float]) -> tuple[int, float]:
@@ -100,20 +114,26 @@ def cache_cost(requests: int, agent_counts: list[int]) -> None:
                 tr = tracks(n, requests + 10, seed=n)
                 for k in range(5):  # warm-up (and the script load)
                     http.post("/v1/predict", json=frame_body(tr, k, f"warm-{n}"))
-                before = command_stats(client)
+                before, published = snapshot(client, server)
                 times = []
                 for k in range(requests):
                     started = time.perf_counter()
                     r = http.post("/v1/predict", json=frame_body(tr, k, f"s-{n}"))
                     times.append(time.perf_counter() - started)
                     assert r.status_code == 200 and r.json()["cache"] in ("hit", "miss"), r.text
-                after = command_stats(client)
+                after, published_after = snapshot(client, server)
+                published = published_after - published
                 delta = {c: _minus(after[c], before.get(c, (0, 0))) for c in after}
-                trips = sum(delta.get(c, (0, 0))[0] for c in CLIENT_COMMANDS if c != "info")
+                # the A/B scoreboard's publications (once a second, service/ab.py) are
+                # script calls of no request: counted apart
+                sent = {c: delta.get(c, (0, 0))[0] for c in CLIENT_COMMANDS if c != "info"}
+                handshakes = sum(sent[c] for c in HANDSHAKE)
+                trips = sum(sent.values()) - handshakes - published
                 script_us = sum(delta.get(c, (0, 0))[1] for c in ("evalsha", "eval"))
                 inner = sum(v[0] for c, v in delta.items() if c not in CLIENT_COMMANDS)
                 rows.append([
-                    n, f"{trips / requests:.2f}", f"{inner / requests:.1f}",
+                    n, f"{trips / requests:.2f}", f"{published:.0f}", handshakes,
+                    f"{inner / requests:.1f}",
                     f"{script_us / requests:.0f}", f"{script_us / requests / n:.1f}",
                     f"{statistics.median(times) * 1000:.1f}",
                 ])  # fmt: skip
@@ -121,7 +141,9 @@ def cache_cost(requests: int, agent_counts: list[int]) -> None:
         proc.terminate()
         proc.wait(10)
     print(f"\nTrack cache (Redis), {requests} session requests each, one new point per agent\n")
-    header = ["agents", "Redis round trips / request", "commands inside the script / request",
+    header = ["agents", "Redis round trips / request", "scoreboard publications (run)",
+              "connection handshakes (run)",
+              "commands inside the scripts / request",
               "Redis time / request (µs)", "per agent (µs)", "HTTP p50 (ms)"]  # fmt: skip
     print(table(header, rows))
 

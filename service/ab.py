@@ -721,6 +721,8 @@ class OnlineScorer:
                     return_exceptions=True,
                 )
                 failed = [r for r in results if isinstance(r, BaseException)]
+                self.metrics.ab_publications.labels("ok").inc(len(results) - len(failed))
+                self.metrics.ab_publications.labels("failed").inc(len(failed))
                 for error in failed:
                     if not isinstance(error, StoreUnavailable):
                         raise error

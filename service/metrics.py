@@ -76,6 +76,13 @@ class Metrics:
         self.ab_routed = Counter(
             "pop_ab_routed", "requests routed by the A/B policy", ["model"], registry=r
         )
+        self.ab_publications = Counter(
+            "pop_ab_publications",
+            "publications of A/B tallies to the scoreboard, one per tenant and flush (with "
+            "Redis one script call each, on no request's path), by outcome (ok, failed)",
+            ["outcome"],
+            registry=r,
+        )
         self.online_ade = Histogram(
             "pop_online_ade_meters",
             "online score: ADE of served predictions on the observed future steps",

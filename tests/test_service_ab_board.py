@@ -252,7 +252,11 @@ def test_no_redis_call_on_the_request_path(redis_server) -> None:
         drive([s], "s1", tenant="t1")
         drive([s], "s2", tenant="t2", seed=1)
         client.execute_command("ECHO", "requests done")
+        published = s.metrics.registry.get_sample_value
+        before = published("pop_ab_publications_total", {"outcome": "ok"})
         assert await s.flush()
+        # what the metric counts is what a benchmark subtracts from Redis's own count
+        assert published("pop_ab_publications_total", {"outcome": "ok"}) == before + 2
         client.execute_command("ECHO", "stop")
         await s.board.close()
 
