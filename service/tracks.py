@@ -18,11 +18,16 @@ so merging is exact whatever the sampling rate, and both apply the same rules:
 Redis layout, with ``T`` and ``S`` the URL-quoted tenant and session (so no id can forge a
 ``:``, ``{`` or ``}``), and ``{T:S}`` the cluster hash tag that keeps a session in one slot::
 
-    pop:trk:{T:S}:<agent>   ZSET  score t, member "t,x,y,heading,vx,vy" (empty = absent)
+    pop:trk:{T:S}:<agent>   ZSET  score t, member: base64 of t, x, y, heading, vx, vy as
+                                  little-endian float64 (NaN = absent), 64 characters
     pop:idx:{T:S}           HASH  agent -> "<last write, ms, server clock> <object type>"
 
 One request = one ``EVALSHA`` of :data:`MERGE_LUA` (append, dedupe, trim, expire and read
-every agent, atomically).
+every agent, atomically). A track comes back as one string, its members joined by spaces:
+decoding it is one base64 call, where text members and one bulk reply per point made reading
+32 tracks of 55 points ~15 ms of a session request (docs/performance.md). Members of the
+earlier text form ``"t,x,y,heading,vx,vy"`` (empty = absent) are still read, so replicas of
+both versions can share a Redis during a rolling upgrade.
 
 With ``POP_REDIS_CLUSTER`` the client is redis-py's asyncio ``RedisCluster``
 (:class:`RedisScripts`): every call's keys carry one hash tag, so each call runs on the node
@@ -32,6 +37,7 @@ that owns the session's slot, still in one round trip once the client knows the 
 from __future__ import annotations
 
 import asyncio
+import base64
 import logging
 import math
 import time
@@ -232,7 +238,7 @@ for k = 2, #KEYS do
     redis.call('PEXPIRE', key, ttl)
     redis.call('HSET', index, field, now_ms .. ' ' .. kind)
   end
-  out[#out + 1] = redis.call('ZRANGE', key, 0, -1)
+  out[#out + 1] = table.concat(redis.call('ZRANGE', key, 0, -1), ' ')
 end
 local context = {}
 local entries = redis.call('HGETALL', index)
@@ -247,7 +253,7 @@ for i = 1, #entries, 2 do
       held = 1
       context[#context + 1] = field
       context[#context + 1] = kind
-      context[#context + 1] = redis.call('ZRANGE', prefix .. field, 0, -1)
+      context[#context + 1] = table.concat(redis.call('ZRANGE', prefix .. field, 0, -1), ' ')
     end
   end
 end
@@ -264,7 +270,7 @@ for i = 1, #entries, 2 do
   if #points > 0 then
     out[#out + 1] = entries[i]
     out[#out + 1] = string.match(entries[i + 1], '%d+ (%d+)')
-    out[#out + 1] = points
+    out[#out + 1] = table.concat(points, ' ')
   end
 end
 return out
@@ -404,8 +410,9 @@ class RedisTrackStore:
             field = quote(update.agent_id, safe="")
             keys.append(track_prefix + field)
             args += [field, int(update.object_type), len(update.points)]
-            for row in update.points:
-                args += [repr(float(row[T])), encode_point(row)]
+            times = update.points[:, T].tolist()
+            for t, member in zip(times, encode_points(update.points), strict=True):
+                args += [repr(t), member]
         held, named, context = await self._redis.call(self._merge, keys, args)
         tracks = {
             u.agent_id: StoredTrack(u.object_type, decode_points(p))
@@ -432,15 +439,27 @@ class RedisTrackStore:
         await self._redis.close()
 
 
-def encode_point(row: np.ndarray) -> str:
-    # repr round-trips a float64 exactly, so a cached track equals the one a client sent
-    return ",".join("" if math.isnan(v) else repr(float(v)) for v in row)
+MEMBER_CHARS = 64  # base64 of 6 float64: 48 bytes, a multiple of 3, so never padded
 
 
-def decode_points(members: Sequence[str]) -> np.ndarray:
-    if not members:
+def encode_points(points: np.ndarray) -> list[str]:
+    """One ZSET member per point; exact (the float64 bytes), so a cached track equals the
+    one a client sent."""
+    text = base64.b64encode(np.ascontiguousarray(points, "<f8").tobytes()).decode("ascii")
+    return [text[i : i + MEMBER_CHARS] for i in range(0, len(text), MEMBER_CHARS)]
+
+
+def decode_points(packed: str) -> np.ndarray:
+    """A track as the scripts return it: its members, oldest first, joined by spaces."""
+    if not packed:
         return empty_track()
-    out = np.empty((len(members), NUM_COLUMNS), np.float64)
-    for i, member in enumerate(members):
-        out[i] = [float(v) if v else math.nan for v in member.split(",")]
-    return out
+    if "," not in packed:  # b64decode skips the spaces
+        raw = np.frombuffer(base64.b64decode(packed), "<f8")
+        return raw.reshape(-1, NUM_COLUMNS).astype(np.float64)  # a writable copy
+    return np.array([_decode_member(m) for m in packed.split(" ")]).reshape(-1, NUM_COLUMNS)
+
+
+def _decode_member(member: str) -> np.ndarray:
+    if "," in member:  # the earlier text form
+        return np.array([float(v) if v else math.nan for v in member.split(",")])
+    return np.frombuffer(base64.b64decode(member), "<f8")

@@ -32,6 +32,8 @@ from conftest import (
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
+from service.tracks import decode_points
+
 REPO = Path(__file__).resolve().parents[1]
 RETRY_S = 0.3
 
@@ -145,8 +147,7 @@ def test_redis_killed_mid_stream_and_restarted_empty(registry, redis) -> None:
 
 def stored_points(redis: RedisProcess, session: str, agent: str = "1") -> np.ndarray:
     key = f"pop:trk:{{{quote('default', safe='')}:{quote(session, safe='')}}}:{agent}"
-    members = redis.client().zrange(key, 0, -1)
-    return np.array([[float(v) for v in m.split(",")[:3]] for m in members]).reshape(-1, 3)
+    return decode_points(" ".join(redis.client().zrange(key, 0, -1)))[:, :3]
 
 
 def test_a_frozen_redis_times_out_and_the_thawed_history_is_what_it_holds(registry, redis):

@@ -14,12 +14,14 @@ from conftest import free_port
 
 from service.resample import HISTORY_S
 from service.tracks import (
+    MEMBER_CHARS,
     NO_CUTOFF,
     MemoryTrackStore,
     RedisTrackStore,
     TrackStore,
     TrackStoreUnavailable,
     TrackUpdate,
+    decode_points,
 )
 
 GAP = 0.5
@@ -186,7 +188,9 @@ def test_redis_layout_one_key_per_agent_in_the_sessions_slot(redis_server) -> No
     ]
     assert len({key_slot(k.encode()) for k in keys}) == 1
     assert 29_000 < client.pttl(keys[1]) <= 30_000
-    assert client.zrange(keys[1], 0, -1, withscores=True) == [("0.1,1.0,0.2,,,", 0.1)]
+    [(member, score)] = client.zrange(keys[1], 0, -1, withscores=True)
+    assert score == 0.1 and len(member) == MEMBER_CHARS
+    np.testing.assert_array_equal(decode_points(member), [[0.1, 1.0, 0.2] + [np.nan] * 3])
     assert store.keys("acme", "car:17")[0] == keys[0]
 
 
@@ -241,3 +245,25 @@ def test_redis_down_fails_fast_then_backs_off() -> None:
         await store.close()
 
     asyncio.run(scenario())
+
+
+def test_redis_reads_the_earlier_text_members_too(redis_server) -> None:
+    """A replica of the previous version wrote points as "t,x,y,heading,vx,vy" text; during
+    a rolling upgrade both kinds sit in one track, and the merge reads them all, in order."""
+    client = redis_server.client()
+    client.flushall()
+    store = RedisTrackStore(redis_server.url, 30.0, GAP, 1000, 1.0, 0.5)
+    index, prefix = store.keys("acme", "mixed")
+    client.zadd(prefix + "a", {"0.1,1.0,0.5,,,": 0.1, "0.2,2.0,0.5,0.25,3.0,0.0": 0.2})
+    client.hset(index, "a", f"{int(time.time() * 1000)} 0")
+
+    async def scenario() -> dict:
+        merged = await store.merge("acme", "mixed", [up("a", pts(0.3))], NO_CUTOFF)
+        await store.close()
+        return merged.tracks
+
+    track = asyncio.run(scenario())["a"].points
+    assert track[:, 0].tolist() == [0.1, 0.2, 0.3]
+    np.testing.assert_array_equal(
+        track[:2, 1:], [[1.0, 0.5] + [np.nan] * 3, [2.0, 0.5, 0.25, 3.0, 0.0]]
+    )
