@@ -114,6 +114,9 @@ def cache_cost(requests: int, agent_counts: list[int]) -> None:
                 tr = tracks(n, requests + 10, seed=n)
                 for k in range(5):  # warm-up (and the script load)
                     http.post("/v1/predict", json=frame_body(tr, k, f"warm-{n}"))
+                # and the A/B scoreboard's first publication, which loads its own script
+                # (NOSCRIPT, then again) and may open a second connection
+                time.sleep(1.5)
                 before, published = snapshot(client, server)
                 times = []
                 for k in range(requests):
