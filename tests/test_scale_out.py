@@ -329,7 +329,7 @@ def test_a_cluster_client_with_no_node_up_degrades_and_backs_off() -> None:
 
     from conftest import free_port
 
-    from service.ab import RedisScoreBoard, ScoreBoardUnavailable, Tally
+    from service.scoreboard import RedisScoreBoard, ScoreBoardUnavailable, Tally
     from service.tracks import TrackStoreUnavailable
 
     port = free_port()

@@ -13,16 +13,10 @@ import numpy as np
 import pytest
 from conftest import free_port, start_redis
 
-from service.ab import (
-    LATENCY_WINDOW,
-    MemoryScoreBoard,
-    OnlineScorer,
-    RedisScoreBoard,
-    ScoreBoard,
-    Tally,
-)
+from service.ab import OnlineScorer
 from service.metrics import Metrics
 from service.resample import complete_track
+from service.scoreboard import LATENCY_WINDOW, MemoryScoreBoard, RedisScoreBoard, ScoreBoard, Tally
 
 GAP = 0.5
 WEIGHTS = {"hivt": 0.5, "pop": 0.5}
