@@ -6,6 +6,7 @@ Checkpoints: the shipped ones in ``model/checkpoints``.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import socket
 import subprocess
@@ -95,6 +96,22 @@ class RedisProcess:
         import redis
 
         return redis.Redis(port=self.port, decode_responses=True)
+
+    @contextlib.contextmanager
+    def monitor(self) -> Iterator[list[str]]:
+        """Every command the server receives while the block runs (MONITOR: the ones a
+        script runs are tagged "lua"), in the yielded list once the block has ended."""
+        proc = subprocess.Popen(
+            ["redis-cli", "-p", str(self.port), "monitor"], stdout=subprocess.PIPE, text=True
+        )
+        lines: list[str] = []
+        try:
+            time.sleep(0.3)  # MONITOR is on before the block's first command
+            yield lines
+            time.sleep(0.3)  # and has seen its last
+        finally:
+            proc.terminate()
+            lines += proc.communicate(timeout=5)[0].splitlines()[1:]  # after its "OK"
 
 
 def start_redis() -> RedisProcess:

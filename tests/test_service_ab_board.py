@@ -5,8 +5,6 @@ Redis has: the key layout, no round trip on the request path, and an outage."""
 from __future__ import annotations
 
 import asyncio
-import subprocess
-import time
 from collections.abc import Awaitable, Callable
 
 import numpy as np
@@ -232,9 +230,6 @@ def test_no_redis_call_on_the_request_path(redis_server) -> None:
     """Counted by the server (MONITOR): recording, observing and counting requests send
     nothing; a flush sends one EVALSHA per tenant with something to publish."""
     redis_server.client().flushall()
-    monitor = subprocess.Popen(
-        ["redis-cli", "-p", str(redis_server.port), "monitor"], stdout=subprocess.PIPE, text=True
-    )
 
     async def scenario() -> None:
         s = scorer(RedisScoreBoard(redis_server.url, 1.0, 0.5))
@@ -254,13 +249,8 @@ def test_no_redis_call_on_the_request_path(redis_server) -> None:
         client.execute_command("ECHO", "stop")
         await s.board.close()
 
-    try:
-        time.sleep(0.3)
+    with redis_server.monitor() as lines:
         asyncio.run(scenario())
-        time.sleep(0.3)
-    finally:
-        monitor.terminate()
-    lines = monitor.communicate(timeout=5)[0].splitlines()
     start = next(i for i, line in enumerate(lines) if '"ECHO" "start"' in line)
     done = next(i for i, line in enumerate(lines) if '"ECHO" "requests done"' in line)
     stop = next(i for i, line in enumerate(lines) if '"ECHO" "stop"' in line)

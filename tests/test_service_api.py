@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import time
 import uuid
 from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
-from conftest import LiveServer, av2_agents, av2_map, serve
+from conftest import LiveServer, av2_agents, av2_map, serve, wait_until
 
 TENANT = "X-Pop-Tenant"
 # small limits keep the over-limit requests small; the AV2 scene fits well within them
@@ -387,22 +386,13 @@ def test_redis_cache_metrics_and_one_round_trip_per_request(redis, redis_server)
     sid = session()
     hits = redis.metric("pop_cache_lookups_total", result="hit")
     redis.predict({"session_id": sid, "agents": [_agent("a", [P])]})  # warm connection
-    monitor = subprocess.Popen(
-        ["redis-cli", "-p", str(redis_server.port), "monitor"], stdout=subprocess.PIPE, text=True
-    )
-    try:
-        time.sleep(0.3)
+    with redis_server.monitor() as lines:
         for k in range(5):
             point = {**P, "t": 0.4 + 0.1 * k}
             redis.predict(
                 {"session_id": sid, "agents": [_agent("a", [point]), _agent("b", [point])]}
             )
-        time.sleep(0.3)
-    finally:
-        monitor.terminate()
-    sent = [
-        line for line in monitor.communicate(timeout=5)[0].splitlines()[1:] if " lua] " not in line
-    ]
+    sent = [line for line in lines if " lua] " not in line]
     # the A/B scoreboard's once-a-second publication (service/ab.py) may fall in the window:
     # it is no request's; every other command is one request's one script call
     merges = [line for line in sent if "pop:ab:" not in line]
@@ -425,10 +415,8 @@ def test_an_unusable_checkpoint_keeps_the_service_unready_and_says_why(checkpoin
         f.seek(100)
         f.write(bytes([byte[0] ^ 0xFF]))
     with LiveServer(create_app(Settings(checkpoint_dir=tmp_path)), wait_ready=False) as server:
-        deadline = time.monotonic() + 60
-        while (ready := server.http.get("/readyz")).json()["status"] == "loading":
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        assert wait_until(lambda: server.http.get("/readyz").json()["status"] != "loading", 60)
+        ready = server.http.get("/readyz")
         assert ready.status_code == 503 and ready.json()["status"] == "failed"
         error = ready.json()["models"]["pop"]["error"]
         assert str(tmp_path / "pop.pt") in error and "sha256" in error

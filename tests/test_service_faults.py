@@ -205,10 +205,8 @@ def test_a_missing_model_file_keeps_the_service_unready_and_names_it(checkpoint_
         shutil.copy(shipped_checkpoint("hivt").with_suffix(suffix), tmp_path)
     shutil.copy(shipped_checkpoint("pop").with_suffix(".json"), tmp_path)  # no pop.pt
     with LiveServer(create_app(Settings(checkpoint_dir=tmp_path)), wait_ready=False) as server:
-        deadline = time.monotonic() + 60
-        while (ready := server.http.get("/readyz")).json()["status"] == "loading":
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        assert wait_until(lambda: server.http.get("/readyz").json()["status"] != "loading", 60)
+        ready = server.http.get("/readyz")
         assert ready.status_code == 503 and ready.json()["status"] == "failed"
         error = ready.json()["models"]["pop"]["error"]
         assert str(tmp_path / "pop.pt") in error and "not found" in error

@@ -4,7 +4,6 @@ Redis has: the key layout, one round trip per request, and failing fast when it 
 from __future__ import annotations
 
 import asyncio
-import subprocess
 import time
 from collections.abc import Awaitable, Callable
 
@@ -198,11 +197,6 @@ def test_redis_one_round_trip_per_request(redis_server) -> None:
     """Counted by the server itself: MONITOR lists every command a client sends (those a
     script runs are tagged "lua" and are not round trips)."""
     redis_server.client().flushall()
-    monitor = subprocess.Popen(
-        ["redis-cli", "-p", str(redis_server.port), "monitor"],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
 
     async def scenario() -> None:
         store = RedisTrackStore(redis_server.url, 30.0, GAP, 1000, 1.0, 0.5)
@@ -217,13 +211,8 @@ def test_redis_one_round_trip_per_request(redis_server) -> None:
         client.execute_command("ECHO", "stop")
         await store.close()
 
-    try:
-        time.sleep(0.3)
+    with redis_server.monitor() as lines:
         asyncio.run(scenario())
-        time.sleep(0.3)
-    finally:
-        monitor.terminate()
-    lines = monitor.communicate(timeout=5)[0].splitlines()
     start = next(i for i, line in enumerate(lines) if '"ECHO" "start"' in line)
     stop = next(i for i, line in enumerate(lines) if '"ECHO" "stop"' in line)
     sent = [line for line in lines[start + 1 : stop] if " lua] " not in line]
