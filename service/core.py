@@ -403,10 +403,9 @@ class PredictionCore:
         completed: dict[str, np.ndarray] = {}
         if now is not None:
             until_now = [tracks[a].points[tracks[a].points[:, T] <= now + TIME_TOL_S] for a in ids]
-            completed = dict(zip(ids, complete_tracks(until_now, s.max_gap_s), strict=True))
-            grid = resample_tracks(
-                [completed[a] for a in ids], history_times(now), s.max_gap_s, s.max_staleness_s
-            )
+            done = complete_tracks(until_now, s.max_gap_s)
+            completed = dict(zip(ids, done, strict=True))
+            grid = resample_tracks(done, history_times(now), s.max_gap_s, s.max_staleness_s)
             agents.position[:, :NUM_HISTORY] = grid.position
             agents.heading[:, :NUM_HISTORY] = grid.heading
             agents.velocity[:, :NUM_HISTORY] = grid.velocity
@@ -436,7 +435,9 @@ class PredictionCore:
             ids=ids,
             tracks=completed,
             targets=targets,
-            history_steps={a: int(agents.valid[r, :NUM_HISTORY].sum()) for r, a in enumerate(ids)},
+            history_steps=dict(
+                zip(ids, agents.valid[:, :NUM_HISTORY].sum(axis=1).tolist(), strict=True)
+            ),
             skipped=skipped,
         )
 
