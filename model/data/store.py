@@ -135,7 +135,7 @@ class Shard:
         l0, l1 = d["lane_offsets"][i], d["lane_offsets"][i + 1]
         return Scene(
             scene_id=str(d["scene_id"][i]),
-            source="sumo",
+            source=self.info.get("source", "sumo"),
             city=str(d["city"][i]),
             agents=agents,
             lanes=self.lanes.select(d["lane_index"][l0:l1]),
