@@ -30,7 +30,19 @@ def main(argv: list[str] | None = None) -> int:
 
     build = data_commands.add_parser("build", help="simulate SUMO runs and cut scenes")
     build.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
-    build.add_argument("--plan", choices=["full", "tiny"], default="full")
+    build.add_argument(
+        "--plan",
+        choices=["full", "classic", "tiny", "tiny-classic"],  # model.data.sumo.build.PLANS
+        default="full",
+        help="full (default): observed traffic + NGSIM; classic: the earlier cars-only set",
+    )
+    build.add_argument(
+        "--ngsim-dir",
+        type=Path,
+        default=None,
+        help="the CommonRoad NGSIM recordings of the full plan (default: $POP_NGSIM_DIR, else "
+        "../shared/data/commonroad-ngsim when it exists; none: SUMO only)",
+    )
     build.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     build.set_defaults(handler=_data_build)
 
@@ -51,6 +63,54 @@ def main(argv: list[str] | None = None) -> int:
         help="a folder of Argoverse 2 scenario folders to add as a real reference",
     )
     stats.set_defaults(handler=_data_stats)
+
+    compare = data_commands.add_parser(
+        "compare", help="likeness of each split to the real recordings, one distance each"
+    )
+    compare.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help=data_dir_help + "; unbuilt splits there are skipped unless it is given",
+    )
+    compare.add_argument(
+        "--splits", nargs="*", default=["train", "val", "test"], help="none: fixtures only"
+    )
+    compare.add_argument(
+        "--before", type=Path, default=None, help="an older build of the same splits, side by side"
+    )
+    compare.add_argument(
+        "--av2",
+        type=Path,
+        default=Path("tests/fixtures/av2"),
+        help="scenario folders: the reference",
+    )
+    compare.add_argument(
+        "--commonroad",
+        type=Path,
+        default=Path("tests/fixtures/commonroad"),
+        help="a folder of CommonRoad .xml files (sub-folders included): a second real source",
+    )
+    compare.add_argument(
+        "--max-scenes", type=int, default=2000, help="per split, spread evenly over its runs"
+    )
+    compare.add_argument("--plot", type=Path, default=None, help="PNG, one panel per distribution")
+    compare.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    compare.add_argument("--json", type=Path, default=None, help="every number, as JSON")
+    compare.set_defaults(handler=_data_compare)
+
+    fit = data_commands.add_parser(
+        "fit-noise", help="tracker noise of real recordings, per agent type (docs/data.md)"
+    )
+    fit.add_argument("--av2", type=Path, default=Path("tests/fixtures/av2"))
+    fit.add_argument(
+        "--commonroad",
+        type=Path,
+        nargs="*",
+        default=[Path("tests/fixtures/commonroad")],
+        help="folders of CommonRoad .xml files (sub-folders included)",
+    )
+    fit.set_defaults(handler=_data_fit_noise)
 
     show = data_commands.add_parser("show", help="render one scene to PNG")
     show.add_argument(
@@ -148,7 +208,8 @@ def _data_build(args: argparse.Namespace) -> int:
 
     data_dir = args.data_dir or default_data_dir()
     started = time.time()
-    manifests = build_dataset(data_dir, PLANS[args.plan](), workers=args.workers)
+    plan = PLANS[args.plan](args.ngsim_dir) if args.plan == "full" else PLANS[args.plan]()
+    manifests = build_dataset(data_dir, plan, workers=args.workers)
     elapsed = time.time() - started
     for split, m in manifests.items():
         per_scene = m["bytes"] / max(m["scenes"], 1)
@@ -290,6 +351,56 @@ def _data_stats(args: argparse.Namespace) -> int:
     print(f"plot: {plot}")
     if args.markdown:
         args.markdown.write_text(table + "\n")
+    return 0
+
+
+def _data_compare(args: argparse.Namespace) -> int:
+    from model.data import likeness
+
+    sources = []
+    for split in args.splits:
+        if args.before:
+            sources += likeness.split_sources(args.before, [split], args.max_scenes, " before")
+        sources += likeness.split_sources(
+            args.data_dir or default_data_dir(),
+            [split],
+            args.max_scenes,
+            " after" if args.before else "",
+            missing_ok=args.data_dir is None,
+        )
+    sources.append(likeness.av2_source(args.av2))
+    sources.append(likeness.commonroad_source(args.commonroad))
+    report = likeness.likeness_report(sources)
+    table = likeness.format_markdown(report)
+    print(table)
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(table + "\n")
+    if args.json:
+        likeness.write_json(report, args.json)
+    if args.plot:
+        likeness.plot_likeness(sources, args.plot)
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def _data_fit_noise(args: argparse.Namespace) -> int:
+    from model.data.av2 import load_av2_scenario
+    from model.data.commonroad import load_commonroad
+    from model.data.perception.noise import fit_noise
+
+    sources = {"av2": [load_av2_scenario(d) for d in sorted(args.av2.iterdir()) if d.is_dir()]}
+    for folder in args.commonroad:
+        files = sorted(folder.rglob("*.xml"))
+        sources[f"commonroad:{folder}"] = [load_commonroad(f, whole_clip=True) for f in files]
+    print("| source | type | samples | position noise (m) | heading noise (rad) |")
+    print("|---|---|---|---|---|")
+    for name, scenes in sources.items():
+        for group, stats in fit_noise(scenes).items():
+            print(
+                f"| {name} | {group} | {stats.samples} | {stats.position_m:.5f} | "
+                f"{stats.heading_rad:.5f} |"
+            )
     return 0
 
 

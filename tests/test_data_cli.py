@@ -32,13 +32,23 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_build_writes_every_split(built: Path) -> None:
     for split in ("train", "val", "test"):
         manifest = json.loads((built / split / "manifest.json").read_text())
-        assert manifest["scenes"] == 40
         reader = SplitReader(built, split)
+        # at most 40 per run; a window whose ego sees nothing moving has no focal
+        assert 30 <= manifest["scenes"] == len(reader) <= 40
+        scene = reader[len(reader) - 1]
+        assert scene.agents.valid[scene.focal_index, scene.current_step :].all()
+        assert scene.agents.ids[scene.ego_index] == "AV"
+    test = SplitReader(built, "test")
+    assert {scene.city for scene in test} == {"ingolstadt"}
+
+
+def test_the_classic_plan_stays_buildable(tmp_path: Path) -> None:
+    pop("data", "build", "--plan", "tiny-classic", "--data-dir", str(tmp_path), "--workers", "1")
+    for split in ("train", "val", "test"):
+        reader = SplitReader(tmp_path, split)
         assert len(reader) == 40
         scene = reader[39]
-        assert scene.agents.valid[scene.focal_index].all()
-    test_cities = {SplitReader(built, "test")[i].city for i in range(40)}
-    assert test_cities == {"ingolstadt"}
+        assert scene.agents.valid[scene.focal_index].all() and scene.ego_index == -1
 
 
 def test_build_resumes_without_redoing_finished_runs(built: Path) -> None:
@@ -64,7 +74,8 @@ def test_stats_prints_table_and_plot(built: Path, tmp_path: Path) -> None:
               "--markdown", str(md)).stdout  # fmt: skip
     rows = [line for line in out.splitlines() if line.startswith("| ")]
     assert [r.split("|")[1].strip() for r in rows[1:]] == ["train", "val", "test"]
-    assert all(r.split("|")[2].strip() == "40" for r in rows[1:])
+    counts = [len(SplitReader(built, split)) for split in ("train", "val", "test")]
+    assert [int(r.split("|")[2]) for r in rows[1:]] == counts
     assert plot.read_bytes()[:8] == PNG_MAGIC
     assert md.read_text().count("\n") == 5
 

@@ -1,25 +1,42 @@
-"""Build the SUMO dataset: a deterministic plan of runs per split, executed in parallel
-processes, one shard per run, resumable (finished shards are kept and skipped)."""
+"""Build the dataset: a deterministic plan of SUMO runs per split (and, in the full plan, the
+real NGSIM recordings), executed in parallel processes, one shard per run or recording,
+resumable (finished shards are kept and skipped).
+
+Two plans of SUMO runs exist. ``full`` (the default) sees every window through an observer's
+perception stack (``model.data.sumo.observed``) in traffic with walkers, cyclists, parked cars
+and the sublane model; ``classic`` is the earlier dataset (every vehicle as SUMO knows it, cars
+only, lane centres), kept buildable for comparison. ``tiny`` and ``tiny-classic`` are their
+seconds-long versions for tests."""
 
 from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import shutil
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from model.data.store import ShardScene, save_lane_graph, write_shard
-from model.data.sumo.networks import load_lane_graph, network_file, parse_network_name
+from model.data.sumo.networks import (
+    Buildings,
+    load_lane_graph,
+    network_city,
+    network_file,
+    street_buildings,
+)
+from model.data.sumo.observed import ObserverConfig, observed_windows
 from model.data.sumo.simulate import SimulationRun, simulate
 from model.data.sumo.windows import WindowConfig, cut_windows
+from model.scene import LaneGraph
 
 SPLITS = ("train", "val", "test")
+SENSOR_RANGE_M = (50.0, 120.0)  # drawn per run
 
 
 @dataclass(frozen=True)
@@ -27,21 +44,148 @@ class Job:
     split: str
     run: SimulationRun
     max_windows: int
+    observed: bool = False  # windows through an observer's perception stack
 
     @property
     def shard_name(self) -> str:
         return f"{self.run.name}.npz"
 
+    @property
+    def network(self) -> str:
+        return self.run.network
+
+
+@dataclass(frozen=True)
+class NgsimJob:
+    """One real NGSIM recording (a CommonRoad XML) cut into windows (``model.data.ngsim``)."""
+
+    split: str
+    xml: Path
+
+    @property
+    def shard_name(self) -> str:
+        return f"ngsim_{self.xml.stem}.npz"
+
+    @property
+    def network(self) -> str:
+        return f"ngsim-{self.xml.stem}"
+
 
 @dataclass(frozen=True)
 class BuildPlan:
     name: str
-    jobs: tuple[Job, ...]
+    jobs: tuple[Job | NgsimJob, ...]
     window: WindowConfig = field(default_factory=WindowConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
 
 
-def full_plan() -> BuildPlan:
-    """The shipped dataset: train = Berlin + generated networks, val = held-out seeds of
+def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
+    """The shipped dataset, seen through an observer's perception stack: train = Berlin, the
+    A10 and generated networks with walkers, cyclists and parked cars, plus the real NGSIM
+    recordings of ``ngsim_dir`` (default ``model.data.ngsim.default_ngsim_dir()``; none when
+    it is not there) split by their overlap groups; val = held-out seeds of those networks and
+    the NGSIM validation recordings; test = Braunschweig and Ingolstadt, cities that training
+    never sees."""
+    jobs: list[Job | NgsimJob] = []
+
+    def run(split: str, network: str, density: float, seed: int, windows: int, **traffic) -> None:
+        jobs.append(Job(split, SimulationRun(network, density, seed, **traffic), windows, True))
+
+    urban = dict(lateral_resolution_m=0.8, stop_share=0.08)
+    for seed in range(16):
+        density = (30, 45, 60, 75)[seed % 4]
+        walkers = (12, 20, 30)[seed % 3]
+        run(
+            "train",
+            "berlin-walk",
+            density,
+            seed,
+            4000,
+            pedestrian_density=walkers,
+            bicycle_density=(8, 15)[seed % 2],
+            parked_per_km=(10, 20, 30)[seed % 3],
+            **urban,
+        )
+    for seed in range(3):
+        run("train", "berlin-a10", (15, 30, 45)[seed], seed, 4000, lateral_resolution_m=0.8)
+    for k in range(21):
+        kind = ("grid", "spider", "rand")[k % 3]
+        density = GENERATED_DENSITIES[kind][k % 3]
+        run(
+            "train",
+            f"{kind}-{k}-walk",
+            density,
+            k,
+            4000,
+            pedestrian_density=(15, 25)[k % 2],
+            bicycle_density=(5, 12)[k % 2],
+            parked_per_km=(10, 25)[k % 2],
+            **urban,
+        )
+    for seed, density in zip((100, 101), (40, 65), strict=True):
+        run(
+            "val",
+            "berlin-walk",
+            density,
+            seed,
+            2600,
+            pedestrian_density=20,
+            bicycle_density=10,
+            parked_per_km=20,
+            **urban,
+        )
+    for k, kind in enumerate(("grid", "spider")):
+        run(
+            "val",
+            f"{kind}-{100 + k}-walk",
+            GENERATED_DENSITIES[kind][1],
+            100 + k,
+            2600,
+            pedestrian_density=20,
+            bicycle_density=10,
+            parked_per_km=20,
+            **urban,
+        )
+    for k, density in enumerate((25, 40, 55)):
+        run(
+            "test",
+            "braunschweig-walk",
+            density,
+            200 + k,
+            2200,
+            pedestrian_density=20,
+            bicycle_density=10,
+            parked_per_km=20,
+            **urban,
+        )
+    for k, density in enumerate((200, 300)):
+        run(
+            "test",
+            "ingolstadt-walk",
+            density,
+            300 + k,
+            2200,
+            pedestrian_density=30,
+            bicycle_density=15,
+            parked_per_km=20,
+            **urban,
+        )
+    jobs += _ngsim_jobs(ngsim_dir)
+    return BuildPlan("full", tuple(jobs))
+
+
+def _ngsim_jobs(ngsim_dir: Path | None) -> list[NgsimJob]:
+    from model.data.ngsim import default_ngsim_dir, ngsim_plan
+
+    source = ngsim_dir or default_ngsim_dir()
+    if source is None or not Path(source).exists():
+        return []
+    return [NgsimJob(split, Path(xml)) for split, xml in ngsim_plan(Path(source))]
+
+
+def classic_plan() -> BuildPlan:
+    """The dataset before the perception plan (issue 10): every vehicle as SUMO knows it,
+    cars only on lane centres. train = Berlin + generated networks, val = held-out seeds of
     those, test = Braunschweig and Ingolstadt, cities that training never sees."""
     jobs: list[Job] = []
     # train: real Berlin streets at four demand levels (the highest congests), the A10
@@ -69,7 +213,7 @@ def full_plan() -> BuildPlan:
         jobs.append(Job("test", SimulationRun("braunschweig", density, 200 + k), 420))
     for k, density in enumerate((150, 200, 250, 300, 150, 200, 250, 300)):
         jobs.append(Job("test", SimulationRun("ingolstadt", density, 300 + k), 420))
-    return BuildPlan("full", tuple(jobs))
+    return BuildPlan("classic", tuple(jobs))
 
 
 # Generated networks differ in size (random ones are the largest), so demand is per kind.
@@ -80,11 +224,11 @@ GENERATED_DENSITIES: dict[str, tuple[float, ...]] = {
 }
 
 
-def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
-    """Seconds-long build for tests: one short run per split."""
+def tiny_classic_plan(duration_s: float = 80.0) -> BuildPlan:
+    """Seconds-long build of the classic plan for tests: one short run per split."""
     window = WindowConfig(warmup_s=30.0, stride_frames=10, max_windows=40)
     return BuildPlan(
-        "tiny",
+        "tiny-classic",
         (
             Job("train", SimulationRun("grid-0", 80.0, 1, duration_s=duration_s), 40),
             Job("val", SimulationRun("grid-100", 80.0, 2, duration_s=duration_s), 40),
@@ -94,7 +238,41 @@ def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
     )
 
 
-PLANS = {"full": full_plan, "tiny": tiny_plan}
+def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
+    """Seconds-long build of the full plan for tests: one short run per split, each with
+    walkers, cyclists, parked cars and the sublane model, seen by observers."""
+    traffic = dict(pedestrian_density=60.0, bicycle_density=15.0, lateral_resolution_m=0.8,
+                   stop_share=0.1, parked_per_km=20.0)  # fmt: skip
+    observer = ObserverConfig(warmup_s=30.0, stride_frames=10, lead_in_frames=50,
+                              max_windows=40, max_windows_per_ego=5)  # fmt: skip
+    return BuildPlan(
+        "tiny",
+        (
+            Job(
+                "train",
+                SimulationRun("grid-0-walk", 80.0, 1, duration_s=duration_s, **traffic),
+                40,
+                True,
+            ),
+            Job(
+                "val",
+                SimulationRun("grid-100-walk", 80.0, 2, duration_s=duration_s, **traffic),
+                40,
+                True,
+            ),
+            Job(
+                "test",
+                SimulationRun("ingolstadt-walk", 300.0, 3, duration_s=duration_s, **traffic),
+                40,
+                True,
+            ),
+        ),  # fmt: skip
+        observer=observer,
+    )
+
+
+PLANS = {"full": full_plan, "classic": classic_plan, "tiny": tiny_plan,
+         "tiny-classic": tiny_classic_plan}  # fmt: skip
 
 
 def build_dataset(
@@ -111,7 +289,7 @@ def build_dataset(
     bar = tqdm(total=len(plan.jobs), initial=done, unit="run", disable=not progress,
                desc=f"pop data build ({plan.name})")  # fmt: skip
     scenes = 0
-    args = [(job, data_dir, plan.window) for job in todo]
+    args = [(job, data_dir, plan) for job in todo]
     if workers > 1 and len(args) > 1:
         ctx = multiprocessing.get_context("spawn")
         with ctx.Pool(workers, maxtasksperchild=8) as pool:
@@ -136,23 +314,39 @@ def _record(log: Path, summary: dict, bar: tqdm, scenes: int) -> None:
     bar.set_postfix(scenes=scenes, last=summary["run"])
 
 
-def _run_job(args: tuple[Job, Path, WindowConfig]) -> dict:
-    job, data_dir, window = args
+def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
+    job, data_dir, plan = args
+    if isinstance(job, NgsimJob):
+        from model.data.ngsim import build_ngsim_shard
+
+        t0 = time.time()
+        summary = build_ngsim_shard(
+            job.xml, data_dir / job.split / job.shard_name, data_dir / "networks", split=job.split
+        )
+        return {**summary, "split": job.split, "run": job.xml.stem,
+                "total_s": round(time.time() - t0, 2)}  # fmt: skip
     t0 = time.time()
     network_dir = data_dir / "networks"
     net_file = network_file(job.run.network, network_dir)
-    graph_file = network_dir / f"{job.run.network}.npz"
-    lanes = load_lane_graph(net_file)
+    # the observed plan's lane graph has bike lanes, sidewalks and crossings too
+    graph_name = f"{job.run.network}+walkable" if job.observed else job.run.network
+    graph_file = network_dir / f"{graph_name}.npz"
+    lanes = load_lane_graph(net_file, walkable=job.observed)
     if not graph_file.exists():
         save_lane_graph(lanes, graph_file)
     work = data_dir / "tmp" / job.run.name
     tracks = simulate(job.run, work, network_dir)
     t_sim = time.time() - t0
-    config = WindowConfig(**{**asdict(window), "max_windows": job.max_windows})
     rng = np.random.default_rng([job.run.seed, _stable_hash(job.run.name)])
-    spec = parse_network_name(job.run.network)
-    city = spec if isinstance(spec, str) else f"generated-{spec.kind}"
-    windows = cut_windows(tracks, lanes, job.run.name, city, config, rng)
+    city = network_city(job.run.network)
+    if job.observed:
+        sensor = replace(plan.observer.sensor, range_m=round(float(rng.uniform(*SENSOR_RANGE_M))))
+        config = replace(plan.observer, sensor=sensor, max_windows=job.max_windows)
+        buildings = _buildings(job.run.network, net_file, lanes, network_dir)
+        windows = observed_windows(tracks, lanes, job.run.name, city, config, rng, buildings)
+    else:
+        config = WindowConfig(**{**asdict(plan.window), "max_windows": job.max_windows})
+        windows = cut_windows(tracks, lanes, job.run.name, city, config, rng)
     info = {
         "split": job.split,
         "run": asdict(job.run),
@@ -163,7 +357,7 @@ def _run_job(args: tuple[Job, Path, WindowConfig]) -> dict:
     }
     write_shard(
         data_dir / job.split / job.shard_name,
-        job.run.network,
+        graph_name,
         [ShardScene(w.scene, w.lane_indices) for w in windows],
         info,
     )
@@ -178,6 +372,24 @@ def _run_job(args: tuple[Job, Path, WindowConfig]) -> dict:
         "simulate_s": round(t_sim, 2),
         "total_s": round(time.time() - t0, 2),
     }
+
+
+def _buildings(network: str, net_file: Path, lanes: LaneGraph, network_dir: Path) -> Buildings:
+    """The network's street facades (``street_buildings``), made once and kept beside it."""
+    path = network_dir / f"{network}.buildings.npz"
+    if path.exists():
+        with np.load(path) as d:
+            return Buildings(d["centre"], d["heading"], d["half_length"], d["half_width"])
+    buildings = street_buildings(net_file, lanes, seed=_stable_hash(network))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **asdict(buildings))
+    tmp.replace(path)
+    return buildings
+
+
+def _observed(jobs: list[Job | NgsimJob]) -> bool:
+    return any(isinstance(j, Job) and j.observed for j in jobs)
 
 
 def _stable_hash(text: str) -> int:
@@ -198,14 +410,14 @@ def _write_manifests(data_dir: Path, plan: BuildPlan, elapsed_s: float) -> dict[
             path = data_dir / split / job.shard_name
             shard = Shard(path, data_dir / "networks")
             shards.append({"file": job.shard_name, "scenes": len(shard),
-                           "network": job.run.network, "bytes": path.stat().st_size})  # fmt: skip
+                           "network": job.network, "bytes": path.stat().st_size})  # fmt: skip
         manifest = {
             "split": split,
             "plan": plan.name,
             "scenes": sum(s["scenes"] for s in shards),
             "bytes": sum(s["bytes"] for s in shards),
             "networks": sorted({s["network"] for s in shards}),
-            "window": asdict(plan.window),
+            "window": asdict(plan.observer if _observed(jobs) else plan.window),
             "last_build_seconds": round(elapsed_s, 1),
             "shards": shards,
         }

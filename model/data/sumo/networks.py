@@ -48,16 +48,25 @@ CITY_NETWORKS: dict[str, str] = {
 }
 
 
+# A network name ending in this is the network with sidewalks, crossings and walking areas
+# (and, for generated ones, bike lanes) guessed where the source lacks them: Berlin's OSM export
+# has its own, Braunschweig's and Ingolstadt's have sidewalks without crossings, netgenerate
+# makes none unless asked.
+WALKABLE = "-walk"
+WALK_OPTIONS = ("--sidewalks.guess", "true", "--crossings.guess", "true", "--walkingareas", "true")
+
+
 @dataclass(frozen=True)
 class GeneratedNetwork:
     """A ``netgenerate`` network: ``kind`` is grid, spider or rand; ``seed`` varies geometry."""
 
     kind: str
     seed: int
+    walkable: bool = False
 
     @property
     def name(self) -> str:
-        return f"{self.kind}-{self.seed}"
+        return f"{self.kind}-{self.seed}" + (WALKABLE if self.walkable else "")
 
     def netgenerate_args(self) -> list[str]:
         rng = np.random.default_rng(1000 + self.seed)
@@ -100,16 +109,31 @@ class GeneratedNetwork:
             ]  # fmt: skip
         raise ValueError(f"unknown generated network kind {self.kind!r}")
 
+    def options(self) -> list[str]:
+        walk = [*WALK_OPTIONS, "--bikelanes.guess", "true"] if self.walkable else []
+        return [*self.netgenerate_args(), *walk]
+
 
 def parse_network_name(name: str) -> str | GeneratedNetwork:
-    if name in CITY_NETWORKS:
+    """A city name (with ``WALKABLE`` when asked) or the generated network it names."""
+    base = name.removesuffix(WALKABLE)
+    if base in CITY_NETWORKS:
         return name
-    kind, _, seed = name.rpartition("-")
+    kind, _, seed = base.rpartition("-")
     if kind in ("grid", "spider", "rand") and seed.isdigit():
-        return GeneratedNetwork(kind, int(seed))
+        return GeneratedNetwork(kind, int(seed), walkable=base != name)
     raise ValueError(
-        f"unknown network {name!r}: use one of {sorted(CITY_NETWORKS)} or grid-N, spider-N, rand-N"
+        f"unknown network {name!r}: use one of {sorted(CITY_NETWORKS)} or grid-N, spider-N, "
+        f"rand-N, each optionally with {WALKABLE}"
     )
+
+
+def network_city(name: str) -> str:
+    """What scenes of the network record as their city."""
+    spec = parse_network_name(name)
+    if isinstance(spec, str):
+        return spec.removesuffix(WALKABLE)
+    return f"generated-{spec.kind}"
 
 
 def network_file(name: str, cache_dir: Path) -> Path:
@@ -120,7 +144,15 @@ def network_file(name: str, cache_dir: Path) -> Path:
         return target
     spec = parse_network_name(name)
     tmp = target.with_suffix(f".tmp{os.getpid()}")
-    if isinstance(spec, str):
+    if isinstance(spec, str) and spec.endswith(WALKABLE):
+        source = network_file(spec.removesuffix(WALKABLE), cache_dir)
+        subprocess.run(
+            [sumo_binary("netconvert"), "-s", str(source), *WALK_OPTIONS, "-o", str(tmp)],
+            check=True,
+            capture_output=True,
+            env=sumo_env(),
+        )
+    elif isinstance(spec, str):
         source = sumo_home() / "tools" / CITY_NETWORKS[spec]
         if source.suffix == ".gz":
             with gzip.open(source, "rb") as src, open(tmp, "wb") as dst:
@@ -129,7 +161,7 @@ def network_file(name: str, cache_dir: Path) -> Path:
             shutil.copyfile(source, tmp)
     else:
         subprocess.run(
-            [sumo_binary("netgenerate"), *spec.netgenerate_args(), "-o", str(tmp)],
+            [sumo_binary("netgenerate"), *spec.options(), "-o", str(tmp)],
             check=True,
             capture_output=True,
             env=sumo_env(),
@@ -138,8 +170,10 @@ def network_file(name: str, cache_dir: Path) -> Path:
     return target
 
 
-def load_lane_graph(net_file: Path) -> LaneGraph:
-    """All drivable lanes of a SUMO network (junction connectors flagged as intersections).
+def load_lane_graph(net_file: Path, walkable: bool = False) -> LaneGraph:
+    """All drivable lanes of a SUMO network (junction connectors flagged as intersections);
+    with ``walkable``, also bike lanes (``LaneType.BIKE``) and sidewalks and crossings
+    (``LaneType.UNKNOWN``, as the CommonRoad adapter marks them), where the network has them.
 
     Boundaries are the centreline offset by half the lane width on each side; successors
     follow the connections (through the junction's internal lane when there is one);
@@ -153,8 +187,17 @@ def load_lane_graph(net_file: Path) -> LaneGraph:
         for edge in net.getEdges(withInternal=True)
         if edge.getFunction() in ("", "internal")
         for lane in edge.getLanes()
-        if lane_type_of(lane) is not None
-    ]
+        if lane_type_of(lane, walkable) is not None
+    ] + (
+        [
+            lane
+            for edge in net.getEdges(withInternal=True)
+            if edge.getFunction() == "crossing"
+            for lane in edge.getLanes()
+        ]
+        if walkable
+        else []
+    )
     index = {lane.getID(): i for i, lane in enumerate(lanes)}
     successors: list[list[int]] = [[] for _ in lanes]
     for i, lane in enumerate(lanes):
@@ -176,7 +219,8 @@ def load_lane_graph(net_file: Path) -> LaneGraph:
         centerlines.append(shape)
         lefts.append(offset_polyline(shape, half))
         rights.append(offset_polyline(shape, -half))
-        types.append(lane_type_of(lane))
+        kind = lane_type_of(lane, walkable)
+        types.append(LaneType.UNKNOWN if kind is None else kind)  # None: a crossing
         siblings = lane.getEdge().getLanes()
         k = lane.getIndex()
         left_nb.append(index.get(siblings[k + 1].getID(), -1) if k + 1 < len(siblings) else -1)
@@ -186,7 +230,9 @@ def load_lane_graph(net_file: Path) -> LaneGraph:
         centerlines=centerlines,
         left_boundaries=lefts,
         right_boundaries=rights,
-        is_intersection=[lane.getEdge().getFunction() == "internal" for lane in lanes],
+        is_intersection=[
+            lane.getEdge().getFunction() in ("internal", "crossing") for lane in lanes
+        ],
         lane_type=types,
         successors=successors,
         predecessors=predecessors,
@@ -195,11 +241,148 @@ def load_lane_graph(net_file: Path) -> LaneGraph:
     )
 
 
-def lane_type_of(lane: sumolib.net.lane.Lane) -> LaneType | None:
-    """Drivable lanes only: car lanes, and bus lanes that are not shared foot/bike paths.
-    OSM networks also hold sidewalks, bike paths and tram tracks, which scenes leave out."""
+def lane_type_of(lane: sumolib.net.lane.Lane, walkable: bool = False) -> LaneType | None:
+    """Drivable lanes: car lanes, and bus lanes that are not shared foot/bike paths. OSM
+    networks also hold sidewalks, bike paths and tram tracks: with ``walkable`` bike lanes
+    and sidewalks are kept too, tram tracks never."""
     if lane.allows("passenger"):
         return LaneType.VEHICLE
     if lane.allows("bus") and not lane.allows("pedestrian") and not lane.allows("bicycle"):
         return LaneType.BUS
+    if walkable and lane.allows("bicycle"):
+        return LaneType.BIKE
+    if walkable and lane.allows("pedestrian"):
+        return LaneType.UNKNOWN
     return None
+
+
+KERB_MAX_SPEED = 16.7  # m/s: cars park along urban streets (60 km/h or slower), not motorways
+
+
+def kerb_lines(net_file: Path) -> list[np.ndarray]:
+    """Where cars park: beside the rightmost car lane of every urban edge that has no bike
+    lane to its right, half a car width plus a hand's breadth beyond the lane's edge."""
+    import sumolib
+
+    net = sumolib.net.readNet(str(net_file))
+    lines = []
+    for edge in net.getEdges():
+        if edge.getFunction() != "" or edge.getSpeed() > KERB_MAX_SPEED:
+            continue
+        lanes = edge.getLanes()
+        car = [lane for lane in lanes if lane.allows("passenger")]
+        if not car or edge.getLength() < 15.0:
+            continue
+        right = car[0]
+        if any(lane.allows("bicycle") and not lane.allows("passenger")
+               for lane in lanes[: right.getIndex()]):  # fmt: skip
+            continue
+        shape = np.asarray(right.getShape(), np.float64)
+        lines.append(offset_polyline(shape, -(right.getWidth() / 2 + 0.9 + 0.2)))
+    return lines
+
+
+@dataclass(frozen=True)
+class Buildings:
+    """Static boxes that block the line of sight and are never road users."""
+
+    centre: np.ndarray  # (B, 2) float64
+    heading: np.ndarray  # (B,)
+    half_length: np.ndarray  # (B,)
+    half_width: np.ndarray  # (B,)
+
+    def __len__(self) -> int:
+        return len(self.heading)
+
+
+BUILDING_SETBACK_M = (1.5, 6.0)  # from the outermost lane's edge (the sidewalk's, if any)
+BUILDING_LENGTH_M = (8.0, 35.0)
+BUILDING_GAP_M = (1.0, 12.0)  # driveways, alleys, gaps between houses
+BUILDING_DEPTH_M = 12.0
+BUILDING_CLEARANCE_M = 2.0  # no facade closer than this to any lane of the graph
+
+
+def street_buildings(net_file: Path, lanes: LaneGraph, seed: int) -> Buildings:
+    """Facades along urban streets, where the networks in the wheel ship no building polygons
+    (only the A10 motorway has an osm.poly.xml, with 14 buildings away from the road): rows of
+    boxes beside the outermost lane of every edge of 60 km/h or less, kept only where they
+    stay clear of every lane of ``lanes`` (so junctions, crossings and parallel roads stay
+    open). They hide cross traffic at corners as city blocks do."""
+    import sumolib
+
+    rng = np.random.default_rng(seed)
+    net = sumolib.net.readNet(str(net_file))
+    centres, headings, lengths = [], [], []
+    for edge in net.getEdges():
+        if edge.getFunction() != "" or edge.getSpeed() > KERB_MAX_SPEED:
+            continue
+        outer = edge.getLanes()[0]  # SUMO numbers lanes from the right: 0 is the outermost
+        shape = np.asarray(outer.getShape(), np.float64)
+        if len(shape) < 2:
+            continue
+        seg = np.diff(shape, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(seg_len)])
+        offset = outer.getWidth() / 2 + rng.uniform(*BUILDING_SETBACK_M) + BUILDING_DEPTH_M / 2
+        s = float(rng.uniform(0.0, BUILDING_GAP_M[1]))
+        while s < arc[-1]:
+            length = float(rng.uniform(*BUILDING_LENGTH_M))
+            mid = min(s + length / 2, arc[-1])
+            k = int(np.clip(np.searchsorted(arc, mid) - 1, 0, len(seg) - 1))
+            direction = seg[k] / max(seg_len[k], 1e-9)
+            point = shape[k] + (mid - arc[k]) * direction
+            right = np.array([direction[1], -direction[0]])
+            centres.append(point + offset * right)
+            headings.append(float(np.arctan2(direction[1], direction[0])))
+            lengths.append(length)
+            s += length + float(rng.uniform(*BUILDING_GAP_M))
+    if not centres:
+        empty = np.zeros(0)
+        return Buildings(np.zeros((0, 2)), empty, empty, empty)
+    centre, heading = np.asarray(centres), np.asarray(headings)
+    half_length, half_width = np.asarray(lengths) / 2, np.full(len(centre), BUILDING_DEPTH_M / 2)
+    keep = _clear_of_lanes(centre, heading, half_length, half_width, lanes)
+    return Buildings(centre[keep], heading[keep], half_length[keep], half_width[keep])
+
+
+def _clear_of_lanes(
+    centre: np.ndarray,
+    heading: np.ndarray,
+    half_length: np.ndarray,
+    half_width: np.ndarray,
+    lanes: LaneGraph,
+) -> np.ndarray:
+    """Boxes none of whose sample points (a 9 x 5 grid over the box) lies within
+    ``BUILDING_CLEARANCE_M`` plus half a lane of a lane centreline, looked up in a 1 m
+    occupancy grid of the lanes dilated by that radius."""
+    cell, radius = 1.0, BUILDING_CLEARANCE_M + 2.0
+    starts, ends, _ = lanes.segment_arrays()
+    if len(starts) == 0:
+        return np.ones(len(centre), bool)
+    length = np.linalg.norm(ends - starts, axis=1)
+    steps = np.maximum(np.ceil(length / cell).astype(np.int64), 1)
+    seg = np.repeat(np.arange(len(starts)), steps + 1)
+    frac = np.concatenate([np.linspace(0.0, 1.0, n + 1) for n in steps])
+    samples = starts[seg] + frac[:, None] * (ends[seg] - starts[seg])
+    lo = samples.min(axis=0) - radius - 1
+    shape = tuple(np.ceil((samples.max(axis=0) + radius + 1 - lo) / cell).astype(int) + 1)
+    occupied = np.zeros(shape, bool)
+    ij = np.floor((samples - lo) / cell).astype(np.int64)
+    occupied[ij[:, 0], ij[:, 1]] = True
+    near = np.zeros_like(occupied)
+    r = int(np.ceil(radius / cell))
+    for di in range(-r, r + 1):
+        for dj in range(-r, r + 1):
+            if di * di + dj * dj <= r * r:
+                near |= np.roll(np.roll(occupied, di, axis=0), dj, axis=1)
+    u, v = np.meshgrid(np.linspace(-1.0, 1.0, 9), np.linspace(-1.0, 1.0, 5))
+    dx = u.ravel()[None] * half_length[:, None]
+    dy = v.ravel()[None] * half_width[:, None]
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    px = centre[:, 0, None] + c * dx - s * dy
+    py = centre[:, 1, None] + s * dx + c * dy
+    i = np.floor((px - lo[0]) / cell).astype(np.int64)
+    j = np.floor((py - lo[1]) / cell).astype(np.int64)
+    outside = (i < 0) | (j < 0) | (i >= shape[0]) | (j >= shape[1])
+    hit = np.where(outside, False, near[np.clip(i, 0, shape[0] - 1), np.clip(j, 0, shape[1] - 1)])
+    return ~hit.any(axis=1)

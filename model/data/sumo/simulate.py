@@ -15,8 +15,8 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from model.data.sumo.networks import network_file, sumo_binary, sumo_env, sumo_home
-from model.data.sumo.vtypes import vtype_additional
+from model.data.sumo.networks import kerb_lines, network_file, sumo_binary, sumo_env, sumo_home
+from model.data.sumo.vtypes import BICYCLE_TYPE, vtype_additional
 from model.scene import TIME_STEP, ObjectType
 
 # A step longer than this at 0.1 s is not driving: a teleport or an insertion artefact.
@@ -32,10 +32,29 @@ class SimulationRun:
     seed: int
     duration_s: float = 660.0
     lane_change_duration_s: float = 3.0
+    # the perception plan's traffic (all zero: the classic plan's IDM cars on lane centres)
+    pedestrian_density: float = 0.0  # randomTrips --insertion-density of walkers
+    bicycle_density: float = 0.0  # ... of cyclists
+    lateral_resolution_m: float = 0.0  # > 0: SUMO's sublane model instead of lane changes
+    stop_share: float = 0.0  # share of cars that park at the kerb on the way and pull out
+    parked_per_km: float = 0.0  # cars parked along kerbs for the whole run (static)
+
+    @property
+    def varied(self) -> bool:
+        """Whether the run has the perception plan's traffic (see ``vtype_additional``)."""
+        return any(
+            (self.pedestrian_density, self.bicycle_density, self.lateral_resolution_m,
+             self.stop_share, self.parked_per_km)
+        )  # fmt: skip
 
     @property
     def name(self) -> str:
-        return f"{self.network}_d{self.density:g}_s{self.seed}"
+        base = f"{self.network}_d{self.density:g}_s{self.seed}"
+        if not self.varied:
+            return base
+        return (
+            f"{base}_p{self.pedestrian_density:g}_b{self.bicycle_density:g}_k{self.parked_per_km:g}"
+        )
 
 
 @dataclass
@@ -44,6 +63,8 @@ class Tracks:
 
     vehicle_ids: list[str]
     object_type: np.ndarray  # (V,) int8
+    length: np.ndarray  # (V,) float32, metres
+    width: np.ndarray  # (V,) float32, metres
     position: np.ndarray  # (V, F, 2) float32, vehicle centres
     heading: np.ndarray  # (V, F) float32, radians CCW from +x
     speed: np.ndarray  # (V, F) float32
@@ -66,15 +87,25 @@ def simulate(run: SimulationRun, work_dir: Path, network_dir: Path) -> Tracks:
     """Run ``run`` in ``work_dir`` (scratch files) and return its tracks."""
     work_dir.mkdir(parents=True, exist_ok=True)
     net = network_file(run.network, network_dir)
-    additional, vtypes = vtype_additional(run.seed)
+    additional, vtypes = vtype_additional(run.seed, varied=run.varied)
     types_file = work_dir / "types.add.xml"
     types_file.write_text(additional)
     routes = work_dir / "routes.rou.xml"
     _random_trips(net, routes, run, work_dir)
+    route_files = [routes]
+    if run.stop_share > 0:
+        _add_kerb_stops(net, routes, run)
+    if run.bicycle_density > 0:
+        route_files.append(_random_bicycle_trips(net, run, work_dir))
+    if run.pedestrian_density > 0:
+        route_files.append(_random_walks(net, run, work_dir))
     fcd = work_dir / "fcd.parquet"
     collisions = work_dir / "collisions.xml"
-    _run_libsumo(net, types_file, routes, fcd, collisions, run)
-    return _read_tracks(fcd, collisions, vtypes, run)
+    _run_libsumo(net, types_file, route_files, fcd, collisions, run)
+    tracks = _read_tracks(fcd, collisions, vtypes, run)
+    if run.parked_per_km > 0:
+        tracks = with_parked_cars(tracks, kerb_lines(net), run)
+    return tracks
 
 
 def _random_trips(net: Path, routes: Path, run: SimulationRun, work_dir: Path) -> None:
@@ -91,13 +122,85 @@ def _random_trips(net: Path, routes: Path, run: SimulationRun, work_dir: Path) -
         "--vclass", "passenger",
         "--trip-attributes", 'departLane="best" departSpeed="max"',
     ]  # fmt: skip
+    _run_tool(cmd, run, work_dir, "randomTrips")
+
+
+def _random_bicycle_trips(net: Path, run: SimulationRun, work_dir: Path) -> Path:
+    routes = work_dir / "bicycles.rou.xml"
+    cmd = [
+        sys.executable, str(sumo_home() / "tools" / "randomTrips.py"),
+        "-n", str(net), "-o", str(work_dir / "bicycle_trips.xml"), "-r", str(routes),
+        "-b", "0", "-e", f"{0.9 * run.duration_s:g}",
+        "--insertion-density", f"{run.bicycle_density:g}",
+        "--min-distance", "150", "--max-distance", "3000",
+        "--seed", str(run.seed + 1), "--validate", "--prefix", "bike",
+        "--vclass", "bicycle",
+        "--trip-attributes", f'type="{BICYCLE_TYPE}" departLane="best" departSpeed="max"',
+    ]  # fmt: skip
+    _run_tool(cmd, run, work_dir, "randomTrips (bicycles)")
+    return routes
+
+
+def _random_walks(net: Path, run: SimulationRun, work_dir: Path) -> Path:
+    """Walkers on the sidewalks and crossings; they take the ``DEFAULT_PEDTYPE`` walkers."""
+    routes = work_dir / "walks.rou.xml"
+    cmd = [
+        sys.executable, str(sumo_home() / "tools" / "randomTrips.py"),
+        # -r as well: without it randomTrips writes walks over the cars' routes.rou.xml
+        "-n", str(net), "-o", str(work_dir / "walk_trips.xml"), "-r", str(routes),
+        "-b", "0", "-e", f"{0.9 * run.duration_s:g}",
+        "--insertion-density", f"{run.pedestrian_density:g}",
+        "--pedestrians", "--min-distance", "50", "--max-distance", "500",
+        "--seed", str(run.seed + 2), "--prefix", "ped",
+    ]  # fmt: skip
+    _run_tool(cmd, run, work_dir, "randomTrips (walkers)")
+    return routes
+
+
+def _run_tool(cmd: list[str], run: SimulationRun, work_dir: Path, what: str) -> None:
     done = subprocess.run(cmd, capture_output=True, text=True, env=sumo_env(), cwd=work_dir)
     if done.returncode != 0:
-        raise RuntimeError(f"randomTrips failed for {run.name}: {done.stderr[-2000:]}")
+        raise RuntimeError(f"{what} failed for {run.name}: {done.stderr[-2000:]}")
+
+
+KERB_STOP_S = (10.0, 90.0)  # how long a car that pulls over stays at the kerb
+
+
+def _add_kerb_stops(net: Path, routes: Path, run: SimulationRun) -> None:
+    """A share of the cars pulls over on an edge in the middle of its route, parks at the kerb
+    (off the lane, so traffic passes) for 10-90 s and pulls out again."""
+    import sumolib
+
+    network = sumolib.net.readNet(str(net))
+    rng = np.random.default_rng([run.seed, 7])
+    tree = ET.parse(routes)
+    for vehicle in tree.getroot().iter("vehicle"):
+        route = vehicle.find("route")
+        if route is None or rng.random() >= run.stop_share:
+            continue
+        edges = route.get("edges", "").split()
+        middle = edges[len(edges) // 3 : max(2 * len(edges) // 3, len(edges) // 3 + 1)]
+        for edge_id in middle[1:] if len(middle) > 1 else middle:
+            edge = network.getEdge(edge_id)
+            lanes = [lane for lane in edge.getLanes() if lane.allows("passenger")]
+            if edge.getLength() < 40.0 or not lanes or edge_id == edges[0]:
+                continue
+            ET.SubElement(
+                vehicle, "stop", lane=lanes[0].getID(),
+                endPos=f"{edge.getLength() * rng.uniform(0.4, 0.9):.1f}",
+                duration=f"{rng.uniform(*KERB_STOP_S):.0f}", parking="true",
+            )  # fmt: skip
+            break
+    tree.write(routes)
 
 
 def _run_libsumo(
-    net: Path, types_file: Path, routes: Path, fcd: Path, collisions: Path, run: SimulationRun
+    net: Path,
+    types_file: Path,
+    routes: Path | list[Path],
+    fcd: Path,
+    collisions: Path,
+    run: SimulationRun,
 ) -> None:
     # libsumo looks for SUMO_HOME (for its data files) in the process environment
     os.environ.setdefault("SUMO_HOME", str(sumo_home()))
@@ -106,9 +209,14 @@ def _run_libsumo(
 
     args = [
         sumo_binary("sumo"),
-        "-n", str(net), "-a", str(types_file), "-r", str(routes),
+        "-n", str(net), "-a", str(types_file),
+        "-r", ",".join(str(r) for r in (routes if isinstance(routes, list) else [routes])),
         "-e", f"{run.duration_s:g}", "--step-length", f"{TIME_STEP:g}",
-        "--lanechange.duration", f"{run.lane_change_duration_s:g}",
+        *(
+            ["--lateral-resolution", f"{run.lateral_resolution_m:g}"]
+            if run.lateral_resolution_m > 0
+            else ["--lanechange.duration", f"{run.lane_change_duration_s:g}"]
+        ),
         "--collision.action", "warn", "--collision.check-junctions",
         "--collision-output", str(collisions),
         # teleports stay on so that gridlock dissolves; their tracks get tainted below
@@ -158,11 +266,13 @@ def _read_tracks(fcd: Path, collisions: Path, vtypes: dict, run: SimulationRun) 
 
     type_per_row = table["vehicle_type"].to_numpy(zero_copy_only=False)
     length = np.zeros(num_v, np.float32)
+    width = np.zeros(num_v, np.float32)
     object_type = np.full(num_v, ObjectType.VEHICLE, np.int8)
     first_row = np.unique(vehicle, return_index=True)[1]
     for v, row in zip(np.unique(vehicle), first_row, strict=True):
         vt = vtypes[str(type_per_row[row])]
         length[v] = vt.length
+        width[v] = vt.width
         object_type[v] = vt.object_type
 
     # SUMO reports the middle of the front bumper and a navigational angle (0 = north,
@@ -186,8 +296,58 @@ def _read_tracks(fcd: Path, collisions: Path, vtypes: dict, run: SimulationRun) 
     num_teleports = _taint_gaps_and_jumps(position, valid, tainted)
     num_collisions = _taint_collisions(collisions, {v: i for i, v in enumerate(vehicle_ids)},
                                        tainted)  # fmt: skip
-    return Tracks(vehicle_ids, object_type, position, heading, speed, valid, tainted,
-                  num_collisions, num_teleports)  # fmt: skip
+    return Tracks(vehicle_ids, object_type, length, width, position, heading, speed, valid,
+                  tainted, num_collisions, num_teleports)  # fmt: skip
+
+
+PARKED_CAR_LENGTH = (4.0, 5.2)
+PARKED_CAR_WIDTH = 1.8
+PARKED_GAP_M = 0.8  # at least this much kerb between two parked cars
+
+
+def with_parked_cars(tracks: Tracks, kerbs: list[np.ndarray], run: SimulationRun) -> Tracks:
+    """``tracks`` plus cars parked along the kerbs (polylines) for the whole run, about
+    ``run.parked_per_km`` of them per km of kerb: static boxes that hide what is behind them,
+    like the parked cars of a real log."""
+    rng = np.random.default_rng([run.seed, 11])
+    centres, headings, lengths = [], [], []
+    mean_slot = 1000.0 / max(run.parked_per_km, 1e-6)
+    for line in kerbs:
+        seg = np.diff(line, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        total = float(seg_len.sum())
+        arc = np.concatenate([[0.0], np.cumsum(seg_len)])
+        s = float(rng.exponential(mean_slot))
+        while s < total - 3.0:
+            length = float(rng.uniform(*PARKED_CAR_LENGTH))
+            mid = s + length / 2
+            if mid + length / 2 > total:
+                break
+            k = int(np.clip(np.searchsorted(arc, mid) - 1, 0, len(seg) - 1))
+            frac = (mid - arc[k]) / max(seg_len[k], 1e-9)
+            centres.append(line[k] + frac * seg[k])
+            headings.append(float(np.arctan2(seg[k, 1], seg[k, 0])))
+            lengths.append(length)
+            s += length + PARKED_GAP_M + float(rng.exponential(mean_slot))
+    n = len(centres)
+    if n == 0:
+        return tracks
+    frames = tracks.num_frames
+    position = np.repeat(np.asarray(centres, np.float32)[:, None], frames, axis=1)
+    heading = np.repeat(np.asarray(headings, np.float32)[:, None], frames, axis=1)
+    return Tracks(
+        vehicle_ids=tracks.vehicle_ids + [f"parked{i}" for i in range(n)],
+        object_type=np.concatenate([tracks.object_type, np.full(n, ObjectType.VEHICLE, np.int8)]),
+        length=np.concatenate([tracks.length, np.asarray(lengths, np.float32)]),
+        width=np.concatenate([tracks.width, np.full(n, PARKED_CAR_WIDTH, np.float32)]),
+        position=np.concatenate([tracks.position, position]),
+        heading=np.concatenate([tracks.heading, heading]),
+        speed=np.concatenate([tracks.speed, np.zeros((n, frames), np.float32)]),
+        valid=np.concatenate([tracks.valid, np.ones((n, frames), bool)]),
+        tainted=np.concatenate([tracks.tainted, np.zeros((n, frames), bool)]),
+        num_collisions=tracks.num_collisions,
+        num_teleports=tracks.num_teleports,
+    )
 
 
 def _body_pose(
