@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="a folder of Argoverse 2 scenario folders to add as a real reference",
     )
+    stats.add_argument(
+        "--by-city", action="store_true", help="also one row per city (network) of each split"
+    )
     stats.set_defaults(handler=_data_stats)
 
     compare = data_commands.add_parser(
@@ -337,13 +340,13 @@ def _data_stats(args: argparse.Namespace) -> int:
     from model.data.stats import dataset_stats, format_table, plot_history_lengths
 
     data_dir = args.data_dir or default_data_dir()
-    stats = dataset_stats(data_dir, args.splits)
+    stats = dataset_stats(data_dir, args.splits, by_city=args.by_city)
     if args.av2:
         from model.data.av2 import load_av2_scenario
         from model.data.stats import collect
 
         folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
-        stats.append(collect("av2 (real)", (load_av2_scenario(p) for p in folders), len(folders)))
+        stats += collect("av2 (real)", (load_av2_scenario(p) for p in folders), len(folders))
     table = format_table(stats)
     print(table)
     plot = args.plot or data_dir / "history_lengths.png"

@@ -44,6 +44,21 @@ class ObjectType(IntEnum):
         return _parse_name(cls, name)
 
 
+# Road-user groups that behave alike (a bus moves as a vehicle, a motorcyclist as a cyclist):
+# what the likeness report and the noise model measure and configure per group.
+AGENT_GROUPS = ("vehicle", "pedestrian", "cyclist", "other")
+_GROUP_OF_TYPE = np.full(len(ObjectType), AGENT_GROUPS.index("other"), np.int64)
+_GROUP_OF_TYPE[[ObjectType.VEHICLE, ObjectType.BUS]] = AGENT_GROUPS.index("vehicle")
+_GROUP_OF_TYPE[ObjectType.PEDESTRIAN] = AGENT_GROUPS.index("pedestrian")
+_GROUP_OF_TYPE[[ObjectType.CYCLIST, ObjectType.MOTORCYCLIST]] = AGENT_GROUPS.index("cyclist")
+
+
+def agent_groups(object_type: np.ndarray) -> np.ndarray:
+    """Index into ``AGENT_GROUPS`` of each agent's ``ObjectType``."""
+    types = np.clip(np.asarray(object_type, np.int64), 0, len(ObjectType) - 1)
+    return _GROUP_OF_TYPE[types]
+
+
 class TrackCategory(IntEnum):
     """Argoverse 2's track categories: which tracks a benchmark scores."""
 

@@ -16,7 +16,6 @@ from model.data.likeness import (
     HISTORY_BIN_LABELS,
     KINEMATICS_FIRST_STEP,
     SourceSamples,
-    agent_groups,
     history_bins,
     measure_scene,
     sample_split,
@@ -34,6 +33,7 @@ from model.scene import (
     LaneType,
     ObjectType,
     Scene,
+    agent_groups,
 )
 
 FIXTURES = Path(__file__).parent / "fixtures"

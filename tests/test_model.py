@@ -72,10 +72,12 @@ def test_observe_keeps_exactly_the_last_k_steps(scenes) -> None:
         history = observed.agents.valid[:, : CURRENT_STEP + 1]
         lengths = history.sum(axis=1)
         full = scene.agents.valid[:, : CURRENT_STEP + 1].sum(axis=1)
-        assert (lengths == np.minimum(full, k)).all()
+        # a track may have a gap (re-identified after an occlusion): count what k keeps
+        kept = scene.agents.valid[:, CURRENT_STEP + 1 - k : CURRENT_STEP + 1].sum(axis=1)
+        assert (lengths == kept).all()
         assert not history[:, : CURRENT_STEP + 1 - k].any()
         hidden = hidden_history(scene, observed)
-        assert (hidden.sum(axis=1) == full - np.minimum(full, k)).all()
+        assert (hidden.sum(axis=1) == full - kept).all()
 
 
 def test_hidden_steps_do_not_influence_the_output(scenes) -> None:

@@ -17,7 +17,7 @@ from model.data.sumo.windows import Window
 from model.scene import CURRENT_STEP, NUM_HISTORY, NUM_STEPS, ObjectType, TrackCategory
 
 RUN = SimulationRun(
-    "grid-3-walk", density=90.0, seed=5, duration_s=90.0, pedestrian_density=150.0,
+    "grid-3-walk", density=90.0, seed=5, duration_s=80.0, pedestrian_density=100.0,
     bicycle_density=30.0, lateral_resolution_m=0.8, stop_share=0.1, parked_per_km=30.0,
 )  # fmt: skip
 CONFIG = ObserverConfig(
@@ -116,7 +116,9 @@ def test_the_focal_is_tracked_now_moves_and_has_its_whole_future(observed) -> No
         assert a.valid[0, CURRENT_STEP:].all()
         moved = np.linalg.norm(a.position[0, -1] - a.position[0, CURRENT_STEP])
         assert moved >= CONFIG.min_focal_future_m
-        for row in range(1, len(a)):
+        # the AV is unscored context, as in Argoverse 2, though it is there all along
+        assert a.category[w.scene.ego_index] == TrackCategory.UNSCORED
+        for row in set(range(1, len(a))) - {w.scene.ego_index}:
             now, full = a.valid[row, CURRENT_STEP], a.valid[row, CURRENT_STEP:].all()
             expected = (
                 TrackCategory.SCORED if full

@@ -167,7 +167,8 @@ def test_the_defaults_are_what_the_estimator_measures_on_the_real_fixtures() -> 
 
     folder = Path(__file__).parent / "fixtures" / "av2"
     fitted = fit_noise([load_av2_scenario(d) for d in sorted(folder.iterdir()) if d.is_dir()])
-    for group, stats in fitted.items():
+    for group in DEFAULT_NOISE:
+        stats = fitted[group]
         assert stats.position_m == pytest.approx(DEFAULT_NOISE[group].position_m, rel=0.10)
         assert stats.heading_rad == pytest.approx(DEFAULT_NOISE[group].heading_rad, rel=0.25)
 

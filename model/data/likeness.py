@@ -65,16 +65,17 @@ from tqdm import tqdm
 
 from model.data.store import SplitReader
 from model.scene import (
+    AGENT_GROUPS,
     NUM_HISTORY,
     TIME_STEP,
     LaneType,
-    ObjectType,
     Scene,
+    agent_groups,
     point_segment_distance,
     wrap_angle,
 )
 
-GROUPS = ("vehicle", "pedestrian", "cyclist", "other")
+GROUPS = AGENT_GROUPS
 MOVING_GROUPS = GROUPS[:3]  # the groups whose kinematics are measured
 YAW_MIN_SPEED = 1.0  # m/s: slower steps have no meaningful course
 KINEMATICS_FIRST_STEP = 10  # see "The first second is skipped" above
@@ -84,10 +85,6 @@ HISTORY_BIN_STARTS = (1, 2, 5, 10, 20, NUM_HISTORY)
 HISTORY_BIN_LABELS = ("1", "2–4", "5–9", "10–19", "20–49", "50")
 REFERENCE = "av2"
 
-_GROUP_OF_TYPE = np.full(len(ObjectType), GROUPS.index("other"), np.int64)
-_GROUP_OF_TYPE[[ObjectType.VEHICLE, ObjectType.BUS]] = GROUPS.index("vehicle")
-_GROUP_OF_TYPE[ObjectType.PEDESTRIAN] = GROUPS.index("pedestrian")
-_GROUP_OF_TYPE[[ObjectType.CYCLIST, ObjectType.MOTORCYCLIST]] = GROUPS.index("cyclist")
 _CAR_LANES = (LaneType.VEHICLE, LaneType.BUS)
 _SEGMENT_PAIRS_PER_CHUNK = 2_000_000  # points x segments per distance block (~100 MB peak)
 
@@ -109,12 +106,6 @@ QUANTITIES = (
     Quantity("lateral_offset", "offset from lane centre (abs.)", "m", ("vehicle",)),
     Quantity("jitter", "jitter (5-step quadratic residual)", "m", MOVING_GROUPS),
 )
-
-
-def agent_groups(object_type: np.ndarray) -> np.ndarray:
-    """Index into ``GROUPS`` of each agent's ``ObjectType``."""
-    types = np.clip(np.asarray(object_type, np.int64), 0, len(ObjectType) - 1)
-    return _GROUP_OF_TYPE[types]
 
 
 def history_bins(counts: np.ndarray) -> np.ndarray:

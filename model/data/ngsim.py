@@ -54,9 +54,11 @@ from typing import Literal
 import numpy as np
 
 from model.data.commonroad import assign_categories, clip_window, load_commonroad
+from model.data.likeness import HISTORY_BIN_LABELS, history_bins
 from model.data.store import ShardScene, save_lane_graph, write_shard
 from model.scene import (
     CURRENT_STEP,
+    NUM_HISTORY,
     NUM_STEPS,
     TIME_STEP,
     LaneGraph,
@@ -77,7 +79,6 @@ _MATCH_STEPS = 10  # consecutive equal speeds that propose one car in two files
 _MATCH_CHANGES = 8  # speed changes those steps must hold (of 9)
 _MATCH_AGREEMENT = 0.95  # share of the common steps whose speeds must agree
 # history lengths at "now" (steps, "now" included) in summaries: 1, 2-4, 5-9, 10-19, 20-49, 50
-HISTORY_BINS = (1, 2, 5, 10, 20, 50, 51)
 
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -483,7 +484,13 @@ def build_ngsim_shard(
         "jumps": jumps,
         "jump_obstacles": info["jump_obstacles"],
         "jump_drops": dropped,
-        "history_at_now": _histogram(history, HISTORY_BINS),
+        "history_at_now": dict(
+            zip(
+                HISTORY_BIN_LABELS,
+                history_bins(np.bincount(history, minlength=NUM_HISTORY + 1)).tolist(),
+                strict=True,
+            )
+        ),
         "future_steps_sum": int(future.sum()),
         "agents_now": int(len(future)),
         "velocity_residual_median": float(np.median(residual)) if len(residual) else 0.0,
@@ -499,13 +506,6 @@ def _now_statistics(scenes: Sequence[Scene]) -> tuple[np.ndarray, np.ndarray]:
         history.append(s.history_lengths()[present])
         future.append(s.agents.valid[present, CURRENT_STEP + 1 :].sum(axis=1))
     return np.concatenate(history), np.concatenate(future)
-
-
-def _histogram(values: np.ndarray, edges: Sequence[int]) -> dict[str, int]:
-    counts = np.histogram(values, bins=np.asarray(edges))[0]
-    pairs = zip(edges[:-1], edges[1:], strict=True)
-    names = [f"{lo}" if hi - lo == 1 else f"{lo}-{hi - 1}" for lo, hi in pairs]
-    return {name: int(c) for name, c in zip(names, counts, strict=True)}
 
 
 def _source_dir_of(xml: Path) -> Path:

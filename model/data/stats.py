@@ -10,8 +10,9 @@ import numpy as np
 from tqdm import tqdm
 
 from model.data.store import SplitReader
-from model.scene import NUM_HISTORY, Scene, wrap_angle
+from model.scene import NUM_HISTORY, ObjectType, Scene, wrap_angle
 
+VULNERABLE = (ObjectType.PEDESTRIAN, ObjectType.CYCLIST, ObjectType.MOTORCYCLIST)
 TURN_THRESHOLD_RAD = np.radians(30.0)  # net heading change over the window that is a turn
 STOP_SPEED = 0.5  # m/s: a focal slower than this at some step has stopped
 
@@ -29,12 +30,16 @@ class SplitStats:
     # agents valid at "now", by the length of their unbroken history (index 1..50)
     history_hist: np.ndarray = field(default_factory=lambda: np.zeros(NUM_HISTORY + 1, np.int64))
     cities: set[str] = field(default_factory=set)
+    vulnerable_now: int = 0  # pedestrians and cyclists among the agents valid at "now"
 
     def add(self, scene: Scene) -> None:
         self.scenes += 1
         self.agents.append(len(scene.agents))
         self.lanes.append(len(scene.lanes))
         self.cities.add(scene.city)
+        now = scene.agents.valid[:, scene.current_step]
+        kinds = scene.agents.object_type[now]
+        self.vulnerable_now += int(np.isin(kinds, VULNERABLE).sum())
         lengths = scene.history_lengths()
         self.history_hist += np.bincount(lengths[lengths > 0], minlength=NUM_HISTORY + 1)[
             : NUM_HISTORY + 1
@@ -61,28 +66,34 @@ def focal_motion(scene: Scene) -> tuple[str, float]:
     return kind, float(speed.mean()) if len(speed) else 0.0
 
 
-def collect(split: str, scenes: Iterable[Scene], total: int | None = None) -> SplitStats:
-    stats = SplitStats(split)
+def collect(
+    split: str, scenes: Iterable[Scene], total: int | None = None, by_city: bool = False
+) -> list[SplitStats]:
+    """One row for the split, then (``by_city``) one per city of it, as ``split/city``."""
+    stats = {split: SplitStats(split)}
     for scene in tqdm(scenes, total=total, desc=f"stats {split}", unit="scene", leave=False):
-        stats.add(scene)
-    return stats
+        stats[split].add(scene)
+        if by_city:
+            name = f"{split}/{scene.city}"
+            stats.setdefault(name, SplitStats(name)).add(scene)
+    return [stats[split]] + [stats[k] for k in sorted(stats) if k != split]
 
 
-def dataset_stats(data_dir: Path, splits: Iterable[str]) -> list[SplitStats]:
+def dataset_stats(data_dir: Path, splits: Iterable[str], by_city: bool = False) -> list[SplitStats]:
     out = []
     for split in splits:
         reader = SplitReader(data_dir, split)
-        out.append(collect(split, reader, total=len(reader)))
+        out += collect(split, reader, total=len(reader), by_city=by_city)
     return out
 
 
 def format_table(stats: list[SplitStats]) -> str:
     head = (
         "| split | scenes | agents/scene mean (max) | lanes/scene mean | focal speed m/s "
-        "mean | turning | stopping | straight | agents now | history 50 | history < 10 | "
-        "history 1 | cities |"
+        "mean | turning | stopping | straight | agents now | agents now/scene | walkers + "
+        "cyclists now | history 50 | history < 10 | history 1 | cities |"
     )
-    rule = "|" + "---|" * 13
+    rule = "|" + "---|" * 15
     rows = [head, rule]
     for s in stats:
         n = max(s.scenes, 1)
@@ -94,7 +105,8 @@ def format_table(stats: list[SplitStats]) -> str:
             f"| {s.split} | {s.scenes} | {np.mean(s.agents):.1f} ({max(s.agents)}) | "
             f"{np.mean(s.lanes):.0f} | {np.mean(s.focal_speed):.1f} | "
             f"{s.motion['turning'] / n:.1%} | {s.motion['stopping'] / n:.1%} | "
-            f"{s.motion['straight'] / n:.1%} | {now} | {full:.1%} | {short:.1%} | {one:.1%} | "
+            f"{s.motion['straight'] / n:.1%} | {now} | {now / n:.1f} | "
+            f"{s.vulnerable_now / max(now, 1):.1%} | {full:.1%} | {short:.1%} | {one:.1%} | "
             f"{', '.join(sorted(s.cities))} |"
         )
     return "\n".join(rows)

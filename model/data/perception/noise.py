@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.scene import TIME_STEP, ObjectType, wrap_angle
+from model.scene import AGENT_GROUPS, TIME_STEP, agent_groups, wrap_angle
 
 FIT_WINDOW = 5  # steps (0.5 s) of the local quadratic fit: the shortest that leaves a residual
 FIT_DEGREE = 2
@@ -66,12 +66,9 @@ DEFAULT_NOISE: dict[str, TypeNoise] = {
 
 
 def noise_group(object_type: np.ndarray) -> np.ndarray:
-    """Per agent the noise group name (vehicle, pedestrian, cyclist)."""
-    t = np.asarray(object_type)
-    group = np.full(t.shape, "vehicle", dtype=object)
-    group[t == ObjectType.PEDESTRIAN] = "pedestrian"
-    group[(t == ObjectType.CYCLIST) | (t == ObjectType.MOTORCYCLIST)] = "cyclist"
-    return group
+    """Per agent its ``AGENT_GROUPS`` name; a type with no noise of its own (``other``)
+    takes the vehicle values in ``NoiseConfig``."""
+    return np.asarray(AGENT_GROUPS, dtype=object)[agent_groups(object_type)]
 
 
 @dataclass(frozen=True)

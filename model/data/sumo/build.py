@@ -91,10 +91,11 @@ def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
     def run(split: str, network: str, density: float, seed: int, windows: int, **traffic) -> None:
         jobs.append(Job(split, SimulationRun(network, density, seed, **traffic), windows, True))
 
-    urban = dict(lateral_resolution_m=0.8, stop_share=0.08)
-    for seed in range(16):
-        density = (30, 45, 60, 75)[seed % 4]
-        walkers = (12, 20, 30)[seed % 3]
+    # 8 minutes each (100 s of warm-up): dense traffic gives enough egos in that time
+    urban = dict(lateral_resolution_m=0.8, stop_share=0.08, duration_s=480.0)
+    for seed in range(18):
+        density = (45, 60, 75, 90)[seed % 4]
+        walkers = (20, 30, 40)[seed % 3]
         run(
             "train",
             "berlin-walk",
@@ -107,29 +108,30 @@ def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
             **urban,
         )
     for seed in range(3):
-        run("train", "berlin-a10", (15, 30, 45)[seed], seed, 4000, lateral_resolution_m=0.8)
+        run("train", "berlin-a10", (15, 30, 45)[seed], seed, 4000, lateral_resolution_m=0.8,
+            duration_s=480.0)  # fmt: skip
     for k in range(21):
         kind = ("grid", "spider", "rand")[k % 3]
-        density = GENERATED_DENSITIES[kind][k % 3]
+        density = 1.5 * GENERATED_DENSITIES[kind][k % 3]
         run(
             "train",
             f"{kind}-{k}-walk",
             density,
             k,
             4000,
-            pedestrian_density=(15, 25)[k % 2],
+            pedestrian_density=(25, 40)[k % 2],
             bicycle_density=(5, 12)[k % 2],
             parked_per_km=(10, 25)[k % 2],
             **urban,
         )
-    for seed, density in zip((100, 101), (40, 65), strict=True):
+    for seed, density in zip((100, 101), (55, 80), strict=True):
         run(
             "val",
             "berlin-walk",
             density,
             seed,
             2600,
-            pedestrian_density=20,
+            pedestrian_density=30,
             bicycle_density=10,
             parked_per_km=20,
             **urban,
@@ -138,34 +140,34 @@ def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
         run(
             "val",
             f"{kind}-{100 + k}-walk",
-            GENERATED_DENSITIES[kind][1],
+            1.5 * GENERATED_DENSITIES[kind][1],
             100 + k,
             2600,
-            pedestrian_density=20,
+            pedestrian_density=30,
             bicycle_density=10,
             parked_per_km=20,
             **urban,
         )
-    for k, density in enumerate((25, 40, 55)):
+    for k, density in enumerate((40, 55, 70)):
         run(
             "test",
             "braunschweig-walk",
             density,
             200 + k,
             2200,
-            pedestrian_density=20,
+            pedestrian_density=30,
             bicycle_density=10,
             parked_per_km=20,
             **urban,
         )
-    for k, density in enumerate((200, 300)):
+    for k, density in enumerate((250, 350, 300)):
         run(
             "test",
             "ingolstadt-walk",
             density,
             300 + k,
             2200,
-            pedestrian_density=30,
+            pedestrian_density=40,
             bicycle_density=15,
             parked_per_km=20,
             **urban,

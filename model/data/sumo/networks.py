@@ -53,7 +53,12 @@ CITY_NETWORKS: dict[str, str] = {
 # has its own, Braunschweig's and Ingolstadt's have sidewalks without crossings, netgenerate
 # makes none unless asked.
 WALKABLE = "-walk"
-WALK_OPTIONS = ("--sidewalks.guess", "true", "--crossings.guess", "true", "--walkingareas", "true")
+# every street up to 72 km/h gets a sidewalk (netconvert's default stops at 50 km/h, which
+# leaves a generated network of 60 km/h streets without a single walkable edge)
+WALK_OPTIONS = (
+    "--sidewalks.guess", "true", "--sidewalks.guess.max-speed", "20",
+    "--crossings.guess", "true", "--walkingareas", "true",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,8 @@ class GeneratedNetwork:
         raise ValueError(f"unknown generated network kind {self.kind!r}")
 
     def options(self) -> list[str]:
-        walk = [*WALK_OPTIONS, "--bikelanes.guess", "true"] if self.walkable else []
+        bikes = ["--bikelanes.guess", "true", "--bikelanes.guess.max-speed", "20"]
+        walk = [*WALK_OPTIONS, *bikes] if self.walkable else []
         return [*self.netgenerate_args(), *walk]
 
 
