@@ -1,5 +1,5 @@
 # One command each: `make test` sets up a fresh machine and runs the suite;
-# `make serve` sets it up and serves the shipped models; `make data` builds the SUMO
+# `make serve` sets it up and serves the shipped models; `make data` builds the
 # dataset. Everything lands in .venv (ignored by git).
 PYTHON ?= python3
 VENV ?= .venv
@@ -34,7 +34,7 @@ data: install
 	$(BIN)/pop data build --plan full
 
 stats: install
-	$(BIN)/pop data stats --markdown docs/data_stats.md --plot docs/history_lengths.png --av2 tests/fixtures/av2
+	$(BIN)/pop data stats --by-city --markdown docs/data_stats.md --plot docs/history_lengths.png --av2 tests/fixtures/av2
 
 bench: install
 	$(BIN)/python bench/data_read.py
