@@ -10,9 +10,9 @@ import numpy as np
 from tqdm import tqdm
 
 from model.data.store import SplitReader
-from model.scene import NUM_HISTORY, ObjectType, Scene, wrap_angle
+from model.scene import AGENT_GROUPS, NUM_HISTORY, Scene, agent_groups, wrap_angle
 
-VULNERABLE = (ObjectType.PEDESTRIAN, ObjectType.CYCLIST, ObjectType.MOTORCYCLIST)
+VULNERABLE = (AGENT_GROUPS.index("pedestrian"), AGENT_GROUPS.index("cyclist"))
 TURN_THRESHOLD_RAD = np.radians(30.0)  # net heading change over the window that is a turn
 STOP_SPEED = 0.5  # m/s: a focal slower than this at some step has stopped
 
@@ -38,8 +38,8 @@ class SplitStats:
         self.lanes.append(len(scene.lanes))
         self.cities.add(scene.city)
         now = scene.agents.valid[:, scene.current_step]
-        kinds = scene.agents.object_type[now]
-        self.vulnerable_now += int(np.isin(kinds, VULNERABLE).sum())
+        groups = agent_groups(scene.agents.object_type[now])
+        self.vulnerable_now += int(np.isin(groups, VULNERABLE).sum())
         lengths = scene.history_lengths()
         self.history_hist += np.bincount(lengths[lengths > 0], minlength=NUM_HISTORY + 1)[
             : NUM_HISTORY + 1

@@ -27,8 +27,8 @@ from model.data.perception.tracker import (
 )
 from model.data.perception.visibility import Boxes, SensorConfig, visible
 from model.data.sumo.networks import Buildings
-from model.data.sumo.simulate import Tracks
-from model.data.sumo.windows import Window
+from model.data.sumo.simulate import Tracks, velocity_of
+from model.data.sumo.windows import Window, WindowConfig, candidate_windows
 from model.scene import (
     CURRENT_STEP,
     NUM_FUTURE,
@@ -88,26 +88,27 @@ def _ego_windows(
     tracks: Tracks, config: ObserverConfig, rng: np.random.Generator
 ) -> list[tuple[int, np.ndarray]]:
     """(ego row, window first frames) for egos in random order until ``max_windows``."""
-    clean = tracks.valid & ~tracks.tainted
-    first = int(np.ceil(config.warmup_s / 0.1))
     is_car = (
         (tracks.object_type == ObjectType.VEHICLE)
         & (tracks.length <= EGO_MAX_LENGTH_M)
         & (tracks.speed.max(axis=1) > 0.5)  # parked cars never move
     )
-    clean_sum = np.concatenate([np.zeros((len(clean), 1)), np.cumsum(clean, axis=1)], axis=1)
-    step = np.linalg.norm(np.diff(tracks.position, axis=1), axis=-1)
-    step = np.where(clean[:, 1:] & clean[:, :-1], step, 0.0)
-    path_sum = np.concatenate([np.zeros((len(step), 1)), np.cumsum(step, axis=1)], axis=1)
-    starts = np.arange(first, tracks.num_frames - NUM_STEPS + 1, config.stride_frames)
-    if len(starts) == 0:
+    # an ego drives all 11 s of its window, untainted, as a classic focal vehicle does
+    spans = WindowConfig(
+        stride_frames=config.stride_frames,
+        warmup_s=config.warmup_s,
+        min_focal_path_m=config.min_ego_path_m,
+    )
+    candidates = candidate_windows(tracks, spans)
+    candidates = candidates[is_car[candidates[:, 0]]]
+    if len(candidates) == 0:
         return []
-    present = clean_sum[:, starts + NUM_STEPS] - clean_sum[:, starts] == NUM_STEPS
-    path = path_sum[:, starts + NUM_STEPS - 1] - path_sum[:, starts]
-    ok = present & (path >= config.min_ego_path_m) & is_car[:, None]
     out, total = [], 0
-    for ego in rng.permutation(np.flatnonzero(ok.any(axis=1))):
-        mine = starts[ok[ego]]
+    # candidates come sorted by vehicle: one block of first frames per ego
+    egos, block = np.unique(candidates[:, 0], return_index=True)
+    firsts = dict(zip(egos.tolist(), np.split(candidates[:, 1], block[1:]), strict=True))
+    for ego in rng.permutation(egos):
+        mine = firsts[int(ego)]
         if len(mine) > config.max_windows_per_ego:
             pick = rng.choice(len(mine), config.max_windows_per_ego, replace=False)
             mine = np.sort(mine[pick])
@@ -298,7 +299,7 @@ def _window(
     agents.heading[:r, NUM_HISTORY:] = np.where(fv, gt_heading, 0.0)
     agents.velocity[:r, NUM_HISTORY:] = np.where(
         fv[..., None],
-        np.stack([gt_speed * np.cos(gt_heading), gt_speed * np.sin(gt_heading)], axis=-1),
+        velocity_of(gt_speed, gt_heading),
         0.0,
     )
     agents.object_type[:r] = tracks.object_type[sel_run]
@@ -320,9 +321,7 @@ def _window(
     agents.position[e] = tracks.position[ego, span]
     agents.heading[e] = tracks.heading[ego, span]
     ego_speed = tracks.speed[ego, span]
-    agents.velocity[e] = np.stack(
-        [ego_speed * np.cos(agents.heading[e]), ego_speed * np.sin(agents.heading[e])], axis=-1
-    )
+    agents.velocity[e] = velocity_of(ego_speed, agents.heading[e])
     agents.object_type[e] = ObjectType.VEHICLE
     agents.category[e] = TrackCategory.UNSCORED
     # the tail of the future on the grid is exactly NUM_FUTURE steps

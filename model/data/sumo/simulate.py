@@ -57,6 +57,12 @@ class SimulationRun:
         )
 
 
+def velocity_of(speed: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """(..., 2) world-frame velocity of agents moving at ``speed`` along ``heading``; SUMO's
+    cars and walkers move where they point."""
+    return np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=-1)
+
+
 @dataclass
 class Tracks:
     """Dense tracks of a run: V vehicles by F frames (frame f is time f * 0.1 s)."""
@@ -109,52 +115,60 @@ def simulate(run: SimulationRun, work_dir: Path, network_dir: Path) -> Tracks:
 
 
 def _random_trips(net: Path, routes: Path, run: SimulationRun, work_dir: Path) -> None:
-    # vehicles departing in the last seconds could not fill an 11 s window
-    depart_end = 0.9 * run.duration_s
-    cmd = [
-        sys.executable, str(sumo_home() / "tools" / "randomTrips.py"),
-        "-n", str(net), "-o", str(work_dir / "trips.xml"), "-r", str(routes),
-        "-b", "0", "-e", f"{depart_end:g}",
-        "--insertion-density", f"{run.density:g}",
-        "--fringe-factor", "5", "--min-distance", "200",
-        "--seed", str(run.seed), "--validate",
+    _run_random_trips(
+        net, work_dir / "trips.xml", routes, run.density, run, work_dir, "randomTrips",
+        "--fringe-factor", "5", "--min-distance", "200", "--seed", str(run.seed), "--validate",
         # --vclass only: --vehicle-class would write its own vType and bypass the fleet
         "--vclass", "passenger",
         "--trip-attributes", 'departLane="best" departSpeed="max"',
-    ]  # fmt: skip
-    _run_tool(cmd, run, work_dir, "randomTrips")
+    )  # fmt: skip
 
 
 def _random_bicycle_trips(net: Path, run: SimulationRun, work_dir: Path) -> Path:
     routes = work_dir / "bicycles.rou.xml"
-    cmd = [
-        sys.executable, str(sumo_home() / "tools" / "randomTrips.py"),
-        "-n", str(net), "-o", str(work_dir / "bicycle_trips.xml"), "-r", str(routes),
-        "-b", "0", "-e", f"{0.9 * run.duration_s:g}",
-        "--insertion-density", f"{run.bicycle_density:g}",
+    _run_random_trips(
+        net, work_dir / "bicycle_trips.xml", routes, run.bicycle_density, run, work_dir,
+        "randomTrips (bicycles)",
         "--min-distance", "150", "--max-distance", "3000",
-        "--seed", str(run.seed + 1), "--validate", "--prefix", "bike",
-        "--vclass", "bicycle",
+        "--seed", str(run.seed + 1), "--validate", "--prefix", "bike", "--vclass", "bicycle",
         "--trip-attributes", f'type="{BICYCLE_TYPE}" departLane="best" departSpeed="max"',
-    ]  # fmt: skip
-    _run_tool(cmd, run, work_dir, "randomTrips (bicycles)")
+    )  # fmt: skip
     return routes
 
 
 def _random_walks(net: Path, run: SimulationRun, work_dir: Path) -> Path:
     """Walkers on the sidewalks and crossings; they take the ``DEFAULT_PEDTYPE`` walkers."""
     routes = work_dir / "walks.rou.xml"
-    cmd = [
-        sys.executable, str(sumo_home() / "tools" / "randomTrips.py"),
-        # -r as well: without it randomTrips writes walks over the cars' routes.rou.xml
-        "-n", str(net), "-o", str(work_dir / "walk_trips.xml"), "-r", str(routes),
-        "-b", "0", "-e", f"{0.9 * run.duration_s:g}",
-        "--insertion-density", f"{run.pedestrian_density:g}",
+    _run_random_trips(
+        net, work_dir / "walk_trips.xml", routes, run.pedestrian_density, run, work_dir,
+        "randomTrips (walkers)",
         "--pedestrians", "--min-distance", "50", "--max-distance", "500",
         "--seed", str(run.seed + 2), "--prefix", "ped",
-    ]  # fmt: skip
-    _run_tool(cmd, run, work_dir, "randomTrips (walkers)")
+    )  # fmt: skip
     return routes
+
+
+def _run_random_trips(
+    net: Path,
+    trips: Path,
+    routes: Path,
+    density: float,
+    run: SimulationRun,
+    work_dir: Path,
+    what: str,
+    *options: str,
+) -> None:
+    """randomTrips over the run's first 90 % (later departures could not fill an 11 s
+    window), routed into ``routes``: without -r randomTrips writes to routes.rou.xml, which
+    would overwrite the cars' routes."""
+    cmd = [
+        sys.executable, str(sumo_home() / "tools" / "randomTrips.py"),
+        "-n", str(net), "-o", str(trips), "-r", str(routes),
+        "-b", "0", "-e", f"{0.9 * run.duration_s:g}",
+        "--insertion-density", f"{density:g}",
+        *options,
+    ]  # fmt: skip
+    _run_tool(cmd, run, work_dir, what)
 
 
 def _run_tool(cmd: list[str], run: SimulationRun, work_dir: Path, what: str) -> None:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.data.sumo.simulate import Tracks
+from model.data.sumo.simulate import Tracks, velocity_of
 from model.scene import (
     CURRENT_STEP,
     NUM_STEPS,
@@ -107,7 +107,7 @@ def _window(
     agent_valid = valid[rows]
     heading = np.where(agent_valid, tracks.heading[rows, span], 0.0).astype(np.float32)
     speed = np.where(agent_valid, tracks.speed[rows, span], 0.0)
-    velocity = np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=-1)
+    velocity = velocity_of(speed, heading)
     position = np.where(agent_valid[..., None], tracks.position[rows, span], 0.0)
     future_full = agent_valid[:, CURRENT_STEP:].all(axis=1)
     now_valid = agent_valid[:, CURRENT_STEP]
