@@ -5,7 +5,7 @@ Public API
 ``MISS_THRESHOLD_M = 2.0``
 ``DEFAULT_KS = (1, 6)``
 ``metric_names(ks: Sequence[int] = DEFAULT_KS) -> tuple[str, ...]``
-    ``("minADE1", "minFDE1", "MR1", "brier-minFDE1", "minADE6", ...)``.
+    ``("minADE1", "minFDE1", "MR1", "brier-minFDE1", "minADE6", ..., *CALIBRATION_NAMES)``.
 ``displacement_errors(trajectories, ground_truth, valid) -> tuple[np.ndarray, np.ndarray]``
     Per agent and mode: ADE over the valid future steps, FDE at the last valid step.
 ``top_k_modes(trajectories, probabilities, k) -> tuple[np.ndarray, np.ndarray]``
@@ -14,9 +14,16 @@ Public API
                 miss_threshold=MISS_THRESHOLD_M) -> dict[str, np.ndarray]``
     Per agent ``minADE``, ``minFDE``, ``MR``, ``brier-minFDE`` and ``best_mode``;
     NaN (``best_mode`` -1) for agents without a valid future step.
+``CALIBRATION_K = 6``; ``ECE_NAME = "ECE6"``; ``CALIBRATION_NAMES = ("top1-is-best",
+    "mode-entropy", "best-mode-nll", "ECE6")``; ``RELIABILITY_BINS = 10``.
+``calibration_metrics(trajectories, probabilities, ground_truth, valid,
+                      k=CALIBRATION_K) -> dict[str, np.ndarray]``
+    Per agent ``top1-is-best``, ``mode-entropy`` and ``best-mode-nll`` of the top-``k``
+    modes; NaN for agents without a valid future step.
 ``MetricAccumulator(ks=DEFAULT_KS, miss_threshold=MISS_THRESHOLD_M)``
     ``.add(trajectories, probabilities, ground_truth, valid) -> int``, ``.merge(other)``,
-    ``.count``, ``.means() -> dict[str, float]``.
+    ``.count``, ``.means() -> dict[str, float]`` (every name of ``metric_names(ks)``),
+    ``.reliability() -> dict[str, Any]`` (the reliability diagram and its ECE).
 
 Shapes: trajectories (N, K, T, 2), probabilities (N, K), ground truth (N, T, 2), validity
 (N, T) bool; a single agent may drop the leading N. T is the future horizon (60 steps).
@@ -29,21 +36,43 @@ probability is 1). A prediction with fewer than K modes is scored on the modes i
 Where the ground truth is partially missing, ADE averages the valid steps only and FDE
 is taken at the last valid step, so short futures still count; agents with no valid
 future step are excluded from every metric.
+
+Calibration (whether the mode probabilities mean what they say) is measured on the
+top-``CALIBRATION_K`` modes, renormalised as for brier-minFDE6, against the same best mode
+(smallest FDE, ties to the more probable): ``top1-is-best`` is 1.0 when the most probable
+mode (on equal probabilities the predictor's first) is that best mode, ``mode-entropy``
+is the entropy of the probabilities in nats (0 log 0 = 0), ``best-mode-nll`` is
+``-log max(p_best, 1e-6)``. For the reliability diagram every (agent, mode) pair is one
+sample: its probability, binned into ``RELIABILITY_BINS`` equal bins on [0, 1] (1.0 in the
+last), and whether it was the best mode. The expected
+calibration error is ``ECE6 = sum_b (n_b / N) |mean_p_b - freq_b|`` over the N pairs; it is
+a property of the pooled bins, not a mean of per-agent values, so ``merge`` adds the bins.
+A one-mode predictor is trivially calibrated (p = 1, always the best): 1, 0, 0 and 0.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 MISS_THRESHOLD_M = 2.0
 DEFAULT_KS: tuple[int, ...] = (1, 6)
 _BASE_NAMES = ("minADE", "minFDE", "MR", "brier-minFDE")
+CALIBRATION_K = 6
+# per-agent calibration values, averaged like the accuracy metrics
+_AGENT_CALIBRATION_NAMES = ("top1-is-best", "mode-entropy", "best-mode-nll")
+ECE_NAME = f"ECE{CALIBRATION_K}"  # of the pooled reliability bins, not a per-agent mean
+CALIBRATION_NAMES: tuple[str, ...] = (*_AGENT_CALIBRATION_NAMES, ECE_NAME)
+RELIABILITY_BINS = 10
+_MIN_NLL_PROBABILITY = 1e-6
 
 
 def metric_names(ks: Sequence[int] = DEFAULT_KS) -> tuple[str, ...]:
-    return tuple(f"{name}{k}" for k in ks for name in _BASE_NAMES)
+    """Every name ``MetricAccumulator(ks).means()`` reports: accuracy per K, then calibration
+    (always at ``CALIBRATION_K``, whatever ``ks``)."""
+    return (*(f"{name}{k}" for k in ks for name in _BASE_NAMES), *CALIBRATION_NAMES)
 
 
 def _as_batch(
@@ -160,10 +189,54 @@ def agent_metrics(
     return out
 
 
+def _calibration(
+    traj: np.ndarray, prob: np.ndarray, gt: np.ndarray, ok: np.ndarray, k: int
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Per-agent calibration values, and per (agent, top-k mode) pair the renormalised
+    probability and whether that mode is the best one; batched inputs (see _as_batch)."""
+    _, top_prob = top_k_modes(traj, prob, k)
+    best = np.asarray(agent_metrics(traj, prob, gt, ok, k)["best_mode"])  # original index
+    order = _top_k_order(prob, k)
+    has_future = best >= 0
+    is_best = (order == best[:, None]) & has_future[:, None]
+    rows = np.arange(len(best))
+    best_rank = np.argmax(is_best, axis=1)  # position of the best mode in the top-k order
+    with np.errstate(divide="ignore", invalid="ignore"):
+        entropy = -np.where(top_prob > 0, top_prob * np.log(top_prob), 0.0).sum(axis=1)
+    p_best = top_prob[rows, best_rank]
+    nan = np.nan
+    values = {
+        "top1-is-best": np.where(has_future, (best_rank == 0).astype(np.float64), nan),
+        "mode-entropy": np.where(has_future, entropy, nan),
+        "best-mode-nll": np.where(
+            has_future, -np.log(np.maximum(p_best, _MIN_NLL_PROBABILITY)), nan
+        ),
+    }
+    return values, top_prob, is_best
+
+
+def calibration_metrics(
+    trajectories: np.ndarray,
+    probabilities: np.ndarray,
+    ground_truth: np.ndarray,
+    valid: np.ndarray,
+    k: int = CALIBRATION_K,
+) -> dict[str, np.ndarray]:
+    """Per agent ``top1-is-best``, ``mode-entropy`` and ``best-mode-nll`` of the top-``k``
+    modes: (N,) arrays (0-d for a single agent), NaN where the agent has no valid future."""
+    traj, prob, gt, ok, single = _as_batch(trajectories, probabilities, ground_truth, valid)
+    values, _, _ = _calibration(traj, prob, gt, ok, k)
+    if single:
+        return {name: value[0] for name, value in values.items()}
+    return values
+
+
 class MetricAccumulator:
     """Sums per-agent metrics over batches; ``means()`` averages over counted agents.
 
-    Agents without a valid future step are skipped, not counted.
+    Agents without a valid future step are skipped, not counted. The reliability bins
+    (per bin: pairs, summed probability, pairs that were the best mode) are kept as sums
+    too, so accumulators of disjoint data merge into the accumulator of all of it.
     """
 
     def __init__(
@@ -172,8 +245,11 @@ class MetricAccumulator:
         self.ks = tuple(int(k) for k in ks)
         self.miss_threshold = float(miss_threshold)
         self.names = metric_names(self.ks)
-        self.sums: dict[str, float] = dict.fromkeys(self.names, 0.0)
+        self.sums: dict[str, float] = {name: 0.0 for name in self.names if name != ECE_NAME}
         self.count = 0
+        self.bin_count = np.zeros(RELIABILITY_BINS, np.int64)
+        self.bin_probability = np.zeros(RELIABILITY_BINS, np.float64)
+        self.bin_best = np.zeros(RELIABILITY_BINS, np.int64)
 
     def add(
         self,
@@ -192,6 +268,16 @@ class MetricAccumulator:
             values = agent_metrics(traj, prob, gt, ok, k, self.miss_threshold)
             for name in _BASE_NAMES:
                 self.sums[f"{name}{k}"] += float(values[name].sum())
+        calibration, top_prob, is_best = _calibration(traj, prob, gt, ok, CALIBRATION_K)
+        for name, value in calibration.items():
+            self.sums[name] += float(value.sum())
+        # a one-mode prediction has no padding; fewer than k modes give fewer pairs
+        bins = np.minimum((top_prob * RELIABILITY_BINS).astype(np.int64), RELIABILITY_BINS - 1)
+        self.bin_count += np.bincount(bins.ravel(), minlength=RELIABILITY_BINS)
+        self.bin_probability += np.bincount(
+            bins.ravel(), weights=top_prob.ravel(), minlength=RELIABILITY_BINS
+        )
+        self.bin_best += np.bincount(bins[is_best], minlength=RELIABILITY_BINS)
         added = int(counted.sum())
         self.count += added
         return added
@@ -199,12 +285,41 @@ class MetricAccumulator:
     def merge(self, other: MetricAccumulator) -> None:
         if other.ks != self.ks or other.miss_threshold != self.miss_threshold:
             raise ValueError("cannot merge accumulators with different K or miss threshold")
-        for name in self.names:
+        for name in self.sums:
             self.sums[name] += other.sums[name]
         self.count += other.count
+        self.bin_count += other.bin_count
+        self.bin_probability += other.bin_probability
+        self.bin_best += other.bin_best
+
+    def ece(self) -> float:
+        """Expected calibration error over the pooled (agent, mode) pairs (NaN if none)."""
+        pairs = int(self.bin_count.sum())
+        if pairs == 0:
+            return float("nan")
+        # (n_b / N) |sum_p_b / n_b - best_b / n_b| = |sum_p_b - best_b| / N
+        return float(np.abs(self.bin_probability - self.bin_best).sum() / pairs)
+
+    def reliability(self) -> dict[str, Any]:
+        """The reliability diagram: per bin of predicted probability (``edges``, 11 values
+        for 10 bins) the ``count`` of (agent, mode) pairs, their ``mean_probability`` and the
+        empirical ``frequency`` of being the best mode (NaN in empty bins), plus ``ece``."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean_p = self.bin_probability / self.bin_count
+            frequency = self.bin_best / self.bin_count
+        return {
+            "edges": [i / RELIABILITY_BINS for i in range(RELIABILITY_BINS + 1)],
+            "count": self.bin_count.tolist(),
+            "mean_probability": mean_p.tolist(),
+            "frequency": frequency.tolist(),
+            "ece": self.ece(),
+        }
 
     def means(self) -> dict[str, float]:
-        """Mean of every metric over the counted agents (NaN when none was counted)."""
+        """Mean of every metric over the counted agents, and ``ECE6`` over their pairs
+        (NaN when none was counted); keyed and ordered as ``self.names``."""
         if self.count == 0:
             return dict.fromkeys(self.names, float("nan"))
-        return {name: total / self.count for name, total in self.sums.items()}
+        means = {name: total / self.count for name, total in self.sums.items()}
+        means[ECE_NAME] = self.ece()
+        return {name: means[name] for name in self.names}

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 
 from model.metrics import (
+    CALIBRATION_NAMES,
+    RELIABILITY_BINS,
     MetricAccumulator,
     agent_metrics,
+    calibration_metrics,
     displacement_errors,
     metric_names,
     top_k_modes,
@@ -148,6 +151,122 @@ def test_accumulator_means_and_merge() -> None:
     assert set(means) == set(metric_names())
     assert means["minADE1"] == 2.0 and means["minFDE6"] == 2.0 and means["MR6"] == 0.5
     assert all(math.isnan(v) for v in MetricAccumulator().means().values())
+
+
+def _six_modes(best: int, agents: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Six modes 1..6 m off the line except mode ``best``, which is exact; batched."""
+    gt = _line()
+    dys = [0.0 if m == best else 1.0 + m for m in range(6)]
+    modes = np.stack([_offset(gt, d) for d in dys])
+    return (
+        np.tile(modes, (agents, 1, 1, 1)),
+        np.tile(gt, (agents, 1, 1)),
+        np.ones((agents, T), bool),
+    )
+
+
+def test_confident_and_right_is_perfectly_calibrated() -> None:
+    modes, gt, valid = _six_modes(best=0, agents=3)
+    probs = np.tile([1.0, 0, 0, 0, 0, 0], (3, 1))
+    out = calibration_metrics(modes, probs, gt, valid)
+    assert out["top1-is-best"].tolist() == [1.0] * 3
+    assert out["mode-entropy"].tolist() == [0.0] * 3
+    assert out["best-mode-nll"].tolist() == [0.0] * 3
+    acc = MetricAccumulator()
+    acc.add(modes, probs, gt, valid)
+    means = acc.means()
+    assert means["top1-is-best"] == 1.0 and means["mode-entropy"] == 0.0
+    assert means["best-mode-nll"] == 0.0 and means["ECE6"] == 0.0
+    diagram = acc.reliability()
+    # every agent: one pair at p = 1 (last bin, always best), five at p = 0 (never best)
+    assert diagram["count"] == [15, 0, 0, 0, 0, 0, 0, 0, 0, 3]
+    assert diagram["frequency"][0] == 0.0 and diagram["frequency"][-1] == 1.0
+    assert math.isnan(diagram["mean_probability"][5])
+    assert diagram["edges"] == pytest.approx(np.linspace(0, 1, RELIABILITY_BINS + 1))
+
+
+def test_uniform_probabilities() -> None:
+    modes, gt, valid = _six_modes(best=3, agents=4)
+    probs = np.full((4, 6), 1 / 6)
+    out = calibration_metrics(modes, probs, gt, valid)
+    assert out["mode-entropy"] == pytest.approx([math.log(6)] * 4)
+    assert out["best-mode-nll"] == pytest.approx([math.log(6)] * 4)
+    assert out["top1-is-best"].tolist() == [0.0] * 4  # the first of equals is mode 0
+    acc = MetricAccumulator()
+    acc.add(modes, probs, gt, valid)
+    diagram = acc.reliability()
+    assert diagram["count"][1] == 24 and sum(diagram["count"]) == 24  # bin [0.1, 0.2)
+    assert diagram["mean_probability"][1] == pytest.approx(1 / 6)
+    assert diagram["frequency"][1] == pytest.approx(1 / 6)
+    assert diagram["ece"] == pytest.approx(0.0, abs=1e-12)
+    assert acc.means()["ECE6"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_confidently_wrong_ece_by_hand() -> None:
+    modes, gt, valid = _six_modes(best=1, agents=5)
+    probs = np.tile([0.95, 0.01, 0.01, 0.01, 0.01, 0.01], (5, 1))
+    acc = MetricAccumulator()
+    acc.add(modes, probs, gt, valid)
+    means = acc.means()
+    assert means["top1-is-best"] == 0.0
+    assert means["best-mode-nll"] == pytest.approx(-math.log(0.01))
+    entropy = -(0.95 * math.log(0.95) + 5 * 0.01 * math.log(0.01))
+    assert means["mode-entropy"] == pytest.approx(entropy)
+    diagram = acc.reliability()
+    assert diagram["count"] == [25, 0, 0, 0, 0, 0, 0, 0, 0, 5]
+    assert diagram["frequency"][0] == pytest.approx(0.2)  # one of five is the best
+    assert diagram["frequency"][-1] == 0.0
+    # bin 9: 1/6 of the pairs, |0.95 - 0|; bin 0: 5/6 of them, |0.01 - 0.2|
+    ece = (1 / 6) * 0.95 + (5 / 6) * 0.19
+    assert ece == pytest.approx(1.9 / 6)
+    assert means["ECE6"] == pytest.approx(ece)
+    assert diagram["ece"] == pytest.approx(ece)
+
+
+def test_calibration_is_on_the_top_six_and_skips_agents_without_future() -> None:
+    gt = _line()
+    # seven modes: the exact one is the least probable, outside the top six
+    probs = np.array([0.3, 0.2, 0.15, 0.1, 0.1, 0.1, 0.05])
+    dys = [5.0, 6.0, 7.0, 8.0, 4.0, 9.0, 0.0]
+    modes = np.stack([_offset(gt, d) for d in dys])
+    out = calibration_metrics(modes, probs, gt, _all_valid())
+    assert float(out["top1-is-best"]) == 0.0  # best of the top six is mode 4 (4 m)
+    assert float(out["best-mode-nll"]) == pytest.approx(-math.log(0.1 / 0.95))
+    none = calibration_metrics(modes, probs, gt, np.zeros(T, bool))
+    assert all(math.isnan(float(v)) for v in none.values())
+    acc = MetricAccumulator()
+    acc.add(np.stack([modes, modes]), np.stack([probs, probs]), np.stack([gt, gt]),
+            np.stack([_all_valid(), np.zeros(T, bool)]))  # fmt: skip
+    assert acc.count == 1 and sum(acc.reliability()["count"]) == 6
+    # a one-mode predictor: certain, and its only mode is the best
+    one = MetricAccumulator()
+    one.add(_offset(gt, 3.0)[None], np.ones(1), gt, _all_valid())
+    assert {n: one.means()[n] for n in CALIBRATION_NAMES} == {
+        "top1-is-best": 1.0, "mode-entropy": 0.0, "best-mode-nll": 0.0, "ECE6": 0.0,
+    }  # fmt: skip
+
+
+def test_merge_equals_one_accumulator_over_all_data() -> None:
+    rng = np.random.default_rng(0)
+    gt = np.tile(_line(), (8, 1, 1))
+    modes = gt[:, None] + rng.normal(0, 2.0, (8, 6, 1, 2))
+    probs = rng.dirichlet(np.ones(6), 8)
+    valid = np.ones((8, T), bool)
+    valid[5, 30:] = False  # a short future
+    whole, a, b = MetricAccumulator(), MetricAccumulator(), MetricAccumulator()
+    whole.add(modes, probs, gt, valid)
+    a.add(modes[:3], probs[:3], gt[:3], valid[:3])
+    b.add(modes[3:], probs[3:], gt[3:], valid[3:])
+    a.merge(b)
+    assert a.count == whole.count == 8
+    assert a.means() == pytest.approx(whole.means())
+    assert list(a.means()) == list(metric_names())
+    merged, direct = a.reliability(), whole.reliability()
+    assert merged["count"] == direct["count"]
+    assert merged["ece"] == pytest.approx(direct["ece"]) and merged["ece"] > 0
+    finite = [i for i, n in enumerate(direct["count"]) if n]
+    for key in ("mean_probability", "frequency"):
+        assert [merged[key][i] for i in finite] == pytest.approx([direct[key][i] for i in finite])
 
 
 def test_shape_errors_are_reported() -> None:

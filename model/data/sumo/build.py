@@ -39,6 +39,10 @@ SPLITS = ("train", "val", "test")
 SENSOR_RANGE_M = (50.0, 120.0)  # drawn per run
 
 
+# shards of real recordings start with it: what tells them from the simulated ones
+NGSIM_SHARD_PREFIX = "ngsim_"
+
+
 @dataclass(frozen=True)
 class Job:
     split: str
@@ -64,7 +68,7 @@ class NgsimJob:
 
     @property
     def shard_name(self) -> str:
-        return f"ngsim_{self.xml.stem}.npz"
+        return f"{NGSIM_SHARD_PREFIX}{self.xml.stem}.npz"
 
     @property
     def network(self) -> str:
