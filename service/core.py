@@ -21,7 +21,7 @@ import numpy as np
 
 from model.metrics import displacement_errors, top_k_modes
 from model.prediction import Prediction
-from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, Scene
+from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, Scene, modelled_types
 from service.ab import OnlineScorer, Router
 from service.batching import Job, MicroBatcher
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
@@ -49,6 +49,7 @@ from service.schemas import (
     ModelInfo,
     ModelsResponse,
     Skipped,
+    type_name,
 )
 from service.settings import MODEL_NAMES, Settings
 from service.tracks import NO_CUTOFF, StoredTrack, TrackStore, TrackStoreUnavailable, TrackUpdate
@@ -483,4 +484,16 @@ def _agent_predictions(built: _Scene, served: tuple[np.ndarray, np.ndarray] | No
     if served is None:
         return AgentModes.none()
     ids = [built.ids[row] for row in built.targets]
-    return AgentModes.of(ids, [built.history_steps[a] for a in ids], *served)
+    sent = built.scene.agents.object_type[built.targets]
+    steps = [built.history_steps[a] for a in ids]
+    return AgentModes.of(ids, steps, _assumed_types(sent), *served)
+
+
+def _assumed_types(object_type: np.ndarray) -> list[str | None]:
+    """Per agent, the name of the type it is predicted as (``model.scene.modelled_types``)
+    where that is not its own, else None: the answer's ``assumed_type``."""
+    modelled = modelled_types(object_type).tolist()
+    return [
+        None if m == t else type_name(m)
+        for t, m in zip(np.asarray(object_type).tolist(), modelled, strict=True)
+    ]

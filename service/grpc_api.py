@@ -198,9 +198,10 @@ def _predictions(modes: AgentModes) -> list[pb.AgentPrediction]:
                 pb.Mode(probability=p, trajectory=t)
                 for p, t in zip(probabilities[k], trajectories[k], strict=True)
             ],
+            **_present(assumed_type=assumed),
         )
-        for k, (agent_id, steps) in enumerate(
-            zip(modes.agent_ids, modes.history_steps, strict=True)
+        for k, (agent_id, steps, assumed) in enumerate(
+            zip(modes.agent_ids, modes.history_steps, modes.assumed_types, strict=True)
         )
     ]
 

@@ -37,6 +37,7 @@ from service.schemas import (
     MapIn,
     Point,
     PredictRequest,
+    type_name,
 )
 from service.settings import ROUTES
 
@@ -44,7 +45,7 @@ REQUEST_KEYS = frozenset(PredictRequest.model_fields)
 AGENT_KEYS = frozenset(AgentIn.model_fields)
 POINT_KEYS = frozenset(Point.model_fields)
 ALL_COLUMNS = itemgetter("t", "x", "y", "heading", "vx", "vy")
-AGENT_TYPES = {t.name.lower(): int(t) for t in ObjectType}
+AGENT_TYPES = {type_name(t): int(t) for t in ObjectType}
 NUMBER_TYPES = (int, float)
 PLAIN_VALUE_TYPES = {int, float, type(None)}  # bool is not among them
 # per column of a track (t, x, y, heading, vx, vy): the schema's bound on |value|

@@ -29,6 +29,7 @@ class AgentModes:
 
     agent_ids: list[str]
     history_steps: list[int]  # valid 10 Hz steps of the 5 s window, per agent
+    assumed_types: list[str | None]  # the type predicted as, where not the one sent
     trajectories: np.ndarray  # (N, K, 60, 2) float64, world frame, rounded
     probabilities: np.ndarray  # (N, K), summing to 1 per agent
 
@@ -37,15 +38,17 @@ class AgentModes:
         cls,
         agent_ids: list[str],
         history_steps: list[int],
+        assumed_types: list[str | None],
         trajectories: np.ndarray,
         probabilities: np.ndarray,
     ) -> AgentModes:
         traj = np.round(np.ascontiguousarray(trajectories, np.float64), TRAJECTORY_DECIMALS)
-        return cls(agent_ids, history_steps, traj, np.asarray(probabilities, np.float64))
+        probs = np.asarray(probabilities, np.float64)
+        return cls(agent_ids, history_steps, assumed_types, traj, probs)
 
     @classmethod
     def none(cls) -> AgentModes:
-        return cls([], [], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)))
+        return cls([], [], [], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)))
 
     def json_value(self) -> list[dict[str, Any]]:
         """The ``predictions`` list of the schema, trajectories left as arrays for orjson."""
@@ -54,13 +57,14 @@ class AgentModes:
             {
                 "agent_id": agent_id,
                 "history_steps": steps,
+                "assumed_type": assumed,
                 "modes": [
                     {"probability": p, "trajectory": self.trajectories[k, m]}
                     for m, p in enumerate(probabilities[k])
                 ],
             }
-            for k, (agent_id, steps) in enumerate(
-                zip(self.agent_ids, self.history_steps, strict=True)
+            for k, (agent_id, steps, assumed) in enumerate(
+                zip(self.agent_ids, self.history_steps, self.assumed_types, strict=True)
             )
         ]
 

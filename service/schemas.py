@@ -10,9 +10,10 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from model.scene import LaneType, ObjectType
+from model.scene import LaneType, ObjectType, modelled_types
 
 # float32 scene arrays keep ~1 m resolution at 1e7 m; beyond that coordinates are garbage
 MAX_COORD_M = 1e7
@@ -20,7 +21,13 @@ MAX_SPEED_MPS = 1000.0
 MAX_TIME_S = 1e12
 MAX_HEADING = 100.0  # radians: a few turns of slack, not an unbounded float
 
-AgentType = StrEnum("AgentType", [(t.name.lower(), t.name.lower()) for t in ObjectType])
+
+def type_name(object_type: int) -> str:
+    """The wire name of a ``model.scene.ObjectType``: its lowercase name."""
+    return ObjectType(object_type).name.lower()
+
+
+AgentType = StrEnum("AgentType", [(type_name(t), type_name(t)) for t in ObjectType])
 LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])
 
 Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
@@ -94,9 +101,29 @@ class Mode(BaseModel):
     trajectory: list[XYOut]
 
 
+def _assumed_type_description() -> str:
+    """What ``assumed_type`` means, with the substitutions of ``model.scene.modelled_types``."""
+    sent = np.arange(len(ObjectType))
+    modelled = modelled_types(sent)
+    substituted = modelled != sent
+    substitutions = "; ".join(
+        f"{', '.join(type_name(t) for t in sent[substituted & (modelled == m)])} as {type_name(m)}"
+        for m in np.unique(modelled[substituted])
+    )
+    trained = ", ".join(type_name(t) for t in sent[~substituted])
+    return (
+        "The type the agent was predicted as, when not the type it was sent with: the models "
+        f"are trained on {trained} only, and predict the other types as the trained type that "
+        f"moves most alike ({substitutions}). Null when predicted as the type sent."
+    )
+
+
 class AgentPrediction(BaseModel):
     agent_id: str
     history_steps: int = Field(description="valid 10 Hz steps of the 5 s window the model saw")
+    assumed_type: AgentType | None = Field(  # type: ignore[valid-type]
+        None, description=_assumed_type_description()
+    )
     modes: list[Mode]
 
 

@@ -154,6 +154,7 @@ def test_http_and_grpc_give_the_same_predictions(live, stub, av2_scene) -> None:
     assert len(over_grpc.predictions) == len(over_http["predictions"]) > 1
     for g, h in zip(over_grpc.predictions, over_http["predictions"], strict=True):
         assert (g.agent_id, g.history_steps) == (h["agent_id"], h["history_steps"])
+        assert (g.assumed_type if g.HasField("assumed_type") else None) == h["assumed_type"]
         g_traj, g_prob = mode_arrays(g)
         h_traj, h_prob = json_arrays(h)
         assert g_traj.shape == (3, 60, 2)

@@ -222,7 +222,7 @@ def test_the_json_answer_is_the_documented_schema() -> None:
         session_id=None,
         timestamp=12.5,
         time_step=0.1,
-        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], traj, prob),
+        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], [None, "vehicle", None], traj, prob),
         skipped=[Skipped(agent_id="d", reason="no history")],
         cache="off",
     )
@@ -236,6 +236,7 @@ def test_the_json_answer_is_the_documented_schema() -> None:
     got = np.array([[m.trajectory for m in p.modes] for p in answer.predictions])
     np.testing.assert_array_equal(got, np.round(traj, 4))
     assert [p.history_steps for p in answer.predictions] == [50, 3, 1]
+    assert [p.assumed_type for p in answer.predictions] == [None, "vehicle", None]
     assert answer.skipped[0].agent_id == "d"
 
 

@@ -124,6 +124,7 @@ def _predictions(predictions: Sequence[pb.AgentPrediction]) -> tuple[AgentPredic
                 Mode.from_json({"probability": m.probability, "trajectory": m.trajectory})
                 for m in p.modes
             ),
+            assumed_type=p.assumed_type if p.HasField("assumed_type") else None,
         )
         for p in predictions
     )

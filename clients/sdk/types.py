@@ -175,11 +175,14 @@ class Mode:
 @dataclass(frozen=True)
 class AgentPrediction:
     """The modes of one agent, most likely first; ``history_steps`` is how many 10 Hz steps
-    of the 5 s window the model saw (from the request and the session's cache)."""
+    of the 5 s window the model saw (from the request and the session's cache);
+    ``assumed_type`` the type it was predicted as, where the models have no such type
+    (None when predicted as sent)."""
 
     agent_id: str
     history_steps: int
     modes: tuple[Mode, ...]
+    assumed_type: str | None = None
 
     @property
     def top(self) -> Mode:
@@ -201,6 +204,7 @@ class AgentPrediction:
             agent_id=str(data["agent_id"]),
             history_steps=int(data["history_steps"]),
             modes=tuple(Mode.from_json(m) for m in data["modes"]),
+            assumed_type=data.get("assumed_type"),
         )
 
 

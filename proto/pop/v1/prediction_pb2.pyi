@@ -88,14 +88,16 @@ class Mode(_message.Message):
     def __init__(self, probability: _Optional[float] = ..., trajectory: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class AgentPrediction(_message.Message):
-    __slots__ = ("agent_id", "history_steps", "modes")
+    __slots__ = ("agent_id", "history_steps", "modes", "assumed_type")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     HISTORY_STEPS_FIELD_NUMBER: _ClassVar[int]
     MODES_FIELD_NUMBER: _ClassVar[int]
+    ASSUMED_TYPE_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     history_steps: int
     modes: _containers.RepeatedCompositeFieldContainer[Mode]
-    def __init__(self, agent_id: _Optional[str] = ..., history_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, _Mapping]]] = ...) -> None: ...
+    assumed_type: str
+    def __init__(self, agent_id: _Optional[str] = ..., history_steps: _Optional[int] = ..., modes: _Optional[_Iterable[_Union[Mode, _Mapping]]] = ..., assumed_type: _Optional[str] = ...) -> None: ...
 
 class Skipped(_message.Message):
     __slots__ = ("agent_id", "reason")
