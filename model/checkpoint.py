@@ -106,7 +106,7 @@ def load_checkpoint(path: Path) -> LoadedModel:
         raise CheckpointError(
             f"{path}: format version {payload.get('format_version')}, expected {FORMAT_VERSION}"
         )
-    network = TrajectoryNetwork(NetworkConfig(**payload["network_config"]))
+    network = TrajectoryNetwork(NetworkConfig.from_dict(payload["network_config"]))
     try:
         network.load_state_dict(payload["weights"], strict=True)
     except RuntimeError as e:

@@ -156,6 +156,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     train.add_argument("--epochs", type=int, default=None, help="override the preset")
     train.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
+    train.add_argument(
+        "--sim-only",
+        action="store_true",
+        help="leave out the real NGSIM windows of the train split (the ablation of docs/model.md)",
+    )
     train.add_argument("--scenes-per-epoch", type=int, default=None, help="override the preset")
     train.add_argument(
         "--batch-size",
@@ -172,6 +177,26 @@ def main(argv: list[str] | None = None) -> int:
     )
     train.set_defaults(handler=_train)
 
+    curves = commands.add_parser("curves", help="validation curves of training runs, a PNG")
+    curves.add_argument("records", type=Path, nargs="+", help="metrics.jsonl files of runs")
+    curves.add_argument("--plot", type=Path, default=Path("docs/training_curves.png"))
+    curves.add_argument(
+        "--copy-to", type=Path, default=None, help="also copy the records here as <run>.jsonl"
+    )
+    curves.set_defaults(handler=_curves)
+
+    ablation = commands.add_parser(
+        "ablation", help="each change of the decoder and the data, on the same scenes"
+    )
+    ablation.add_argument("--before", type=Path, required=True, help="a checkpoint before")
+    ablation.add_argument("--shipped", type=Path, default=Path("model/checkpoints/pop.pt"))
+    ablation.add_argument("--sim-only", type=Path, default=None, help="pop without NGSIM")
+    ablation.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    ablation.add_argument("--av2", type=Path, default=Path("tests/fixtures/av2"))
+    ablation.add_argument("--every", type=int, default=10, help="every N-th SUMO val window")
+    ablation.add_argument("--output", type=Path, default=Path("docs/ablation.md"))
+    ablation.set_defaults(handler=_ablation)
+
     ev = commands.add_parser("eval", help="accuracy against observation length, docs/results.md")
     ev.add_argument(
         "--checkpoints",
@@ -180,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         help="shipped model names or .pt paths (default: hivt pop-ssl pop)",
     )
     ev.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
-    ev.add_argument("--split", default="test")
+    ev.add_argument("--split", default="test", help="the SUMO section's split (focal agents)")
     ev.add_argument(
         "--every",
         type=int,
@@ -191,10 +216,18 @@ def main(argv: list[str] | None = None) -> int:
         "--av2",
         type=Path,
         default=Path("tests/fixtures/av2"),
-        help="folder of Argoverse 2 scenario folders",
+        help="folder of Argoverse 2 scenario folders (every scored agent, per type)",
+    )
+    ev.add_argument(
+        "--ngsim-every",
+        type=int,
+        default=1,
+        help="score every N-th NGSIM window of the val split (default: all, about 90 "
+        "windows of some 20 scored agents each in the full build)",
     )
     ev.add_argument("--output", type=Path, default=Path("docs/results.md"))
     ev.add_argument("--plot", type=Path, default=Path("docs/results_min_ade.png"))
+    ev.add_argument("--reliability-plot", type=Path, default=Path("docs/results_reliability.png"))
     ev.add_argument("--seed", type=int, default=0)
     ev.set_defaults(handler=_eval)
 
@@ -235,6 +268,8 @@ def _train(args: argparse.Namespace) -> int:
         config = replace(config, epochs=args.epochs)
     if args.threads is not None:
         config = replace(config, threads=args.threads)
+    if args.sim_only:
+        config = replace(config, real_windows=False)
     if args.scenes_per_epoch is not None:
         config = replace(config, scenes_per_epoch=args.scenes_per_epoch)
     if args.batch_size is not None:
@@ -277,7 +312,39 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _curves(args: argparse.Namespace) -> int:
+    import shutil
+
+    from model.curves import curves_table, plot_curves, read_records, run_name
+
+    runs = {run_name(path): read_records(path) for path in args.records}
+    plot_curves(runs, args.plot)
+    if args.copy_to is not None:
+        args.copy_to.mkdir(parents=True, exist_ok=True)
+        for path in args.records:
+            if path.resolve() != (args.copy_to / f"{run_name(path)}.jsonl").resolve():
+                shutil.copyfile(path, args.copy_to / f"{run_name(path)}.jsonl")
+    print(curves_table(runs))
+    print(f"plot: {args.plot}")
+    return 0
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from model.ablation import run_ablation, write_ablation
+
+    sections = run_ablation(
+        args.before, args.shipped, args.data_dir or default_data_dir(), args.av2,
+        sim_only=args.sim_only, every=args.every,
+    )  # fmt: skip
+    write_ablation(sections, args.output, " ".join(["pop", *sys.argv[1:]]))
+    print(args.output.read_text())
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
+    """Three sections: the SUMO split on its focal agents, then every scored agent of the
+    real recordings, AV2 (complete futures) and the NGSIM windows of the val split (whose
+    clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none."""
     import datetime
 
     import torch
@@ -285,7 +352,18 @@ def _eval(args: argparse.Namespace) -> int:
     from model.baselines import ConstantVelocityPredictor
     from model.data.av2 import load_av2_scenario
     from model.data.store import SplitReader
-    from model.evaluate import evaluate, plot_min_ade, results_to_dict, write_results_markdown
+    from model.evaluate import (
+        NGSIM_MIN_FUTURE_STEPS,
+        NGSIM_SPLIT,
+        SCORED,
+        evaluate,
+        ngsim_shards,
+        plot_min_ade,
+        plot_reliability,
+        results_to_dict,
+        split_scenes,
+        write_results_markdown,
+    )
     from model.predictor import NeuralPredictor
     from model.train import dataset_fingerprint
 
@@ -293,21 +371,22 @@ def _eval(args: argparse.Namespace) -> int:
     data_dir = args.data_dir or default_data_dir()
     predictors = [ConstantVelocityPredictor()]
     predictors += [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
-    reader = SplitReader(data_dir, args.split)
-    count = len(range(0, len(reader), args.every))
-    subset = (scene for i, scene in enumerate(reader) if i % args.every == 0)
-    sumo = evaluate(
-        predictors,
-        subset,
-        total=count,
-        seed=args.seed,
-        dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
-    )
+    subset, count = split_scenes(SplitReader(data_dir, args.split), args.every)
+    sections = {
+        "sumo": evaluate(
+            predictors,
+            subset,
+            total=count,
+            seed=args.seed,
+            dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
+        )
+    }
     folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
-    real = evaluate(
+    sections["av2"] = evaluate(
         predictors,
         [load_av2_scenario(p) for p in folders],
         seed=args.seed,
+        agents=SCORED,
         dataset=f"Argoverse 2 (real, {len(folders)} scenes in {args.av2})",
     )
     header = [
@@ -316,18 +395,43 @@ def _eval(args: argparse.Namespace) -> int:
         f"dataset: `{data_dir}/{args.split}` manifest sha256 "
         f"`{dataset_fingerprint(data_dir, args.split)[:16]}`, {count} scenes (every {args.every})",
     ]
+    try:
+        val = SplitReader(data_dir, NGSIM_SPLIT)
+    except FileNotFoundError:
+        val = None
+    shards = ngsim_shards(val) if val is not None else []
+    if val is not None and shards:
+        windows, num_windows = split_scenes(val, args.ngsim_every, shards)
+        sections["ngsim"] = evaluate(
+            predictors,
+            windows,
+            total=num_windows,
+            seed=args.seed,
+            agents=SCORED,
+            min_future_steps=NGSIM_MIN_FUTURE_STEPS,
+            dataset=f"NGSIM {NGSIM_SPLIT} windows (real, {len(shards)} recordings)",
+        )
+        header.append(
+            f"NGSIM: `{data_dir}/{NGSIM_SPLIT}` manifest sha256 "
+            f"`{dataset_fingerprint(data_dir, NGSIM_SPLIT)[:16]}`, {num_windows} windows of "
+            f"{len(shards)} recordings (every {args.ngsim_every})"
+        )
+    else:
+        print(f"pop eval: no NGSIM windows in {data_dir}/{NGSIM_SPLIT}: NGSIM section skipped")
     for p in predictors[1:]:
         header.append(
             f"checkpoint `{p.loaded.path.name}`: sha256 `{p.loaded.manifest['sha256'][:16]}`"
             f", {p.loaded.manifest.get('parameters', '?')} parameters"
         )
-    write_results_markdown([sumo, real], args.output, header)
-    plot_min_ade([sumo, real], args.plot)
-    (args.output.with_suffix(".json")).write_text(
-        json.dumps({"sumo": results_to_dict(sumo), "av2": results_to_dict(real)}, indent=1)
+    results = list(sections.values())
+    write_results_markdown(results, args.output, header)
+    plot_min_ade(results, args.plot)
+    plot_reliability(results, args.reliability_plot)
+    args.output.with_suffix(".json").write_text(
+        json.dumps({name: results_to_dict(r) for name, r in sections.items()}, indent=1)
     )
     print(args.output.read_text())
-    print(f"plot: {args.plot}")
+    print(f"plots: {args.plot}, {args.reliability_plot}")
     return 0
 
 

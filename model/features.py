@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from model.data.polyline import resample_polyline
-from model.scene import NUM_FUTURE, NUM_HISTORY, LaneGraph, ObjectType, Scene
+from model.scene import NUM_FUTURE, NUM_HISTORY, LaneGraph, ObjectType, Scene, modelled_types
 
 HISTORY_FEATURES = 10  # see _history_features
 
@@ -114,7 +114,7 @@ def build_features(
         position=position,
         heading=heading,
         velocity=velocity,
-        agent_type=a.object_type[rows].astype(np.int64),
+        agent_type=modelled_types(a.object_type[rows]),
         lane_start=(lane_start - origin).astype(np.float32),
         lane_vector=lane_vector.astype(np.float32),
         lane_flags=lane_flags,

@@ -1,6 +1,8 @@
 """The training losses of the three POP stages.
 
-L_MF  = L_reg + α·L_cls   (winner-take-all Laplace NLL + soft-target mode classification)
+L_MF  = L_reg + α·L_cls   (winner-take-all Laplace NLL of the refined modes, plus the
+                          winner-take-all displacement of the proposals, + the mixture
+                          NLL of the mode weights with the modes themselves held fixed)
 L_SSL = L_MF + β·L_recon  (reconstruction of hidden-but-recorded history steps only)
 L_FD  = L_MF + λ·L_D      (feature distillation from the frozen teacher)
 """
@@ -56,6 +58,45 @@ def laplace_wta(
     return reg, cls
 
 
+def mixture_classification(
+    loc: torch.Tensor,
+    scale: torch.Tensor,
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    step_mask: torch.Tensor,
+) -> torch.Tensor:
+    """The mixture NLL -log Σ_k π_k p_k(y) of the Laplace modes, with every location and scale
+    detached: the gradient reaches the mode weights only, and drives them to the posterior
+    of each mode given the truth (QCNet's classification loss).
+
+    A proper scoring rule for the weights, so unlike softmax(-ADE) it has no temperature of
+    its own that would set how sure the modes should be. Shapes as ``laplace_wta``.
+    """
+    agents = step_mask.any(-1)
+    if not agents.any():
+        return logits.sum() * 0.0
+    loc, scale = loc[agents].detach(), scale[agents].detach()
+    target, m = target[agents], step_mask[agents].float()
+    nll = torch.log(2 * scale) + (target.unsqueeze(1) - loc).abs() / scale  # (N, K, T, 2)
+    log_lik = -(nll.sum(-1) * m.unsqueeze(1)).sum(-1)  # (N, K)
+    log_pi = F.log_softmax(logits[agents], dim=1)
+    # the cross-entropy against the detached posterior has the mixture NLL's gradient
+    # (π − posterior) and a readable value (nats), without the truth's own likelihood
+    posterior = F.softmax(log_pi.detach() + log_lik, dim=1)
+    return -(posterior * log_pi).sum(1).mean()
+
+
+def proposal_loss(proposal: torch.Tensor, target: torch.Tensor, step_mask: torch.Tensor):
+    """Winner-take-all mean displacement of the first-pass proposals (they have no spread)."""
+    agents = step_mask.any(-1)
+    if not agents.any():
+        return proposal.sum() * 0.0
+    m = step_mask[agents].float()
+    dist = torch.linalg.vector_norm(proposal[agents] - target[agents].unsqueeze(1), dim=-1)
+    ade = (dist * m.unsqueeze(1)).sum(-1) / m.sum(-1, keepdim=True)  # (N, K)
+    return ade.min(dim=1).values.mean()
+
+
 def motion_forecasting_loss(
     out: Output,
     future: torch.Tensor,
@@ -63,9 +104,22 @@ def motion_forecasting_loss(
     agent_mask: torch.Tensor,
     weights: LossWeights,
 ) -> dict[str, torch.Tensor]:
-    """L_MF over every real agent that is present now and has future steps."""
+    """L_MF over every real agent that is present now and has future steps. A network with
+    a refinement stage is scored by the mixture NLL of its refined modes' weights; one
+    without (the first checkpoints) by the soft-target cross-entropy it was trained with."""
     reg, cls = _padded_wta(out.loc, out.scale, out.logits, future, future_valid, agent_mask)
-    return {"reg": reg, "cls": cls, "mf": reg + weights.alpha * cls}
+    losses = {"reg": reg}
+    if out.proposal_loc is not None:
+        m = (future_valid & agent_mask.unsqueeze(-1)).flatten(0, 1)
+        flat = future.flatten(0, 1)
+        losses["proposal"] = proposal_loss(out.proposal_loc.flatten(0, 1), flat, m)
+        cls = mixture_classification(
+            out.loc.flatten(0, 1), out.scale.flatten(0, 1), out.logits.flatten(0, 1), flat, m
+        )
+        reg = reg + losses["proposal"]
+    losses["cls"] = cls
+    losses["mf"] = reg + weights.alpha * cls
+    return losses
 
 
 def reconstruction_loss(

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.features import HISTORY_FEATURES, NUM_AGENT_TYPES, NUM_LANE_FLAGS, Batch
-from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP
+from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, ObjectType
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,30 @@ class NetworkConfig:
     modes: int = 6
     dropout: float = 0.1
     local_radius_m: float = 50.0  # agent–agent and agent–lane attention range
+    # "refine": proposals, then refined modes that are re-scored with their trajectory in
+    # view (QCNet's two stages); "single": one pass, scored from the mode query alone
+    decoder: str = "refine"
+    type_scales: bool = True  # per-type learned scale of the motion residual and spread
+    temperature: float = 1.0  # mode logits are divided by it; fitted on val after training
+
+    def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder {self.decoder!r}: choose from {DECODERS}")
+        if not self.temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> NetworkConfig:
+        """The config a checkpoint recorded; fields it predates take the design it was
+        trained with (one scoring pass, no type scales), not today's defaults."""
+        return cls(**{**LEGACY_FIELDS, **values})
+
+
+DECODERS = ("refine", "single")
+LEGACY_FIELDS = {"decoder": "single", "type_scales": False, "temperature": 1.0}
 
 
 @dataclass
@@ -51,7 +72,8 @@ class Output:
     logits: torch.Tensor  # (B, A, K)
     h_a: torch.Tensor  # (B, A, D) agent (history + interaction) encodings
     h_m: torch.Tensor  # (B, A, D) map encodings (agent–lane attention output)
-    h_f: torch.Tensor  # (B, A, K, D) fused mode features
+    h_f: torch.Tensor  # (B, A, K, D) fused mode features (of the refined modes)
+    proposal_loc: torch.Tensor | None = None  # (B, A, K, 60, 2) before refinement
     recon_loc: torch.Tensor | None = None  # (B, A, K, 50, 2) history in the agent frame
     recon_scale: torch.Tensor | None = None
     recon_logits: torch.Tensor | None = None
@@ -149,6 +171,18 @@ def pair_geometry(
     return feats, dist
 
 
+# Typical motion of each agent type relative to a car's: the initial per-type scale of the
+# learned residual and spread (learned from there), so that a pedestrian does not start as a
+# slow car. Indexed by ObjectType; types not listed move like vehicles.
+TYPE_MOTION_SCALE = {
+    ObjectType.PEDESTRIAN: 0.25,
+    ObjectType.CYCLIST: 0.5,
+    ObjectType.MOTORCYCLIST: 0.8,
+    ObjectType.RIDERLESS_BICYCLE: 0.25,
+    ObjectType.STATIC: 0.25,
+}
+
+
 class ModeDecoder(nn.Module):
     """K modes of ``steps`` 2-D Laplace outputs (location, scale) plus mode logits.
 
@@ -158,9 +192,15 @@ class ModeDecoder(nn.Module):
     and the increments keep the regression targets at the scale of one step (about a metre)
     instead of the tens of metres of a 6 s displacement. ``reverse`` accumulates from the
     last step backwards (the reconstruction head: the current position is known exactly).
+
+    With ``refine`` the first pass only proposes; each proposal (detached) is embedded and
+    fused back into its mode query, which predicts a correction, the spread and the mode's
+    score. The score thus sees the trajectory it rates (QCNet's proposal and refinement):
+    a score made from the query alone must guess where its mode will land.
     """
 
-    def __init__(self, hidden: int, modes: int, steps: int, reverse: bool = False):
+    def __init__(self, hidden: int, modes: int, steps: int, reverse: bool = False,
+                 refine: bool = False):  # fmt: skip
         super().__init__()
         self.modes, self.steps, self.reverse = modes, steps, reverse
         self.mode_embed = nn.Parameter(torch.randn(modes, hidden) * 0.1)
@@ -173,21 +213,46 @@ class ModeDecoder(nn.Module):
             nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, steps * 2)
         )
         self.logit = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.refine = refine
+        if refine:
+            self.trajectory_embed = nn.Sequential(
+                nn.Linear(steps * 2, hidden), nn.LayerNorm(hidden), nn.ReLU(),
+                nn.Linear(hidden, hidden),
+            )  # fmt: skip
+            self.refine_fuse = nn.Sequential(
+                nn.Linear(2 * hidden, hidden), nn.LayerNorm(hidden), nn.ReLU(),
+                nn.Linear(hidden, hidden),
+            )  # fmt: skip
+            self.refine_loc = nn.Sequential(
+                nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, steps * 2)
+            )
 
-    def forward(self, h: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """h (..., D), prior (..., steps, 2) → loc, scale (..., K, steps, 2), logits (..., K),
-        fused mode features (..., K, D)."""
+    def forward(
+        self, h: torch.Tensor, prior: torch.Tensor, unit: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        """h (..., D), prior (..., steps, 2), unit (..., 1) the agent type's motion scale →
+        loc, scale (..., K, steps, 2), logits (..., K), fused mode features (..., K, D),
+        proposal locations (..., K, steps, 2) (the same tensor as loc without refinement)."""
         *lead, d = h.shape
         modes = self.mode_embed.expand(*lead, self.modes, d)
         fused = self.fuse(torch.cat([h.unsqueeze(-2).expand_as(modes), modes], dim=-1))
-        steps = self.loc(fused).view(*lead, self.modes, self.steps, 2)
+        unit = unit.unsqueeze(-1).unsqueeze(-1)  # (..., 1, 1, 1) over modes, steps, x/y
+        proposal = prior.unsqueeze(-3) + self._accumulate(self.loc(fused)) * unit
+        loc = proposal
+        if self.refine:
+            # the refinement judges the proposal, it does not move it by backpropagation
+            seen = (proposal.detach() / unit).flatten(-2) / 10.0
+            fused = self.refine_fuse(torch.cat([fused, self.trajectory_embed(seen)], dim=-1))
+            loc = proposal.detach() + self._accumulate(self.refine_loc(fused)) * unit
+        spread = self.scale(fused).view(*lead, self.modes, self.steps, 2)
+        scale = (F.elu(spread) + 1.0 + 1e-3) * unit
+        return loc, scale, self.logit(fused).squeeze(-1), fused, proposal
+
+    def _accumulate(self, increments: torch.Tensor) -> torch.Tensor:
+        steps = increments.view(*increments.shape[:-1], self.steps, 2)
         if self.reverse:
-            residual = torch.flip(torch.cumsum(torch.flip(steps, [-2]), dim=-2), [-2])
-        else:
-            residual = torch.cumsum(steps, dim=-2)
-        loc = prior.unsqueeze(-3) + residual
-        scale = F.elu(self.scale(fused).view(*lead, self.modes, self.steps, 2)) + 1.0 + 1e-3
-        return loc, scale, self.logit(fused).squeeze(-1), fused
+            return torch.flip(torch.cumsum(torch.flip(steps, [-2]), dim=-2), [-2])
+        return torch.cumsum(steps, dim=-2)
 
 
 class TrajectoryNetwork(nn.Module):
@@ -222,8 +287,13 @@ class TrajectoryNetwork(nn.Module):
             for _ in range(config.global_layers)
         )
         self.global_norm = nn.LayerNorm(d)
-        self.decoder = ModeDecoder(d, config.modes, NUM_FUTURE)
+        self.decoder = ModeDecoder(d, config.modes, NUM_FUTURE, refine=config.decoder == "refine")
         self.recon_decoder = ModeDecoder(d, config.modes, NUM_HISTORY, reverse=True)
+        if config.type_scales:
+            initial = torch.ones(NUM_AGENT_TYPES)
+            for object_type, value in TYPE_MOTION_SCALE.items():
+                initial[object_type] = value
+            self.type_log_scale = nn.Parameter(initial.log())
         # time offsets of the future and history steps from "now", for the kinematic prior
         self.register_buffer(
             "future_time", torch.arange(1, NUM_FUTURE + 1, dtype=torch.float32) * TIME_STEP,
@@ -242,14 +312,25 @@ class TrajectoryNetwork(nn.Module):
         h_g = self.interact(batch, local)
         velocity = current_velocity(batch)  # (B, A, 2) agent frame
         prior = velocity.unsqueeze(-2) * self.future_time.view(-1, 1)
-        loc, scale, logits, h_f = self.decoder(h_g, prior)
-        out = Output(loc=loc, scale=scale, logits=logits, h_a=h_a, h_m=h_m, h_f=h_f)
+        unit = self.motion_unit(batch)
+        loc, scale, logits, h_f, proposal = self.decoder(h_g, prior, unit)
+        out = Output(
+            loc=loc, scale=scale, logits=logits / self.config.temperature, h_a=h_a, h_m=h_m,
+            h_f=h_f, proposal_loc=proposal if self.config.decoder == "refine" else None,
+        )  # fmt: skip
         if reconstruct:
             recon_prior = velocity.unsqueeze(-2) * self.history_time.view(-1, 1)
-            out.recon_loc, out.recon_scale, out.recon_logits, _ = self.recon_decoder(
-                h_g, recon_prior
+            out.recon_loc, out.recon_scale, out.recon_logits, _, _ = self.recon_decoder(
+                h_g, recon_prior, unit
             )
         return out
+
+    def motion_unit(self, batch: Batch) -> torch.Tensor:
+        """(B, A, 1): each agent's type scale of the decoders' residual and spread."""
+        if not self.config.type_scales:
+            return batch.position.new_ones(*batch.agent_type.shape, 1)
+        types = batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1)
+        return self.type_log_scale.exp()[types].unsqueeze(-1)
 
     def encode_agents(self, batch: Batch) -> torch.Tensor:
         """Patch tokens → per-patch agent–agent attention → temporal transformer → (B, A, D)."""

@@ -59,6 +59,24 @@ def agent_groups(object_type: np.ndarray) -> np.ndarray:
     return _GROUP_OF_TYPE[types]
 
 
+# The type each ObjectType is predicted as. The road users of the training data (SUMO's
+# cars, buses, walkers and cyclists; NGSIM's motorcycles) keep their own; the others have
+# no training example, so they are predicted as the trained type that moves most alike and
+# the answer names it: objects AV2 calls static, and unknown ones, as vehicles (a parked
+# car is the training data's stationary road user); a riderless bicycle, pushed by hand
+# when it moves at all, as a pedestrian.
+_MODELLED_TYPE = np.arange(len(ObjectType), dtype=np.int64)
+_MODELLED_TYPE[[ObjectType.STATIC, ObjectType.BACKGROUND, ObjectType.CONSTRUCTION,
+                ObjectType.UNKNOWN]] = ObjectType.VEHICLE  # fmt: skip
+_MODELLED_TYPE[ObjectType.RIDERLESS_BICYCLE] = ObjectType.PEDESTRIAN
+
+
+def modelled_types(object_type: np.ndarray) -> np.ndarray:
+    """The ``ObjectType`` each agent is predicted as (its own where it was trained on)."""
+    types = np.clip(np.asarray(object_type, np.int64), 0, len(ObjectType) - 1)
+    return _MODELLED_TYPE[types]
+
+
 class TrackCategory(IntEnum):
     """Argoverse 2's track categories: which tracks a benchmark scores."""
 

@@ -72,6 +72,7 @@ class TrainConfig:
     epochs: int = 2
     batch_size: int = 32
     lr: float = 5e-4
+    warmup_steps: int = 0  # linear warm-up of the learning rate before the cosine decay
     weight_decay: float = 1e-4
     seed: int = 2024
     scenes_per_epoch: int | None = None  # None = the whole train split
@@ -82,6 +83,8 @@ class TrainConfig:
     mask: MaskConfig = field(default_factory=MaskConfig)
     weights: LossWeights = field(default_factory=LossWeights)
     threads: int = 2
+    # the real NGSIM windows of the train split (shards ``ngsim_*``) beside the simulated ones
+    real_windows: bool = True
 
     @property
     def masked(self) -> bool:
@@ -105,7 +108,13 @@ def preset(stage: str, name: str) -> TrainConfig:
             network=NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1),
         )
     if name == "shipped":
-        return TrainConfig(stage=stage, epochs=2, scenes_per_epoch=48_000)
+        # about 45 minutes per stage on this 2-core machine with stages 1 and 2 side by side
+        # (one thread each, ~40 scenes/s each; stage 3 also runs the teacher): 12,000 scenes
+        # per epoch, so that the validation curve gets a point every 375 steps
+        epochs = {"hivt": 9, "pop-ssl": 8, "pop": 6}[stage]
+        return TrainConfig(
+            stage=stage, epochs=epochs, scenes_per_epoch=12_000, lr=7e-4, warmup_steps=150
+        )
     raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
 
 
@@ -131,9 +140,21 @@ class ScenePlan:
 
     GROUP = 6  # shards mixed together at a time
 
-    def __init__(self, reader: SplitReader, seed: int, epoch: int, limit: int | None):
+    def __init__(
+        self,
+        reader: SplitReader,
+        seed: int,
+        epoch: int,
+        limit: int | None,
+        real_windows: bool = True,
+    ):
         rng = np.random.default_rng([seed, epoch])
         shard_order = rng.permutation(len(reader.shard_names))
+        if not real_windows:
+            from model.evaluate import ngsim_shards
+
+            real = set(ngsim_shards(reader))
+            shard_order = np.array([k for k in shard_order if int(k) not in real], np.int64)
         self.items: list[tuple[int, int]] = []
         for g in range(0, len(shard_order), self.GROUP):
             group = shard_order[g : g + self.GROUP]
@@ -223,38 +244,92 @@ def compute_losses(net, batch, config: TrainConfig, teacher=None, teacher_batch=
     return losses
 
 
-@torch.no_grad()
-def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> dict:
-    """Focal-agent minADE6 / minFDE6 on validation scenes, complete and randomly masked."""
-    from model.metrics import MetricAccumulator
+VAL_METRICS = ("minADE1", "minFDE1", "minADE6", "minFDE6", "MR6", "brier-minFDE6")
+VAL_VIEWS = {"complete": False, "random": True}
 
+
+@torch.no_grad()
+def focal_outputs(
+    net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig, masked: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The network on the focal agents of ``scenes``, complete or randomly masked (the same
+    draw every call): locations (N, K, 60, 2) in the agent frame, logits (N, K), the truth
+    (N, 60, 2) and its validity (N, 60)."""
+    was_training = net.training
     net.eval()
     device = next(net.parameters()).device
+    rng = np.random.default_rng(config.seed + 1)
+    mask = replace(config.mask, complete_share=0.0)
+    parts: list[tuple[np.ndarray, ...]] = []
+    for start in range(0, len(scenes), 64):
+        feats = []
+        for s in scenes[start : start + 64]:
+            obs = random_observation(s, mask, rng) if masked else s
+            feats.append(build_features(obs, np.array([s.focal_index]), config.features))
+        batch = collate(feats)  # on the CPU: the targets are read from it
+        out = net(to_device(batch, device))
+        # the agent frame keeps distances, so metrics need no transform back
+        parts.append((
+            out.loc[:, 0].cpu().numpy(), out.logits[:, 0].cpu().numpy(),
+            batch.future[:, 0].numpy(), batch.future_valid[:, 0].numpy(),
+        ))  # fmt: skip
+    net.train(was_training)
+    loc, logits, future, valid = (np.concatenate(p) for p in zip(*parts, strict=True))
+    return loc, logits, future, valid
+
+
+def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> dict:
+    """Focal-agent metrics (K = 1 and 6) on validation scenes, complete and randomly masked."""
+    from model.metrics import MetricAccumulator
+
     results = {}
-    views = {"complete": False, "random": True}
-    for view, masked in views.items():
-        rng = np.random.default_rng(config.seed + 1)
+    for view, masked in VAL_VIEWS.items():
+        loc, logits, future, valid = focal_outputs(net, scenes, config, masked)
         acc = MetricAccumulator()
-        mask = replace(config.mask, complete_share=0.0)
-        for start in range(0, len(scenes), 64):
-            chunk = scenes[start : start + 64]
-            feats = []
-            for s in chunk:
-                obs = random_observation(s, mask, rng) if masked else s
-                feats.append(build_features(obs, np.array([s.focal_index]), config.features))
-            batch = collate(feats)  # on the CPU: the targets are read from it
-            out = net(to_device(batch, device))
-            # the agent frame keeps distances, so metrics need no transform back
-            acc.add(
-                out.loc[:, 0].cpu().numpy(),
-                torch.softmax(out.logits[:, 0], -1).cpu().numpy(),
-                batch.future[:, 0].numpy(),
-                batch.future_valid[:, 0].numpy(),
-            )
+        acc.add(loc, _softmax(logits), future, valid)
         summary = acc.means()
-        results[view] = {k: round(float(summary[k]), 4) for k in ("minADE6", "minFDE6", "MR6")}
-    net.train()
+        results[view] = {k: round(float(summary[k]), 4) for k in VAL_METRICS}
     return results
+
+
+def fit_temperature(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> float:
+    """The temperature of the mode logits that minimises, over the validation focal agents
+    (both views), the cross-entropy of the mode that turned out best (smallest final
+    displacement): what a planner reads a mode's probability as. A search over log T;
+    the network's current temperature is taken out first."""
+    from model.metrics import displacement_errors
+
+    raw, best = [], []
+    for masked in VAL_VIEWS.values():
+        loc, logits, future, valid = focal_outputs(net, scenes, config, masked)
+        keep = valid.any(-1)
+        _, fde = displacement_errors(loc[keep], future[keep], valid[keep])
+        raw.append(logits[keep] * net.config.temperature)
+        best.append(np.argmin(fde, axis=1))
+    logits, target = np.concatenate(raw).astype(np.float64), np.concatenate(best)
+    if len(target) == 0:
+        return net.config.temperature
+    candidates = np.exp(np.linspace(np.log(0.05), np.log(20.0), 241))
+
+    def nll(t: float) -> float:
+        z = logits / t
+        z = z - z.max(axis=1, keepdims=True)
+        log_p = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+        return float(-log_p[np.arange(len(target)), target].mean())
+
+    return float(min(candidates, key=nll))
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    return z / z.sum(axis=-1, keepdims=True)
+
+
+def learning_rate_factor(step: int, total_steps: int, warmup_steps: int) -> float:
+    """Linear warm-up over ``warmup_steps``, then a cosine decay to 0 at ``total_steps``."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    return 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
 
 
 class DeviceError(ValueError):
@@ -415,11 +490,12 @@ def _train(
     opt = torch.optim.AdamW(param_groups(net, config.weight_decay), lr=config.lr)
     global_batch = config.batch_size * world.size
     steps_per_epoch = math.ceil(
-        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch)) / global_batch
+        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch, config.real_windows))
+        / global_batch
     )
     total_steps = steps_per_epoch * config.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, total_steps) / total_steps))
+        opt, lambda s: learning_rate_factor(s, total_steps, config.warmup_steps)
     )
     state_file = run_dir / "state.pt"
     step, elapsed = 0, 0.0
@@ -478,7 +554,7 @@ def _train(
     last_val: dict = {}
     while step < total_steps:
         epoch = step // steps_per_epoch
-        plan = ScenePlan(reader, config.seed, epoch, config.scenes_per_epoch)
+        plan = ScenePlan(reader, config.seed, epoch, config.scenes_per_epoch, config.real_windows)
         sums: dict[str, float] = {}
         count = 0
         epoch_start = time.time()
@@ -530,16 +606,23 @@ def _train(
                 f.write(json.dumps(record) + "\n")
         save_state()
     bar.close()
-    if not last_val:
-        last_val = validate(net, val_scenes, config)
+    # calibration: the logits' temperature is fitted on val, then val is measured with it
+    uncalibrated = last_val or validate(net, val_scenes, config)
+    temperature = fit_temperature(net, val_scenes, config)
+    net.config = replace(net.config, temperature=temperature)
+    last_val = validate(net, val_scenes, config)
     manifest = {
         "stage": config.stage,
         "command": command,
         "train_config": config.to_dict(),
         "parameters": count_parameters(net),
         "training": {
-            "data": "SUMO dataset (pop data build --plan full)",
-            "split": "train (Berlin + generated networks); validation on val",
+            "data": "pop data build --plan full: SUMO traffic through an observer's "
+            "perception stack"
+            + (", and real NGSIM windows (CommonRoad)" if config.real_windows else ""),
+            "split": "train (Berlin, the A10, generated networks"
+            + (", NGSIM train groups" if config.real_windows else "")
+            + "); validation on val",
             "train_manifest_sha256": dataset_fingerprint(data_dir, "train"),
             "train_scenes_available": len(reader),
             "scenes_seen": total_steps * global_batch,
@@ -549,7 +632,11 @@ def _train(
             "teacher": str(teacher_path) if teacher_path else None,
             "init": str(init_path) if init_path else None,
         },
-        "metrics": {"val": last_val},
+        "metrics": {
+            "val": last_val,
+            "val_before_temperature": uncalibrated,
+            "temperature": round(temperature, 4),
+        },
     }
     if world.device.type != "cpu":  # like "processes": only what differs from the default
         manifest["training"]["device"] = f"cuda ({torch.cuda.get_device_name(world.device)})"

@@ -18,6 +18,7 @@ from model.features import FeatureConfig, build_features, collate, reconstructio
 from model.losses import (
     distillation_loss,
     laplace_wta,
+    mixture_classification,
     reconstruction_loss,
 )
 from model.network import NetworkConfig, TrajectoryNetwork, count_parameters
@@ -28,7 +29,7 @@ from model.observation import (
     random_observation,
 )
 from model.predictor import NeuralPredictor
-from model.scene import CURRENT_STEP, NUM_FUTURE, NUM_HISTORY
+from model.scene import CURRENT_STEP, NUM_FUTURE, NUM_HISTORY, ObjectType
 from model.train import compute_losses, param_groups, prepare_batch, preset, train
 
 torch.set_num_threads(2)
@@ -117,6 +118,76 @@ def test_outputs_are_invariant_to_rotating_and_shifting_the_scene(scenes) -> Non
         a = net(collate([build_features(scene, targets, FeatureConfig())]))
         b = net(collate([build_features(turned, targets, FeatureConfig())]))
     torch.testing.assert_close(a.loc, b.loc, atol=1e-3, rtol=1e-4)
+    torch.testing.assert_close(a.proposal_loc, b.proposal_loc, atol=1e-3, rtol=1e-4)
+    torch.testing.assert_close(a.logits, b.logits, atol=1e-3, rtol=1e-4)
+
+
+def test_modes_keep_their_identity_through_decoder_and_sort(scenes) -> None:
+    """The defect hunt of issue 15: a mode's trajectory and its score must stay paired from
+    the mode query through the decoder and the predictor's sort. Swapping two mode queries
+    swaps exactly those modes' outputs, and the predictor's most probable trajectory is the
+    network's mode of the highest logit."""
+    torch.manual_seed(3)
+    net = TrajectoryNetwork(replace(SMALL, temperature=0.7)).eval()
+    scene = scenes[1]
+    targets = _targets(scene)
+    batch = collate([build_features(scene, targets, FeatureConfig(), with_future=False)])
+    with torch.no_grad():
+        before = net(batch)
+        net.decoder.mode_embed.data = net.decoder.mode_embed.data[[1, 0, 2, 3, 4, 5]]
+        after = net(batch)
+        net.decoder.mode_embed.data = net.decoder.mode_embed.data[[1, 0, 2, 3, 4, 5]]
+    swap = [1, 0, 2, 3, 4, 5]
+    torch.testing.assert_close(after.loc, before.loc[:, :, swap], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(after.logits, before.logits[:, :, swap], atol=1e-5, rtol=1e-5)
+
+    from model.checkpoint import LoadedModel
+
+    loaded = LoadedModel("m", net, FeatureConfig(), {"sha256": "0" * 64}, Path("m.pt"))
+    [prediction] = NeuralPredictor(loaded, jit=False).predict([scene], [targets])
+    now = scene.agents.position[targets, scene.current_step]
+    # distances from "now" survive the frame change: compare mode by mode in sorted order
+    reach = np.linalg.norm(prediction.trajectories[:, :, -1] - now[:, None], axis=-1)
+    order = torch.argsort(before.logits[0, : len(targets)], dim=1, descending=True)
+    expected = torch.linalg.vector_norm(before.loc[0, : len(targets), :, -1], dim=-1)
+    np.testing.assert_allclose(
+        reach, torch.take_along_dim(expected, order, 1).numpy(), rtol=1e-3, atol=1e-3
+    )
+    probabilities = torch.softmax(before.logits[0, : len(targets)], -1)
+    np.testing.assert_allclose(
+        prediction.probabilities,
+        torch.take_along_dim(probabilities, order, 1).numpy(),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(prediction.probabilities.sum(axis=1), 1.0, rtol=1e-5)
+    assert (np.diff(prediction.probabilities, axis=1) <= 0).all()
+
+
+def test_temperature_divides_the_logits_and_nothing_else(scenes) -> None:
+    torch.manual_seed(4)
+    net = TrajectoryNetwork(SMALL).eval()
+    scene = scenes[1]
+    batch = collate([build_features(scene, _targets(scene), FeatureConfig())])
+    with torch.no_grad():
+        a = net(batch)
+        net.config = replace(net.config, temperature=2.5)
+        b = net(batch)
+    torch.testing.assert_close(b.logits, a.logits / 2.5)
+    assert torch.equal(a.loc, b.loc) and torch.equal(a.scale, b.scale)
+
+
+def test_type_scales_shrink_a_pedestrian_s_motion(scenes) -> None:
+    """The same history as a pedestrian and as a car: the untrained network already moves
+    the pedestrian's residual and spread at a quarter of the car's."""
+    torch.manual_seed(5)
+    net = TrajectoryNetwork(SMALL).eval()
+    scene = scenes[1]
+    batch = collate([build_features(scene, _targets(scene), FeatureConfig())])
+    walker = replace(batch, agent_type=torch.full_like(batch.agent_type, ObjectType.PEDESTRIAN))
+    car = replace(batch, agent_type=torch.zeros_like(batch.agent_type))
+    unit = net.motion_unit(walker) / net.motion_unit(car)
+    torch.testing.assert_close(unit, torch.full_like(unit, 0.25))
 
 
 def test_single_visible_step_gives_finite_predictions(scenes) -> None:
@@ -148,6 +219,27 @@ def test_laplace_loss_scores_a_perfect_prediction_lower() -> None:
     reg, cls_good = laplace_wta(perfect, scale, torch.tensor([[3.0, 0.0]]), target, mask)
     _, cls_bad = laplace_wta(perfect, scale, torch.tensor([[0.0, 3.0]]), target, mask)
     assert cls_good < cls_bad
+
+
+def test_mixture_classification_targets_the_mode_closest_to_the_truth() -> None:
+    """Hand-made: mode 0 sits on the truth, mode 1 three metres off. The loss is lower when
+    the weights favour mode 0, its gradient reaches the logits only, and it is near the
+    cross-entropy of a one-hot target on mode 0 (the posterior of so distinct modes)."""
+    target = torch.cumsum(torch.ones(1, NUM_FUTURE, 2), dim=1)
+    mask = torch.ones(1, NUM_FUTURE, dtype=torch.bool)
+    loc = torch.stack([target[0], target[0] + 3.0]).unsqueeze(0).requires_grad_(True)
+    scale = torch.full((1, 2, NUM_FUTURE, 2), 0.5, requires_grad=True)
+    good = torch.tensor([[2.0, 0.0]], requires_grad=True)
+    loss_good = mixture_classification(loc, scale, good, target, mask)
+    loss_bad = mixture_classification(loc, scale, torch.tensor([[0.0, 2.0]]), target, mask)
+    assert loss_good < loss_bad
+    expected = -torch.log_softmax(good.detach(), 1)[0, 0]
+    assert float(loss_good.detach()) == pytest.approx(float(expected), rel=1e-4)
+    loss_good.backward()
+    assert loc.grad is None and scale.grad is None and good.grad is not None
+    # steps that are not supervised do not count: hide every step where mode 0 is right
+    mask[:, :] = False
+    assert float(mixture_classification(loc, scale, good, target, mask)) == 0.0
 
 
 def test_reconstruction_loss_ignores_visible_steps() -> None:
@@ -244,6 +336,9 @@ def test_three_stage_training_resume_and_checkpoints(data_dir: Path, tmp_path: P
         # the tiny train split has 40 scenes: 5 batches of 8 per epoch, 2 epochs
         assert manifest["stage"] == stage and manifest["training"]["steps"] == 10
         assert set(manifest["metrics"]["val"]) == {"complete", "random"}
+        # the temperature fitted on val is the one the exported network divides by
+        fitted = load_checkpoint(out).network.config.temperature
+        assert fitted == pytest.approx(manifest["metrics"]["temperature"], rel=1e-3)
         # the same command again finds the finished state and only re-exports
         again = train(
             preset(stage, "tiny"), data_dir, run, out, "again",
@@ -287,3 +382,15 @@ def test_checkpoint_round_trip_and_tamper_detection(tmp_path: Path, scenes) -> N
     path.with_suffix(".json").unlink()
     with pytest.raises(CheckpointError, match="manifest"):
         load_checkpoint(path)
+
+
+def test_the_ablation_s_proposal_view_answers_with_the_first_pass(scenes) -> None:
+    from model.ablation import ProposalView
+
+    torch.manual_seed(6)
+    net = TrajectoryNetwork(SMALL).eval()
+    batch = collate([build_features(scenes[1], _targets(scenes[1]), FeatureConfig())])
+    with torch.no_grad():
+        full, view = net(batch), ProposalView(net)(batch)
+    assert torch.equal(view.loc, full.proposal_loc) and torch.equal(view.logits, full.logits)
+    assert not torch.equal(full.loc, full.proposal_loc)  # the refinement does move them
