@@ -23,7 +23,6 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-import torch
 from torch import nn
 
 from model.baselines import ConstantVelocityPredictor
@@ -91,7 +90,6 @@ def run_ablation(
     every: int = 10,
     seed: int = 0,
 ) -> dict[str, EvaluationResults]:
-    torch.set_num_threads(2)
     predictors = [ConstantVelocityPredictor(), *variants(before, shipped, sim_only)]
     val = SplitReader(data_dir, "val")
     real = set(ngsim_shards(val))

@@ -330,8 +330,11 @@ def _curves(args: argparse.Namespace) -> int:
 
 
 def _ablation(args: argparse.Namespace) -> int:
+    import torch
+
     from model.ablation import run_ablation, write_ablation
 
+    torch.set_num_threads(os.cpu_count() or 1)  # as pop eval: the command owns the threads
     sections = run_ablation(
         args.before, args.shipped, args.data_dir or default_data_dir(), args.av2,
         sim_only=args.sim_only, every=args.every,
