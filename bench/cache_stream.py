@@ -127,7 +127,7 @@ def cache_cost(requests: int, agent_counts: list[int]) -> None:
                 after, published_after = snapshot(client, server)
                 published = published_after - published
                 delta = {c: _minus(after[c], before.get(c, (0, 0))) for c in after}
-                # the A/B scoreboard's publications (once a second, service/ab.py) are
+                # the A/B scoreboard's publications (once a second, service/request/ab.py) are
                 # script calls of no request: counted apart
                 sent = {c: delta.get(c, (0, 0))[0] for c in CLIENT_COMMANDS if c != "info"}
                 handshakes = sum(sent[c] for c in HANDSHAKE)

@@ -10,7 +10,7 @@ import statistics
 import time
 from pathlib import Path
 
-from model.cli import default_data_dir
+from model.data.paths import default_data_dir
 from model.data.store import SplitReader
 
 

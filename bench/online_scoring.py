@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from service.ab import OnlineScorer
-from service.metrics import Metrics
-from service.resample import complete_track
+from service.ops.metrics import Metrics
+from service.request.ab import OnlineScorer
+from service.request.resample import complete_track
 
 
 def stream(

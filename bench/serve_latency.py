@@ -23,9 +23,9 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))
 
-from conftest import AV2_SCENE, av2_agents, av2_map  # noqa: E402
+from tests.helpers.scenes import AV2_SCENE, av2_agents, av2_map  # noqa: E402
 
 
 def free_port() -> int:

@@ -14,7 +14,7 @@ it, by a pool of client threads, so a slow server meets the same load, not a lig
 
 An error is any answer other than 200, or no answer (timeout, connection). Latency is the
 wall time of the POST. RSS is VmRSS of the server process, read from /proc at each window's
-end (so the server must run on this machine). ``tests/test_soak.py`` runs a short version.
+end (so the server must run on this machine). ``tests/service/test_soak.py`` runs a short version.
 """
 
 from __future__ import annotations

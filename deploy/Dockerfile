@@ -2,7 +2,7 @@
 # pop serve: HTTP (POP_PORT 8000) and gRPC (POP_GRPC_PORT 50051) in one process, CPU torch,
 # the shipped checkpoints inside (package data of model/checkpoints).
 #   docker build -f deploy/Dockerfile -t pop-prediction-service .     (from the repository root)
-# Checked offline by tests/test_deploy.py (a rule check, not hadolint); dockerfilelint 1.8.0
+# Checked offline by tests/deploy/test_deploy.py (a rule check, not hadolint); dockerfilelint 1.8.0
 # flags only HEALTHCHECK --start-period, a false positive of its option regex (--\w+).
 
 # -- build: a virtual environment with CPU torch and the package --------------------------
@@ -17,6 +17,7 @@ RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY model/ model/
+COPY pop_cli/ pop_cli/
 COPY service/ service/
 COPY clients/ clients/
 COPY proto/ proto/
@@ -44,7 +45,7 @@ EXPOSE 8000 50051
 # ready = both models loaded (503 while loading); the start period covers the model load
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('POP_PORT', '8000'), timeout=2)"]
-# SIGTERM drains gRPC then HTTP within 10 s (service/server.py GRACE_S)
+# SIGTERM drains gRPC then HTTP within 10 s (service/process.py GRACE_S)
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["pop"]
 CMD ["serve"]

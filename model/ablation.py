@@ -40,6 +40,7 @@ from model.evaluate import (
     split_scenes,
 )
 from model.network import Output
+from model.prediction import Predictor
 from model.predictor import NeuralPredictor
 
 ABLATION_LENGTHS = (5, 50, RANDOM)
@@ -90,7 +91,10 @@ def run_ablation(
     every: int = 10,
     seed: int = 0,
 ) -> dict[str, EvaluationResults]:
-    predictors = [ConstantVelocityPredictor(), *variants(before, shipped, sim_only)]
+    predictors: list[Predictor] = [
+        ConstantVelocityPredictor(),
+        *variants(before, shipped, sim_only),
+    ]
     val = SplitReader(data_dir, "val")
     real = set(ngsim_shards(val))
     simulated = [k for k in range(len(val.shard_names)) if k not in real]

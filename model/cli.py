@@ -1,4 +1,10 @@
-"""The ``pop`` command: ``pop data build|stats|show``, ``pop train STAGE``, ``pop eval``."""
+"""The model's commands of ``pop``: ``pop data build|stats|compare|fit-noise|show``,
+``pop train STAGE``, ``pop curves``, ``pop ablation``, ``pop eval``.
+
+:func:`add_commands` adds them to a parser's subcommands; the ``pop`` command itself
+(``pop_cli``) adds them next to the service's ``pop serve``. ``python -m model.cli ...``
+(torchrun, the docs, the tests) runs these commands alone.
+"""
 
 from __future__ import annotations
 
@@ -10,20 +16,24 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from model.data.paths import default_data_dir
+
 if TYPE_CHECKING:
     from model.scene import Scene
 
-DEFAULT_DATA_DIR = "data"  # relative to the working directory; ignored by git
-
-
-def default_data_dir() -> Path:
-    return Path(os.environ.get("POP_DATA_DIR", DEFAULT_DATA_DIR))
-
 
 def main(argv: list[str] | None = None) -> int:
+    """``pop`` with the model's commands only (no ``serve``)."""
     parser = argparse.ArgumentParser(prog="pop", description="POP prediction service")
-    commands = parser.add_subparsers(dest="command", required=True)
+    add_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return int(args.handler(args) or 0)
 
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    """Add ``data``, ``train``, ``curves``, ``ablation`` and ``eval`` to ``commands`` (the
+    object ``ArgumentParser.add_subparsers`` returns); each sets ``handler`` to the function
+    that runs it and returns the exit status."""
     data = commands.add_parser("data", help="build, inspect and render datasets")
     data_commands = data.add_subparsers(dest="data_command", required=True)
     data_dir_help = "dataset directory (default: $POP_DATA_DIR or ./data)"
@@ -231,13 +241,6 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--seed", type=int, default=0)
     ev.set_defaults(handler=_eval)
 
-    from service.cli import add_serve_command  # lazy: model/ stays importable without it
-
-    add_serve_command(commands)
-
-    args = parser.parse_args(argv)
-    return int(args.handler(args) or 0)
-
 
 def _data_build(args: argparse.Namespace) -> int:
     from model.data.sumo.build import PLANS, build_dataset
@@ -367,13 +370,14 @@ def _eval(args: argparse.Namespace) -> int:
         split_scenes,
         write_results_markdown,
     )
+    from model.prediction import Predictor
     from model.predictor import NeuralPredictor
     from model.train import dataset_fingerprint
 
     torch.set_num_threads(os.cpu_count() or 1)
     data_dir = args.data_dir or default_data_dir()
-    predictors = [ConstantVelocityPredictor()]
-    predictors += [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
+    neural = [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
+    predictors: list[Predictor] = [ConstantVelocityPredictor(), *neural]
     subset, count = split_scenes(SplitReader(data_dir, args.split), args.every)
     sections = {
         "sumo": evaluate(
@@ -421,7 +425,7 @@ def _eval(args: argparse.Namespace) -> int:
         )
     else:
         print(f"pop eval: no NGSIM windows in {data_dir}/{NGSIM_SPLIT}: NGSIM section skipped")
-    for p in predictors[1:]:
+    for p in neural:
         header.append(
             f"checkpoint `{p.loaded.path.name}`: sha256 `{p.loaded.manifest['sha256'][:16]}`"
             f", {p.loaded.manifest.get('parameters', '?')} parameters"

@@ -71,7 +71,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -117,8 +117,8 @@ NGSIM_SPLIT = "val"
 # clips are 1.6-16.7 s long and a complete 6 s future would leave few agents
 NGSIM_MIN_FUTURE_STEPS = 30
 
-FOCAL = "focal"
-SCORED = "scored"
+FOCAL: Final = "focal"
+SCORED: Final = "scored"
 AgentSelection = Literal["focal", "scored"]
 # An agent that ends its recorded future less than this far (net) from where it is now is
 # parked or waiting: any predictor that says "stays" is right, and scoring thousands of
@@ -767,9 +767,12 @@ def plot_reliability(
         counts_ax = fig.add_subplot(grid[1, i], sharex=ax)
         ax.plot([0, 1], [0, 1], color="0.5", lw=0.8, ls="--", label="calibrated")
         length = calibration_length(section.lengths) if section.lengths else None
-        names = section.predictors if length is not None else []
-        for j, name in enumerate(names):
-            diagram = section.reliability[name][length]
+        diagrams = (
+            [(name, section.reliability[name][length]) for name in section.predictors]
+            if length is not None
+            else []
+        )
+        for j, (name, diagram) in enumerate(diagrams):
             edges = np.asarray(diagram["edges"])
             counts = np.asarray(diagram["count"])
             filled = counts > 0
@@ -779,7 +782,7 @@ def plot_reliability(
             label = f"{name} (ECE6 {_fmt(diagram['ece'], 3)})"
             ax.plot(x, y, marker="o", color=color, label=label)
             # the predictors' bars side by side inside each bin
-            width = np.diff(edges) / len(names)
+            width = np.diff(edges) / len(diagrams)
             left = edges[:-1] + j * width
             counts_ax.bar(left[filled], counts[filled], width[filled], align="edge", color=color)
         ax.set_xlim(0, 1)

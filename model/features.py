@@ -192,8 +192,8 @@ def lane_vectors(
         pts = resample_polyline(line, max(2, int(np.ceil(total / length)) + 1))
         starts.append(pts[:-1])
         vecs.append(np.diff(pts, axis=0))
-        flag = int(lanes.lane_type[i]) * 2 + int(lanes.is_intersection[i])
-        flags.append(np.full(len(pts) - 1, flag, np.int64))
+        lane_flag = int(lanes.lane_type[i]) * 2 + int(lanes.is_intersection[i])
+        flags.append(np.full(len(pts) - 1, lane_flag, np.int64))
     if not starts:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64)
     start, vec, flag = np.concatenate(starts), np.concatenate(vecs), np.concatenate(flags)
@@ -243,7 +243,7 @@ def collate(
     lanes = max(max((len(f.lane_start) for f in features), default=0), 1)
 
     def pad(name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
-        out = np.zeros((b, *shape), dtype)
+        out: np.ndarray = np.zeros((b, *shape), dtype)
         for i, f in enumerate(features):
             value = getattr(f, name)
             n = len(value)

@@ -127,7 +127,7 @@ def reconstruction_loss(
 ) -> torch.Tensor:
     """L_recon: only on steps the mask hid that are valid in the data, against their true
     positions (never the masked input, never a visible step)."""
-    if out.recon_loc is None:
+    if out.recon_loc is None or out.recon_scale is None or out.recon_logits is None:
         raise ValueError("the network was run without reconstruct=True")
     reg, cls = _padded_wta(
         out.recon_loc, out.recon_scale, out.recon_logits, recon_target, recon_mask, agent_mask

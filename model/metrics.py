@@ -172,7 +172,7 @@ def agent_metrics(
     order = _top_k_order(prob, k)
     top_traj, top_prob = top_k_modes(traj, prob, k)
     ade, fde = displacement_errors(top_traj, gt, ok)
-    has_future = ok.any(axis=1)
+    has_future = np.asarray(ok.any(axis=1))
     # argmin returns the first minimum: on an FDE tie the more probable mode wins
     best = np.argmin(np.where(has_future[:, None], fde, 0.0), axis=1)
     rows = np.arange(len(best))

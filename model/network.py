@@ -256,6 +256,10 @@ class ModeDecoder(nn.Module):
 
 
 class TrajectoryNetwork(nn.Module):
+    # buffers (register_buffer below), declared so that type checkers see tensors
+    future_time: torch.Tensor
+    history_time: torch.Tensor
+
     def __init__(self, config: NetworkConfig):
         super().__init__()
         if NUM_HISTORY % config.patch:

@@ -82,14 +82,14 @@ class NeuralPredictor:
             for s, a in zip(scenes, agents, strict=True)
         ]
         loc, logits = self.forward(collate(feats))
-        loc = loc.numpy().astype(np.float64)  # (B, A, K, 60, 2)
+        local_traj = loc.numpy().astype(np.float64)  # (B, A, K, 60, 2)
         prob = torch.softmax(logits, dim=-1).numpy()
         results = []
         for i, (f, wanted) in enumerate(zip(feats, agents, strict=True)):
             n = len(wanted)  # targets come first in the feature's agent order
             heading = f.heading[:n, -1].astype(np.float64)
             c, s = np.cos(heading), np.sin(heading)
-            local = loc[i, :n]
+            local = local_traj[i, :n]
             x = c[:, None, None] * local[..., 0] - s[:, None, None] * local[..., 1]
             y = s[:, None, None] * local[..., 0] + c[:, None, None] * local[..., 1]
             world = np.stack([x, y], axis=-1) + (f.position[:n, -1] + f.origin)[:, None, None]

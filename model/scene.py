@@ -13,8 +13,10 @@ counter-clockwise from +x, wrapped to (-pi, pi].
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import TypeVar
 
 import numpy as np
 
@@ -97,7 +99,10 @@ class LaneType(IntEnum):
         return _parse_name(cls, name)
 
 
-def _parse_name(cls: type[IntEnum], name: str) -> IntEnum:
+_E = TypeVar("_E", bound=IntEnum)
+
+
+def _parse_name(cls: type[_E], name: str) -> _E:
     """A member by its (case-insensitive) name; ``UNKNOWN`` for names outside the enum."""
     try:
         return cls[name.strip().upper()]
@@ -218,11 +223,11 @@ class LaneGraph:
     def from_lists(
         cls,
         ids: list[str],
-        centerlines: list[np.ndarray],
-        left_boundaries: list[np.ndarray | None] | None = None,
-        right_boundaries: list[np.ndarray | None] | None = None,
+        centerlines: Sequence[np.ndarray],
+        left_boundaries: Sequence[np.ndarray | None] | None = None,
+        right_boundaries: Sequence[np.ndarray | None] | None = None,
         is_intersection: list[bool] | np.ndarray | None = None,
-        lane_type: list[int] | np.ndarray | None = None,
+        lane_type: Sequence[int] | np.ndarray | None = None,
         successors: list[list[int]] | None = None,
         predecessors: list[list[int]] | None = None,
         left_neighbor: list[int] | np.ndarray | None = None,
@@ -377,7 +382,7 @@ class Scene:
 
     def has_future(self) -> np.ndarray:
         """Per agent: whether any future step is valid."""
-        return self.agents.valid[:, self.current_step + 1 :].any(axis=1)
+        return np.asarray(self.agents.valid[:, self.current_step + 1 :].any(axis=1))
 
 
 def history_lengths(valid_history: np.ndarray) -> np.ndarray:
@@ -388,7 +393,7 @@ def history_lengths(valid_history: np.ndarray) -> np.ndarray:
     return first_gap.astype(np.int64)
 
 
-def _pack_polylines(lines: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+def _pack_polylines(lines: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
     arrays = [
         None if line is None else np.asarray(line, np.float32).reshape(-1, 2) for line in lines
     ]

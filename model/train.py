@@ -268,6 +268,8 @@ def focal_outputs(
             feats.append(build_features(obs, np.array([s.focal_index]), config.features))
         batch = collate(feats)  # on the CPU: the targets are read from it
         out = net(to_device(batch, device))
+        # collate keeps the targets: build_features was called with its default with_future
+        assert batch.future is not None and batch.future_valid is not None
         # the agent frame keeps distances, so metrics need no transform back
         parts.append((
             out.loc[:, 0].cpu().numpy(), out.logits[:, 0].cpu().numpy(),
@@ -517,7 +519,7 @@ def _train(
         step, elapsed = int(state["step"]), float(state["elapsed"])
 
     # DDP averages the gradients across ranks; parameters start equal (broadcast from rank 0)
-    model = net
+    model: torch.nn.Module = net
     if world.distributed:
         from torch.nn.parallel import DistributedDataParallel
 
@@ -611,7 +613,7 @@ def _train(
     temperature = fit_temperature(net, val_scenes, config)
     net.config = replace(net.config, temperature=temperature)
     last_val = validate(net, val_scenes, config)
-    manifest = {
+    manifest: dict[str, Any] = {
         "stage": config.stage,
         "command": command,
         "train_config": config.to_dict(),

@@ -3,7 +3,8 @@
 Run from the repository root with ``make proto`` (= ``.venv/bin/python proto/generate.py``).
 The generated modules are committed next to their ``.proto`` files and imported as
 ``pop.v1.prediction_pb2`` (pyproject maps the package ``pop`` to ``proto/pop``);
-``tests/test_grpc_stubs.py`` fails when they are stale.
+``tests/service/rpc/test_grpc_api.py::test_committed_stubs_match_the_proto_sources`` fails
+when they are stale.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """``pop serve``: the HTTP and gRPC servers, in one process over one request core.
 
-``model/cli.py`` adds this command lazily, so ``model``
-stays importable without ``service``; ``python -m service.cli`` runs the same thing.
+The umbrella ``pop`` command (``pop_cli``) adds it beside the model's commands;
+``python -m service.cli`` runs the same thing.
 
-Flags override the environment variables of :mod:`service.settings` (README, Settings).
+Flags override the environment variables of :mod:`service.ops.settings` (README, Settings).
 Heavy imports (FastAPI, uvicorn, torch) wait until the command runs.
 """
 
@@ -47,9 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def serve_main(args: argparse.Namespace) -> int:
     import logging
 
-    from service.app import create_app, make_store
-    from service.server import Server
-    from service.settings import Settings, SettingsError
+    from service.assembly import assemble
+    from service.ops.settings import Settings, SettingsError
+    from service.process import Server
 
     try:
         settings = Settings.from_env(
@@ -61,15 +61,14 @@ def serve_main(args: argparse.Namespace) -> int:
             default_model=args.default_model,
             torch_threads=args.torch_threads,
         )
-        store = make_store(settings)
-        app = create_app(settings, store=store)  # reads the API keys (POP_API_KEYS...)
+        service = assemble(settings)  # reads the API keys (POP_API_KEYS...), checks REDIS_URL
     except SettingsError as e:
         print(f"pop serve: {e}", file=sys.stderr)
         return 2
     # uvicorn configures its own loggers only; this shows the service's (models loaded, ...)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s:     %(message)s")
     server = Server(
-        app,
+        service,
         host=settings.host,
         port=settings.port,
         grpc_port=settings.grpc_port,

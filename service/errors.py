@@ -9,6 +9,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from pydantic_core import ErrorDetails
+
 
 @dataclass(frozen=True)
 class FieldError:
@@ -103,7 +105,7 @@ def field_path(loc: Iterable[str | int]) -> str:
 MAX_REPORTED_ERRORS = 20  # enough to fix a batch of mistakes, not a flood
 
 
-def from_pydantic(errors: Sequence[dict]) -> ServiceError:
+def from_pydantic(errors: Sequence[ErrorDetails]) -> ServiceError:
     """Pydantic (or FastAPI) validation errors → a :class:`RequestError` with field paths;
     a body that is not JSON at all → :class:`MalformedRequest`."""
     fields = []

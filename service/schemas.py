@@ -27,8 +27,12 @@ def type_name(object_type: int) -> str:
     return ObjectType(object_type).name.lower()
 
 
-AgentType = StrEnum("AgentType", [(type_name(t), type_name(t)) for t in ObjectType])
-LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])
+# members computed from the model's enums, so that the two cannot drift apart; mypy cannot
+# read an enum whose members are computed, hence the ignores
+AgentType = StrEnum(  # type: ignore[misc]
+    "AgentType", [(type_name(t), type_name(t)) for t in ObjectType]
+)
+LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])  # type: ignore[misc]
 
 Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
 Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]

@@ -81,13 +81,13 @@ class Lane:
     sequence of pairs or an (N, 2) array."""
 
     id: str
-    centerline: tuple[XY, ...]
-    left_boundary: tuple[XY, ...] | None = None
-    right_boundary: tuple[XY, ...] | None = None
+    centerline: Sequence[XY]  # any sequence in, kept as a tuple (__post_init__)
+    left_boundary: Sequence[XY] | None = None
+    right_boundary: Sequence[XY] | None = None
     type: str = "vehicle"  # vehicle, bike, bus
     is_intersection: bool = False
-    successors: tuple[str, ...] = ()
-    predecessors: tuple[str, ...] = ()
+    successors: Sequence[str] = ()
+    predecessors: Sequence[str] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "centerline", _polyline(self.centerline))
@@ -118,11 +118,11 @@ class PredictRequest:
     newest ``t``; 6 modes). ``lanes`` (an inline map) and ``map_id`` (a registered one)
     exclude each other."""
 
-    agents: tuple[Agent, ...]
+    agents: Sequence[Agent]  # any sequence in, kept as a tuple (__post_init__)
     model: str | None = None  # "hivt", "pop" or "ab"
     session_id: str | None = None
     timestamp: float | None = None
-    lanes: tuple[Lane, ...] | None = None
+    lanes: Sequence[Lane] | None = None
     map_id: str | None = None
     num_modes: int | None = None
 

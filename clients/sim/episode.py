@@ -49,7 +49,7 @@ from clients.sim.scenario import (
     prepare_files,
     start_sumo,
 )
-from model.cli import default_data_dir
+from model.data.paths import default_data_dir
 from model.data.sumo.vtypes import MAX_SPEED
 from model.scene import TIME_STEP
 
@@ -403,6 +403,7 @@ class RouteGeometry:
         covered = self.lane(lane_id)[1] - lane_pos
         index = route_index  # the route edge being driven (or last left, inside a junction)
         current = lane_id
+        nxt: str | None
         while covered < distance and len(pieces) < 64:
             if current.startswith(":"):
                 links = self.links(current)

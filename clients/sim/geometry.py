@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.data.sumo.simulate import _body_pose
+from model.data.sumo.simulate import body_pose
 
 
 def sumo_yaw(angle_deg: float) -> float:
@@ -30,7 +30,7 @@ def front_to_centre(
 
 class BodyTracker:
     """Centres and headings that follow each vehicle's front-bumper path, as the training
-    data does (``model.data.sumo.simulate._body_pose``).
+    data does (``model.data.sumo.simulate.body_pose``).
 
     SUMO's angle snaps to the next lane's direction as a car leaves a junction, so a centre
     from :func:`front_to_centre` would jump by metres there; the training scenes put the centre
@@ -68,7 +68,7 @@ class BodyTracker:
         front = np.asarray(path, np.float64)[None]
         valid = np.ones(front.shape[:2], bool)
         yaw = np.full(front.shape[:2], self._first_yaw[vehicle_id])
-        centre, heading = _body_pose(front, yaw, valid, np.array([length]))
+        centre, heading = body_pose(front, yaw, valid, np.array([length]))
         return float(centre[0, -1, 0]), float(centre[0, -1, 1]), float(heading[0, -1])
 
     def forget_except(self, keep: set[str]) -> None:

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from clients.sim.geometry import to_frame
 from model.scene import TIME_STEP, wrap_angle
@@ -85,10 +86,10 @@ class Collision:
 
 
 def classify_collision(
-    ego_xy: np.ndarray,
+    ego_xy: ArrayLike,
     ego_heading: float,
     ego_speed: float,
-    other_xy: np.ndarray,
+    other_xy: ArrayLike,
     other_heading: float,
 ) -> str:
     """``rear`` when the other car comes from behind the ego heading the same way, else

@@ -216,11 +216,11 @@ def _blocked_by(
     obs_h = np.concatenate(headings)
     obs_l, obs_w = np.concatenate(half_l), np.concatenate(half_w)
     ego_c, ego_h = ego_poses(path, checks, ego.length)  # (C, T, 2), (C, T)
-    hit = boxes_overlap(
+    hit = np.asarray(boxes_overlap(
         ego_c[:, None], ego_h[:, None],
         0.5 * ego.length + config.margin_long, 0.5 * ego.width + config.margin_lat,
         obs_c[None], obs_h[None], obs_l[None], obs_w[None],
-    ).any(axis=-1)  # fmt: skip  # (C, MK)
+    ).any(axis=-1))  # fmt: skip  # (C, MK)
     rows = np.concatenate(owner)
     blocked = np.zeros((checks.shape[0], len(relevant)), bool)
     for m in range(len(relevant)):

@@ -248,8 +248,8 @@ def plot_runs(root: Path, path: Path) -> Path:
                color=[colours.get(s["model"], "#555555") for s, _ in runs])  # fmt: skip
         ax.set_title(label, fontsize=10)
         ax.tick_params(axis="x", labelsize=8)
-    episodes = {len(e) for _, e in runs}
-    fig.suptitle(f"SUMO closed loop: {'/'.join(map(str, sorted(episodes)))} scenarios per run "
+    scenarios = {len(e) for _, e in runs}
+    fig.suptitle(f"SUMO closed loop: {'/'.join(map(str, sorted(scenarios)))} scenarios per run "
                  "(bars: mean ± standard error, or total)", fontsize=10)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)

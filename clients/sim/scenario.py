@@ -18,7 +18,7 @@ from types import ModuleType
 import numpy as np
 
 from model.data.sumo.networks import network_file, sumo_binary, sumo_home
-from model.data.sumo.simulate import SimulationRun, _quiet_stdout, _random_trips
+from model.data.sumo.simulate import SimulationRun, quiet_stdout, random_trips
 from model.data.sumo.vtypes import MAX_SPEED, vtype_additional
 from model.scene import TIME_STEP
 
@@ -111,7 +111,7 @@ class EgoRoute:
 def libsumo() -> ModuleType:
     # libsumo reads SUMO_HOME (its data files) from the process environment
     os.environ.setdefault("SUMO_HOME", str(sumo_home()))
-    with _quiet_stdout():
+    with quiet_stdout():
         import libsumo as module
     return module
 
@@ -130,7 +130,7 @@ def prepare_files(scenario: Scenario, data_dir: Path) -> tuple[Path, Path, Path]
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
             tmp_routes = Path(tmp) / "routes.rou.xml"
-            _random_trips(net.resolve(), tmp_routes, run, Path(tmp))
+            random_trips(net.resolve(), tmp_routes, run, Path(tmp))
             additional, _ = vtype_additional(scenario.demand_seed)
             (Path(tmp) / "types.add.xml").write_text(
                 additional.replace("</additional>", EGO_VTYPE + "</additional>")

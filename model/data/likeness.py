@@ -57,6 +57,7 @@ import math
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -340,6 +341,10 @@ def _history_counts(source: SourceSamples, group: str) -> np.ndarray:
     return source.history[GROUPS.index(group)]
 
 
+def _history_bins_of(source: SourceSamples, group: str) -> np.ndarray:
+    return history_bins(_history_counts(source, group))
+
+
 def _shares(counts: np.ndarray) -> list[float]:
     total = float(np.sum(counts))
     return [float(c) / total if total > 0 else math.nan for c in counts]
@@ -376,7 +381,7 @@ def likeness_report(sources: Sequence[SourceSamples], reference: str = REFERENCE
             history[g] = {
                 "agents": int(counts.sum()),
                 "bins": dict(zip(HISTORY_BIN_LABELS, _shares(history_bins(counts)), strict=True)),
-                "tv": dist(total_variation, s, lambda x, g=g: history_bins(_history_counts(x, g))),
+                "tv": dist(total_variation, s, partial(_history_bins_of, group=g)),
                 "counts": counts[1:].tolist(),  # history length 1..NUM_HISTORY
             }
         continuous: dict[str, dict[str, dict]] = {}
@@ -386,7 +391,9 @@ def likeness_report(sources: Sequence[SourceSamples], reference: str = REFERENCE
                 values = s.values(q.key, g)
                 continuous[q.key][g] = {
                     **_summary(values),
-                    "w1": dist(wasserstein1, s, lambda x, k=q.key, g=g: x.values(k, g)),
+                    "w1": dist(
+                        wasserstein1, s, partial(SourceSamples.values, quantity=q.key, group=g)
+                    ),
                 }
         out.append(
             {

@@ -113,7 +113,8 @@ def _draw_agent(
             )
         )
     if valid[now]:
-        ax.scatter(*xy[now], s=size, c=color, marker=marker, edgecolors="k", lw=0.5, zorder=4)
+        x, y = xy[now]
+        ax.scatter(x, y, s=size, c=color, marker=marker, edgecolors="k", lw=0.5, zorder=4)
 
 
 def _valid_runs(valid: np.ndarray, xy: np.ndarray) -> list[np.ndarray]:

@@ -198,5 +198,6 @@ def _atomic_savez(path: Path, **arrays: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
+        # allow_pickle: numpy's default, named so that mypy does not match **arrays to it
+        np.savez(f, allow_pickle=True, **arrays)
     tmp.replace(path)

@@ -28,7 +28,7 @@ import numpy as np
 from model.data.av2 import load_av2_scenario
 from model.data.commonroad import load_commonroad
 from model.data.store import Shard
-from model.data.sumo.build import BuildPlan, build_dataset, classic_plan
+from model.data.sumo.build import BuildPlan, Job, build_dataset, classic_plan
 from model.scene import CURRENT_STEP, NUM_STEPS, Scene
 from service.ui.scenes import AV2_ATTRIBUTION, SCENES_DIR, scene_document, write_document
 
@@ -78,7 +78,8 @@ def _commonroad() -> None:
 
 
 def _sumo() -> None:
-    tests = [j for j in classic_plan().jobs if j.split == "test" and j.run.network == "ingolstadt"]
+    sumo_jobs = [j for j in classic_plan().jobs if isinstance(j, Job)]
+    tests = [j for j in sumo_jobs if j.split == "test" and j.run.network == "ingolstadt"]
     job = max(tests, key=lambda j: (j.run.density, -j.run.seed))
     with tempfile.TemporaryDirectory(prefix="pop-ui-sumo-") as tmp:
         data_dir = Path(tmp)

@@ -18,22 +18,22 @@ from __future__ import annotations
 
 import asyncio
 import pathlib
-from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, FastAPI, File, Path, Query, Request, UploadFile
+from fastapi import APIRouter, FastAPI, File, Path, Query, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
 from model.metrics import agent_metrics
 from model.scene import ObjectType
-from service.core import PredictionCore
 from service.errors import RequestError
-from service.resample import T
+from service.http.deps import CoreDep, TenantDep
+from service.request.core import PredictionCore
+from service.request.resample import T
 from service.schemas import XY, ErrorResponse, MapIn, Mode, Point
-from service.tracks import StoredTrack
+from service.state.tracks import StoredTrack
 from service.ui.scenes import (
     SceneDocument,
     SceneInfo,
@@ -102,59 +102,65 @@ class SessionView(BaseModel):
     map: MapIn | None = Field(description="the lanes of map_id near the agents, when asked")
 
 
-def mount_ui(app: FastAPI, tenant_of: Callable[[Request], str]) -> None:
-    """Add the viewer to ``app``; ``tenant_of`` is the app's own tenant rule."""
-    core: PredictionCore = app.state.core
-    errors = (400, 401, 404, 413, 422, 429)
-    router = APIRouter(
-        tags=["viewer"], responses={status: {"model": ErrorResponse} for status in errors}
+ERRORS = (400, 401, 404, 413, 422, 429)
+router = APIRouter(
+    tags=["viewer"], responses={status: {"model": ErrorResponse} for status in ERRORS}
+)
+
+
+@router.get("/ui", include_in_schema=False)
+@router.get("/ui/", include_in_schema=False)
+async def page() -> FileResponse:
+    return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+
+@router.get("/ui/api/scenes")
+async def scenes() -> list[SceneInfo]:
+    # the first call reads every shipped file: off the event loop, like all file work here
+    return await asyncio.to_thread(list_scenes)
+
+
+@router.get("/ui/api/scenes/{scene_id}", response_model=SceneDocument)
+async def scene(scene_id: str) -> Response:
+    body = await asyncio.to_thread(shipped_document, scene_id)
+    return Response(body, media_type="application/json")
+
+
+@router.post("/ui/api/upload", response_model=SceneDocument)
+async def upload(
+    scenario: Annotated[UploadFile, File(description="scenario_<id>.parquet")],
+    map_file: Annotated[UploadFile, File(alias="map", description="log_map_archive_<id>.json")],
+) -> Response:
+    """An Argoverse 2 scenario as a scene document; nothing is kept on the server."""
+    doc = await asyncio.to_thread(
+        upload_document,
+        await scenario.read(),
+        scenario.filename or "scenario",
+        await map_file.read(),
+        map_file.filename or "map",
     )
+    return Response(doc.model_dump_json(exclude_none=True), media_type="application/json")
 
-    @router.get("/ui", include_in_schema=False)
-    @router.get("/ui/", include_in_schema=False)
-    async def page() -> FileResponse:
-        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
-    @router.get("/ui/api/scenes")
-    async def scenes() -> list[SceneInfo]:
-        # the first call reads every shipped file: off the event loop, like all file work here
-        return await asyncio.to_thread(list_scenes)
+@router.post("/ui/api/score")
+async def score(body: ScoreRequest) -> ScoreResponse:
+    return _score(body)
 
-    @router.get("/ui/api/scenes/{scene_id}", response_model=SceneDocument)
-    async def scene(scene_id: str) -> Response:
-        body = await asyncio.to_thread(shipped_document, scene_id)
-        return Response(body, media_type="application/json")
 
-    @router.post("/ui/api/upload", response_model=SceneDocument)
-    async def upload(
-        scenario: Annotated[UploadFile, File(description="scenario_<id>.parquet")],
-        map_file: Annotated[UploadFile, File(alias="map", description="log_map_archive_<id>.json")],
-    ) -> Response:
-        """An Argoverse 2 scenario as a scene document; nothing is kept on the server."""
-        doc = await asyncio.to_thread(
-            upload_document,
-            await scenario.read(),
-            scenario.filename or "scenario",
-            await map_file.read(),
-            map_file.filename or "map",
-        )
-        return Response(doc.model_dump_json(exclude_none=True), media_type="application/json")
+@router.get("/ui/api/sessions/{session_id}")
+async def session(
+    session_id: Annotated[str, Path(min_length=1, max_length=128)],
+    core: CoreDep,
+    tenant: TenantDep,
+    map_id: Annotated[str | None, Query(min_length=1, max_length=128)] = None,
+) -> SessionView:
+    """A session's cached tracks and newest predictions (read only: no TTL refresh)."""
+    tracks = await core.store.session(tenant, session_id)
+    return _session_view(core, tenant, session_id, tracks, map_id)
 
-    @router.post("/ui/api/score")
-    async def score(body: ScoreRequest) -> ScoreResponse:
-        return _score(body)
 
-    @router.get("/ui/api/sessions/{session_id}")
-    async def session(
-        session_id: Annotated[str, Path(min_length=1, max_length=128)],
-        request: Request,
-        map_id: Annotated[str | None, Query(min_length=1, max_length=128)] = None,
-    ) -> SessionView:
-        """A session's cached tracks and newest predictions (read only: no TTL refresh)."""
-        tenant = tenant_of(request)
-        tracks = await core.store.session(tenant, session_id)
-        return _session_view(core, tenant, session_id, tracks, map_id)
-
+def mount_ui(app: FastAPI) -> None:
+    """Add the viewer's routes and static files to the HTTP app."""
     app.include_router(router)
     app.mount("/ui/static", StaticFiles(directory=STATIC_DIR), name="ui-static")
 

@@ -85,7 +85,7 @@ def scene_document(scene: Scene, scene_id: str, title: str, attribution: str) ->
         category = TrackCategory(int(a.category[i]))
         history = [
             Point(
-                t=_time(s),
+                t=_time(int(s)),
                 x=_round(a.position[i, s, 0]),
                 y=_round(a.position[i, s, 1]),
                 heading=_round(a.heading[i, s], ANGLE_DECIMALS),

@@ -16,8 +16,10 @@ import os
 import shutil
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -98,7 +100,7 @@ def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
     # 8 minutes each (100 s of warm-up): dense traffic gives enough egos in that time
     urban = dict(lateral_resolution_m=0.8, stop_share=0.08, duration_s=480.0)
     for seed in range(18):
-        density = (45, 60, 75, 90)[seed % 4]
+        density: float = (45, 60, 75, 90)[seed % 4]
         walkers = (20, 30, 40)[seed % 3]
         run(
             "train",
@@ -194,6 +196,7 @@ def classic_plan() -> BuildPlan:
     cars only on lane centres. train = Berlin + generated networks, val = held-out seeds of
     those, test = Braunschweig and Ingolstadt, cities that training never sees."""
     jobs: list[Job] = []
+    density: float
     # train: real Berlin streets at four demand levels (the highest congests), the A10
     # motorway, and 60 generated networks (grid, spider, random), each with its own demand
     for seed in range(10):
@@ -277,8 +280,13 @@ def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
     )
 
 
-PLANS = {"full": full_plan, "classic": classic_plan, "tiny": tiny_plan,
-         "tiny-classic": tiny_classic_plan}  # fmt: skip
+# each takes its own optional arguments (full_plan: the NGSIM folder)
+PLANS: dict[str, Callable[..., BuildPlan]] = {
+    "full": full_plan,
+    "classic": classic_plan,
+    "tiny": tiny_plan,
+    "tiny-classic": tiny_classic_plan,
+}
 
 
 def build_dataset(
@@ -345,6 +353,7 @@ def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
     t_sim = time.time() - t0
     rng = np.random.default_rng([job.run.seed, _stable_hash(job.run.name)])
     city = network_city(job.run.network)
+    config: ObserverConfig | WindowConfig
     if job.observed:
         sensor = replace(plan.observer.sensor, range_m=round(float(rng.uniform(*SENSOR_RANGE_M))))
         config = replace(plan.observer, sensor=sensor, max_windows=job.max_windows)
@@ -411,7 +420,7 @@ def _write_manifests(data_dir: Path, plan: BuildPlan, elapsed_s: float) -> dict[
         jobs = [j for j in plan.jobs if j.split == split]
         if not jobs:
             continue
-        shards = []
+        shards: list[dict[str, Any]] = []
         for job in jobs:
             path = data_dir / split / job.shard_name
             shard = Shard(path, data_dir / "networks")

@@ -391,4 +391,4 @@ def _clear_of_lanes(
     j = np.floor((py - lo[1]) / cell).astype(np.int64)
     outside = (i < 0) | (j < 0) | (i >= shape[0]) | (j >= shape[1])
     hit = np.where(outside, False, near[np.clip(i, 0, shape[0] - 1), np.clip(j, 0, shape[1] - 1)])
-    return ~hit.any(axis=1)
+    return ~np.asarray(hit.any(axis=1))

@@ -97,7 +97,7 @@ def simulate(run: SimulationRun, work_dir: Path, network_dir: Path) -> Tracks:
     types_file = work_dir / "types.add.xml"
     types_file.write_text(additional)
     routes = work_dir / "routes.rou.xml"
-    _random_trips(net, routes, run, work_dir)
+    random_trips(net, routes, run, work_dir)
     route_files = [routes]
     if run.stop_share > 0:
         _add_kerb_stops(net, routes, run)
@@ -114,7 +114,10 @@ def simulate(run: SimulationRun, work_dir: Path, network_dir: Path) -> Tracks:
     return tracks
 
 
-def _random_trips(net: Path, routes: Path, run: SimulationRun, work_dir: Path) -> None:
+def random_trips(net: Path, routes: Path, run: SimulationRun, work_dir: Path) -> None:
+    """Write ``routes``: randomTrips' passenger-car demand of ``run`` on ``net`` (its density,
+    seed and trip attributes), validated into routes; scratch files go to ``work_dir``.
+    The generator and the closed-loop scenarios (``clients/sim``) share it."""
     _run_random_trips(
         net, work_dir / "trips.xml", routes, run.density, run, work_dir, "randomTrips",
         "--fringe-factor", "5", "--min-distance", "200", "--seed", str(run.seed), "--validate",
@@ -218,7 +221,7 @@ def _run_libsumo(
 ) -> None:
     # libsumo looks for SUMO_HOME (for its data files) in the process environment
     os.environ.setdefault("SUMO_HOME", str(sumo_home()))
-    with _quiet_stdout():
+    with quiet_stdout():
         import libsumo
 
     args = [
@@ -249,9 +252,11 @@ def _run_libsumo(
 
 
 @contextlib.contextmanager
-def _quiet_stdout():
-    """libsumo warns on import that its bundled arrow differs from pyarrow's; reading and
-    writing parquet in the same process works (checked by the generator's tests)."""
+def quiet_stdout():
+    """Silence the process's stdout (file descriptor 1, so C code too) for the block: wrap
+    ``import libsumo`` in it. libsumo warns on import that its bundled arrow differs from
+    pyarrow's; reading and writing parquet in the same process works (checked by the
+    generator's tests)."""
     fd = sys.stdout.fileno()
     saved = os.dup(fd)
     try:
@@ -304,11 +309,11 @@ def _read_tracks(fcd: Path, collisions: Path, vtypes: dict, run: SimulationRun) 
     sumo_yaw[vehicle, frame] = yaw
     speed[vehicle, frame] = table["vehicle_speed"].to_numpy()
     valid[vehicle, frame] = True
-    position, heading = _body_pose(front, sumo_yaw, valid, length)
+    position, heading = body_pose(front, sumo_yaw, valid, length)
 
     tainted = np.zeros_like(valid)
     num_teleports = _taint_gaps_and_jumps(position, valid, tainted)
-    num_collisions = _taint_collisions(collisions, {v: i for i, v in enumerate(vehicle_ids)},
+    num_collisions = taint_collisions(collisions, {v: i for i, v in enumerate(vehicle_ids)},
                                        tainted)  # fmt: skip
     return Tracks(vehicle_ids, object_type, length, width, position, heading, speed, valid,
                   tainted, num_collisions, num_teleports)  # fmt: skip
@@ -364,10 +369,14 @@ def with_parked_cars(tracks: Tracks, kerbs: list[np.ndarray], run: SimulationRun
     )
 
 
-def _body_pose(
+def body_pose(
     front: np.ndarray, sumo_yaw: np.ndarray, valid: np.ndarray, length: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Centres and headings from front-bumper paths, one unbroken segment at a time."""
+    """Centres and headings from front-bumper paths, one unbroken segment at a time.
+
+    SUMO reports a vehicle's front bumper and an angle that snaps; this gives the body centre
+    half a length back along the driven path and the heading of that chord, as the dataset
+    stores them (and the closed-loop client, ``clients/sim/geometry.py``, reads them)."""
     position = np.zeros(front.shape, np.float32)
     heading = np.zeros(valid.shape, np.float32)
     for v in range(valid.shape[0]):
@@ -415,7 +424,9 @@ def _taint_gaps_and_jumps(position: np.ndarray, valid: np.ndarray, tainted: np.n
     return gaps
 
 
-def _taint_collisions(collisions: Path, index: dict[str, int], tainted: np.ndarray) -> int:
+def taint_collisions(collisions: Path, index: dict[str, int], tainted: np.ndarray) -> int:
+    """Taint collider and victim of every collision in SUMO's XML report, from the step
+    before it for ``COLLISION_TAINT_FRAMES``; returns the number of collisions."""
     if not collisions.exists() or collisions.stat().st_size == 0:
         return 0
     count = 0

@@ -1,0 +1,31 @@
+"""FastAPI dependencies of the routes: the parts of the service they use, and the caller's
+tenant. ``create_app`` keeps the :class:`~service.assembly.Service` on its own ``app.state``;
+routes never reach for it any other way."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from service.assembly import Service
+from service.ops.auth import DEFAULT_TENANT
+from service.request.core import PredictionCore
+
+
+def service_of(request: Request) -> Service:
+    return request.app.state.service
+
+
+def core_of(request: Request) -> PredictionCore:
+    return request.app.state.service.core
+
+
+def tenant_of(request: Request) -> str:
+    # TenantGate resolved it (from the API key, else POP_TENANT_HEADER: service/ops/auth.py)
+    return getattr(request.state, "tenant", DEFAULT_TENANT)
+
+
+ServiceDep = Annotated[Service, Depends(service_of)]
+CoreDep = Annotated[PredictionCore, Depends(core_of)]
+TenantDep = Annotated[str, Depends(tenant_of)]

@@ -1,0 +1,122 @@
+"""ASGI middleware of the HTTP app, outermost first: request metrics, the tenant gate (keys,
+tenant, per-tenant limits: :mod:`service.ops.auth`, :mod:`service.ops.limits`), the body
+limit. Each refuses before any body is read."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.errors import ServiceError
+from service.http.errors import BodyTooLarge, send_error
+from service.ops.auth import Tenants
+from service.ops.limits import TenantLimits
+from service.ops.metrics import Metrics
+
+# paths that need neither a key nor a tenant, and take nothing of a tenant's limits
+OPEN_PATHS = frozenset(
+    {"/livez", "/readyz", "/metrics", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
+)
+OPEN_PREFIXES = ("/ui/static/",)
+OPEN_PAGES = frozenset({"/ui", "/ui/"})  # the viewer's page; its API (/ui/api/...) is not open
+
+
+def is_open_path(path: str) -> bool:
+    return path in OPEN_PATHS or path in OPEN_PAGES or path.startswith(OPEN_PREFIXES)
+
+
+class TenantGate:
+    """The caller's tenant into ``scope["state"]["tenant"]``, or 401 / 429 / 422 before the
+    route runs and before its body is read."""
+
+    def __init__(
+        self, app: ASGIApp, tenants: Tenants, limits: TenantLimits, metrics: Metrics | None = None
+    ) -> None:
+        self.app = app
+        self.tenants = tenants
+        self.limits = limits
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or is_open_path(scope["path"]):
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        try:
+            tenant = self.tenants.resolve(headers, "headers")
+            self.limits.take_request(tenant)
+        except ServiceError as e:
+            if self.metrics is not None:
+                self.metrics.refused.labels("http", e.code).inc()
+            await send_error(send, e)
+            return
+        scope.setdefault("state", {})["tenant"] = tenant
+        await self.app(scope, receive, send)
+
+
+class BodyLimit:
+    """413 before a too large body is parsed: at the first read when ``Content-Length`` is
+    over the limit, else as soon as the bytes received pass it, so a missing or lying
+    ``Content-Length`` cannot slip past. The error is raised inside the route's body read,
+    so it is rendered (and counted) like every other error of that route."""
+
+    def __init__(self, app: ASGIApp, limit_for: Callable[[Scope], int]) -> None:
+        self.app = app
+        self.limit_for = limit_for
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.limit_for(scope)
+        length = dict(scope["headers"]).get(b"content-length", b"")
+        declared = int(length) if length.isdigit() else 0
+        received = 0
+
+        async def counted() -> Message:
+            nonlocal received
+            if declared > limit:
+                # an HTTPException, so FastAPI's body reader re-raises it to our handler
+                raise BodyTooLarge(limit)
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > limit:
+                raise BodyTooLarge(limit)
+            return message
+
+        await self.app(scope, counted, send)
+
+
+class RequestMetrics:
+    """Counts and times every request by route template, model and status."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500
+
+        async def recorded(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recorded)
+        finally:
+            route = scope.get("route")
+            labels = (
+                getattr(route, "path", "unmatched"),
+                scope.get("state", {}).get("model", "none"),
+                str(status),
+            )
+            self.metrics.requests.labels(*labels).inc()
+            self.metrics.latency.labels(*labels).observe(time.perf_counter() - started)

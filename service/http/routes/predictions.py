@@ -1,0 +1,42 @@
+"""``POST /v1/predict`` and ``POST /v1/compare``. Both read their body raw
+(:mod:`service.request.parse`) and answer from the core's arrays
+(:mod:`service.request.results`)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.responses import Response
+
+from service.http.deps import CoreDep, TenantDep
+from service.http.openapi import ERRORS, json_body
+from service.request.parse import parse_json
+from service.schemas import CompareResponse, PredictResponse
+
+router = APIRouter()
+
+
+@router.post(
+    "/v1/predict",
+    response_model=PredictResponse,
+    responses=ERRORS,
+    openapi_extra=json_body("PredictRequest"),
+)
+async def predict(request: Request, core: CoreDep, tenant: TenantDep) -> Response:
+    """Multimodal trajectories for the agents with ``predict: true``."""
+    result = await core.predict(parse_json(await request.body()), tenant)
+    request.state.model = result.model  # the model label of the request metrics
+    return Response(result.json(), media_type="application/json")
+
+
+@router.post(
+    "/v1/compare",
+    response_model=CompareResponse,
+    responses=ERRORS,
+    openapi_extra=json_body("PredictRequest"),
+)
+async def compare(request: Request, core: CoreDep, tenant: TenantDep) -> Response:
+    """Both models on the same input, and per agent the distance between their most
+    likely trajectories (``model`` is ignored)."""
+    request.state.model = "compare"
+    result = await core.compare(parse_json(await request.body()), tenant)
+    return Response(result.json(), media_type="application/json")

@@ -1,0 +1,1 @@
+"""The models behind the service: registry (load, warm up), the predictor seam, micro-batching."""

@@ -1,0 +1,1 @@
+"""Operations: settings, API keys and tenants, per-tenant limits, Prometheus metrics."""

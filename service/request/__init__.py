@@ -1,0 +1,1 @@
+"""The request path of both transports: parse, core, resample, results, A/B routing, scoring."""

@@ -1,0 +1,257 @@
+"""A predict request as the core reads it: each agent's points as one array, not 50 objects.
+
+Both transports hand the core a :class:`ParsedRequest`. HTTP parses its body with orjson and
+gRPC turns its message into the same plain JSON-like value; :func:`parse_body` then reads that
+value. The public schema is still :class:`service.schemas.PredictRequest`, and pydantic stays
+the judge of it. :func:`parse_body` first tries a columnar reader that takes only the plain
+shape: the exact key sets, ``int``/``float`` numbers (never ``bool``), known strings, every
+number within its schema bounds. That is a subset of what the schema accepts, and on it the
+result is the one the schema gives. Anything else goes to ``PredictRequest.model_validate``,
+which either accepts it (lax forms such as ``"1.5"``) or names the bad field. So a client's
+error messages come from one place, and the usual request never builds ~1,600 point objects
+(docs/performance.md: that parse was 4–6 ms of a standard request; this one takes ~1 ms).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from itertools import chain
+from operator import itemgetter
+from typing import Any
+
+import numpy as np
+import orjson
+from pydantic import ValidationError
+
+from model.scene import ObjectType
+from service.errors import from_pydantic
+from service.ops.settings import ROUTES
+from service.request.resample import NUM_COLUMNS
+from service.schemas import (
+    MAX_COORD_M,
+    MAX_HEADING,
+    MAX_SPEED_MPS,
+    MAX_TIME_S,
+    AgentIn,
+    MapIn,
+    Point,
+    PredictRequest,
+    type_name,
+)
+
+REQUEST_KEYS = frozenset(PredictRequest.model_fields)
+AGENT_KEYS = frozenset(AgentIn.model_fields)
+POINT_KEYS = frozenset(Point.model_fields)
+ALL_COLUMNS = itemgetter("t", "x", "y", "heading", "vx", "vy")
+AGENT_TYPES = {type_name(t): int(t) for t in ObjectType}
+NUMBER_TYPES = (int, float)
+PLAIN_VALUE_TYPES = {int, float, type(None)}  # bool is not among them
+# per column of a track (t, x, y, heading, vx, vy): the schema's bound on |value|
+COLUMN_BOUNDS = np.array([MAX_TIME_S, MAX_COORD_M, MAX_COORD_M, MAX_HEADING] + [MAX_SPEED_MPS] * 2)
+DEFAULT_NUM_MODES = PredictRequest.model_fields["num_modes"].default
+
+
+@dataclass
+class ParsedAgent:
+    id: str
+    object_type: int  # model.scene.ObjectType
+    predict: bool
+    points: np.ndarray  # (n, 6) t, x, y, heading, vx, vy as sent; NaN where not given
+
+
+@dataclass
+class ParsedRequest:
+    agents: list[ParsedAgent]
+    model: str | None = None
+    session_id: str | None = None
+    timestamp: float | None = None
+    map: MapIn | None = None
+    map_id: str | None = None
+    num_modes: int = DEFAULT_NUM_MODES
+
+
+def parse_json(body: bytes) -> ParsedRequest:
+    """An HTTP body → the parsed request; raises :class:`service.errors.RequestError` naming
+    the field (or ``MalformedRequest`` for what is not JSON), as the schema words it."""
+    try:
+        value = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        # not JSON, or JSON that only pydantic's parser reads (NaN, 1e400): it words the error
+        return _judged(lambda: PredictRequest.model_validate_json(body))
+    return parse_body(value)
+
+
+def parse_body(body: Any) -> ParsedRequest:
+    """A decoded JSON value → the parsed request; raises as :func:`parse_json` does."""
+    parsed = parse_plain(body)
+    if parsed is not None:
+        return parsed
+    return _judged(lambda: PredictRequest.model_validate(body))
+
+
+def _judged(validate: Callable[[], PredictRequest]) -> ParsedRequest:
+    try:
+        return from_schema(validate())
+    except ValidationError as e:
+        raise from_pydantic(e.errors()) from e
+
+
+def from_schema(request: PredictRequest) -> ParsedRequest:
+    """A validated schema object → the parsed request."""
+    return ParsedRequest(
+        agents=[
+            ParsedAgent(
+                id=a.id,
+                object_type=AGENT_TYPES[a.type],
+                predict=a.predict,
+                points=_points(a.history),
+            )
+            for a in request.agents
+        ],
+        model=request.model,
+        session_id=request.session_id,
+        timestamp=request.timestamp,
+        map=request.map,
+        map_id=request.map_id,
+        num_modes=request.num_modes,
+    )
+
+
+class _NotPlain(Exception):
+    """The body is not of the plain shape: the schema decides."""
+
+
+def parse_plain(body: Any, rows: list[list[tuple]] | None = None) -> ParsedRequest | None:
+    """The columnar reader: the parsed request when ``body`` has the plain shape, else None.
+
+    ``rows``: each agent's points as ``(t, x, y, heading, vx, vy)`` tuples, None where not
+    given, from a transport that holds points in its own form (gRPC); the agents of ``body``
+    then carry no history."""
+    try:
+        return _plain(body, rows)
+    # whatever the plain reader trips on, the schema judges (and words the error)
+    except (_NotPlain, KeyError, TypeError, ValueError, OverflowError):
+        return None
+
+
+def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
+    if type(body) is not dict or not body.keys() <= REQUEST_KEYS:
+        raise _NotPlain
+    model = body.get("model")
+    if model is not None and (type(model) is not str or model not in ROUTES):
+        raise _NotPlain
+    session_id = _optional_str(body.get("session_id"), 128)
+    map_id = _optional_str(body.get("map_id"), 128)
+    timestamp = body.get("timestamp")
+    if timestamp is not None:
+        timestamp = _number(timestamp, MAX_TIME_S)
+    num_modes = body.get("num_modes", DEFAULT_NUM_MODES)
+    if type(num_modes) is not int or not 1 <= num_modes <= 6:
+        raise _NotPlain
+    raw_map = body.get("map")
+    map_in = None
+    if raw_map is not None:
+        try:
+            map_in = MapIn.model_validate(raw_map)
+        except ValidationError as e:
+            raise _NotPlain from e
+    agents = body["agents"]
+    if type(agents) is not list or not agents:
+        raise _NotPlain
+    heads = [_agent(a) for a in agents]
+    if rows is None:
+        rows = [_rows(a.get("history", [])) for a in agents]
+    elif len(rows) != len(agents) or any("history" in a for a in agents):
+        raise _NotPlain
+    points = np.split(_check(rows), np.cumsum([len(r) for r in rows[:-1]]))
+    return ParsedRequest(
+        agents=[
+            ParsedAgent(agent_id, object_type, predict, p)
+            for (agent_id, object_type, predict), p in zip(heads, points, strict=True)
+        ],
+        model=model,
+        session_id=session_id,
+        timestamp=timestamp,
+        map=map_in,
+        map_id=map_id,
+        num_modes=num_modes,
+    )
+
+
+def _agent(a: Any) -> tuple[str, int, bool]:
+    if type(a) is not dict or not a.keys() <= AGENT_KEYS:
+        raise _NotPlain
+    agent_id = a["id"]
+    if type(agent_id) is not str or not 1 <= len(agent_id) <= 64:
+        raise _NotPlain
+    predict = a.get("predict", True)
+    if type(predict) is not bool:
+        raise _NotPlain
+    return agent_id, AGENT_TYPES[a["type"]], predict
+
+
+def _rows(history: Any) -> list[tuple]:
+    """A history's points as (t, x, y, heading, vx, vy) tuples, None where not given."""
+    if type(history) is not list:
+        raise _NotPlain
+    if not all(map(POINT_KEYS.issuperset, history)):
+        raise _NotPlain  # an unknown key (a point that is no dict fails on the reads below)
+    try:
+        return list(map(ALL_COLUMNS, history))  # in C; the usual case sends every field
+    except KeyError:
+        return [
+            (p["t"], p["x"], p["y"], p.get("heading"), p.get("vx"), p.get("vy")) for p in history
+        ]
+
+
+def _check(rows: list[list[tuple]]) -> np.ndarray:
+    """Every agent's rows as one (n, 6) array, checked as the schema checks each point, in
+    a few passes over all points at once (per point, nothing runs in Python bytecode)."""
+    flat = list(chain.from_iterable(chain.from_iterable(rows)))
+    if not set(map(type, flat)) <= PLAIN_VALUE_TYPES:
+        raise _NotPlain
+    points = np.array(flat, np.float64).reshape(-1, NUM_COLUMNS)  # None → NaN
+    missing = np.isnan(points)
+    if missing[:, :3].any() or int(missing.sum()) != flat.count(None):
+        raise _NotPlain  # t, x or y missing, or a real NaN (the schema forbids NaN)
+    if (np.abs(np.where(missing, 0.0, points)) > COLUMN_BOUNDS).any():
+        raise _NotPlain  # out of bounds, or infinite
+    return points
+
+
+def _optional_str(value: Any, max_length: int) -> str | None:
+    if value is None:
+        return None
+    if type(value) is not str or not 1 <= len(value) <= max_length:
+        raise _NotPlain
+    return value
+
+
+def _number(value: Any, bound: float) -> float:
+    if type(value) not in NUMBER_TYPES:
+        raise _NotPlain
+    value = float(value)
+    if not math.isfinite(value) or abs(value) > bound:
+        raise _NotPlain
+    return value
+
+
+def _points(history: list[Point]) -> np.ndarray:
+    """Schema points → an (n, 6) track, NaN where heading or velocity was not given."""
+    nan = float("nan")
+    return np.array(
+        [
+            [
+                p.t,
+                p.x,
+                p.y,
+                nan if p.heading is None else p.heading,
+                nan if p.vx is None else p.vx,
+                nan if p.vy is None else p.vy,
+            ]
+            for p in history
+        ],
+        np.float64,
+    ).reshape(-1, NUM_COLUMNS)

@@ -1,0 +1,1 @@
+"""The gRPC transport: server, tenant gate, servicer, message conversion, status codes."""

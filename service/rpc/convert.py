@@ -1,0 +1,268 @@
+"""gRPC messages (``proto/pop/v1/prediction.proto``) to and from the service's values.
+
+Messages become the plain values of the HTTP bodies and are read by the same parser
+(:mod:`service.request.parse`: the schemas of :mod:`service.schemas` judge), so both
+transports accept, reject and answer alike. Answers are packed from the core's arrays
+(:mod:`service.request.results`) without per-point objects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from google.protobuf import struct_pb2
+from pop.v1 import prediction_pb2 as pb
+from pydantic import ValidationError
+
+from service.errors import FieldError, NotFound, RequestError, ServiceError, from_pydantic
+from service.ops.settings import ROUTES
+from service.request.parse import ParsedRequest, parse_body, parse_plain
+from service.request.results import AgentModes, CompareResult, PredictResult
+from service.rpc.status import status_code
+from service.schemas import ABReport, MapIn, MapInfo, ModelsResponse, Skipped
+
+# -- messages → schemas ------------------------------------------------------------------
+
+
+def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedRequest:
+    """A ``PredictRequest`` message, parsed and validated as an HTTP body is; field paths
+    in errors start with ``prefix`` (``"request."`` inside a stream frame)."""
+    if message.HasField("model") and message.model not in ROUTES:
+        raise NotFound.at(f"{prefix}model", f"unknown model {message.model!r}: use one of {ROUTES}")
+    errors: list[FieldError] = []
+    body: dict[str, Any] = {"agents": [_agent(a) for a in message.agents]}
+    for name in ("model", "session_id", "timestamp", "num_modes"):
+        if message.HasField(name):
+            body[name] = getattr(message, name)
+    source = message.WhichOneof("map_source")
+    if source == "map":
+        body["map"] = _map(message.map, f"{prefix}map.", errors)
+    elif source == "map_id":
+        body["map_id"] = message.map_id
+    if errors:
+        raise RequestError(errors)
+    # the points go to the columnar reader as tuples, never as one dict each
+    parsed = parse_plain(body, [_rows(a.history) for a in message.agents])
+    if parsed is not None:
+        return parsed
+    for agent, a in zip(body["agents"], message.agents, strict=True):
+        agent["history"] = [_point(p) for p in a.history]  # for the schema to judge
+    try:
+        return parse_body(body)
+    except RequestError as e:
+        raise with_prefix(e, prefix) from e
+
+
+def map_in(message: pb.Map) -> MapIn:
+    errors: list[FieldError] = []
+    body = _map(message, "map.", errors)
+    if errors:
+        raise RequestError(errors)
+    try:
+        return MapIn.model_validate(body)
+    except ValidationError as e:
+        raise with_prefix(from_pydantic(e.errors()), "map.") from e
+
+
+def _agent(a: pb.Agent) -> dict[str, Any]:
+    agent: dict[str, Any] = {"id": a.id, "type": a.type}
+    if a.HasField("predict"):
+        agent["predict"] = a.predict
+    return agent
+
+
+def _rows(history: Sequence[pb.Point]) -> list[tuple]:
+    return [
+        (
+            p.t,
+            p.x,
+            p.y,
+            p.heading if p.HasField("heading") else None,
+            p.vx if p.HasField("vx") else None,
+            p.vy if p.HasField("vy") else None,
+        )
+        for p in history
+    ]
+
+
+def _point(p: pb.Point) -> dict[str, float]:
+    point = {"t": p.t, "x": p.x, "y": p.y}
+    for name in ("heading", "vx", "vy"):
+        if p.HasField(name):
+            point[name] = getattr(p, name)
+    return point
+
+
+def _map(m: pb.Map, prefix: str, errors: list[FieldError]) -> dict[str, Any]:
+    lanes = []
+    for i, lane in enumerate(m.lanes):
+        where = f"{prefix}lanes[{i}]"
+        body: dict[str, Any] = {
+            "id": lane.id,
+            "centerline": _pairs(lane.centerline, f"{where}.centerline", errors),
+            "is_intersection": lane.is_intersection,
+            "successors": list(lane.successors),
+            "predecessors": list(lane.predecessors),
+        }
+        for name in ("left_boundary", "right_boundary"):
+            values = getattr(lane, name)
+            if values:  # empty = unknown, as an absent boundary in JSON
+                body[name] = _pairs(values, f"{where}.{name}", errors)
+        if lane.HasField("type"):
+            body["type"] = lane.type
+        lanes.append(body)
+    return {"lanes": lanes}
+
+
+def _pairs(values: Sequence[float], where: str, errors: list[FieldError]) -> list[list[float]]:
+    if len(values) % 2:
+        errors.append(FieldError(where, f"{len(values)} values: coordinates are x, y pairs"))
+        return []
+    return [[values[i], values[i + 1]] for i in range(0, len(values), 2)]
+
+
+def with_prefix(error: ServiceError, prefix: str) -> ServiceError:
+    """``error`` with every field path under ``prefix`` (``"request."`` in a stream frame)."""
+    if not prefix:
+        return error
+    return type(error)([FieldError(f"{prefix}{f.field}", f.message) for f in error.errors])
+
+
+# -- schemas → messages --------------------------------------------------------------------
+
+
+def _present(**fields: Any) -> dict[str, Any]:
+    """Keyword arguments without the None ones (proto3 optional fields stay unset)."""
+    return {k: v for k, v in fields.items() if v is not None}
+
+
+def _predictions(modes: AgentModes) -> list[pb.AgentPrediction]:
+    # packed x0, y0, x1, y1, … per mode, straight from the array (no per-point objects)
+    trajectories = modes.trajectories.reshape(*modes.trajectories.shape[:2], -1).tolist()
+    probabilities = modes.probabilities.tolist()
+    return [
+        pb.AgentPrediction(
+            agent_id=agent_id,
+            history_steps=steps,
+            modes=[
+                pb.Mode(probability=p, trajectory=t)
+                for p, t in zip(probabilities[k], trajectories[k], strict=True)
+            ],
+            **_present(assumed_type=assumed),
+        )
+        for k, (agent_id, steps, assumed) in enumerate(
+            zip(modes.agent_ids, modes.history_steps, modes.assumed_types, strict=True)
+        )
+    ]
+
+
+def _skipped(skipped: list[Skipped]) -> list[pb.Skipped]:
+    return [pb.Skipped(agent_id=s.agent_id, reason=s.reason) for s in skipped]
+
+
+def predict_response(r: PredictResult) -> pb.PredictResponse:
+    return pb.PredictResponse(
+        model=r.model,
+        model_version=r.model_version,
+        time_step=r.time_step,
+        predictions=_predictions(r.predictions),
+        skipped=_skipped(r.skipped),
+        cache=r.cache,
+        **_present(session_id=r.session_id, timestamp=r.timestamp),
+    )
+
+
+def compare_response(r: CompareResult) -> pb.CompareResponse:
+    return pb.CompareResponse(
+        time_step=r.time_step,
+        results={
+            name: pb.ModelPredictions(
+                model=m.model,
+                model_version=m.model_version,
+                predictions=_predictions(m.predictions),
+            )
+            for name, m in r.results.items()
+        },
+        distances=[
+            pb.AgentDistance(
+                agent_id=d.agent_id,
+                mean_distance_m=d.mean_distance_m,
+                final_distance_m=d.final_distance_m,
+            )
+            for d in r.distances
+        ],
+        skipped=_skipped(r.skipped),
+        cache=r.cache,
+        **_present(session_id=r.session_id, timestamp=r.timestamp),
+    )
+
+
+def models_response(r: ModelsResponse) -> pb.ListModelsResponse:
+    models = []
+    for m in r.models:
+        metrics = struct_pb2.Struct()
+        metrics.update(m.manifest_metrics)
+        models.append(
+            pb.ModelInfo(
+                name=m.name,
+                ready=m.ready,
+                path=m.path,
+                manifest_metrics=metrics,
+                **_present(
+                    version=m.version,
+                    error=m.error,
+                    modes=m.modes,
+                    warmup_ms=m.warmup_ms,
+                    stage=m.stage,
+                ),
+            )
+        )
+    return pb.ListModelsResponse(
+        default_model=r.default_model, ab_weights=dict(r.ab_weights), models=models
+    )
+
+
+def map_info(info: MapInfo) -> pb.MapInfo:
+    bounds = None
+    if info.bounds is not None:
+        min_x, min_y, max_x, max_y = info.bounds
+        bounds = pb.MapBounds(min_x=min_x, min_y=min_y, max_x=max_x, max_y=max_y)
+    return pb.MapInfo(map_id=info.map_id, lanes=info.lanes, points=info.points, bounds=bounds)
+
+
+def ab_report(r: ABReport) -> pb.ABReport:
+    return pb.ABReport(
+        weights=dict(r.weights),
+        arms=[
+            pb.ArmReport(
+                model=a.model,
+                weight=a.weight,
+                requests=a.requests,
+                scored_predictions=a.scored_predictions,
+                pending_predictions=a.pending_predictions,
+                unscorable_predictions=a.unscorable_predictions,
+                latency_ms=pb.LatencyMs(
+                    **_present(p50=a.latency_ms.p50, p90=a.latency_ms.p90, p99=a.latency_ms.p99)
+                ),
+                **_present(
+                    model_version=a.model_version,
+                    mean_min_ade=a.mean_min_ade,
+                    mean_min_fde=a.mean_min_fde,
+                    mean_top_ade=a.mean_top_ade,
+                    mean_top_fde=a.mean_top_fde,
+                ),
+            )
+            for a in r.arms
+        ],
+        scope=r.scope,
+    )
+
+
+def frame_error(e: ServiceError) -> pb.FrameError:
+    return pb.FrameError(
+        code=status_code(e).name,
+        message=str(e),
+        field=e.errors[0].field if e.errors else "",
+        details=[pb.FieldError(field=f.field, message=f.message) for f in e.errors],
+    )

@@ -1,0 +1,73 @@
+"""The gRPC server of one process: the prediction service behind the tenant gate, the
+standard health service (NOT_SERVING until every model is ready) and server reflection."""
+
+from __future__ import annotations
+
+import asyncio
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+from pop.v1 import prediction_pb2 as pb
+from pop.v1 import prediction_pb2_grpc as pb_grpc
+
+from service.assembly import Service
+from service.rpc.gate import GrpcTenantGate
+from service.rpc.servicer import PredictionServicer
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PredictionService"].full_name
+HEALTH_POLL_S = 0.05
+
+
+class GrpcServer:
+    def __init__(self, service: Service, host: str, port: int) -> None:
+        settings = service.settings
+        self.registry = service.registry
+        self.servicer = PredictionServicer(service.core, service.tenants, service.metrics, settings)
+        self.health = health.aio.HealthServicer()
+        self.server = grpc.aio.server(
+            # API keys and per-tenant limits: the same ones as HTTP's (service/assembly.py)
+            interceptors=[GrpcTenantGate(service.tenants, service.limits, service.metrics)],
+            # past this many open calls (streams included) new ones get RESOURCE_EXHAUSTED
+            maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
+            options=[
+                # a registered city map is the largest message; Predict checks its own limit
+                ("grpc.max_receive_message_length", settings.max_map_bytes),
+                ("grpc.max_send_message_length", settings.max_map_bytes),
+                ("grpc.so_reuseport", 0),
+            ],
+        )
+        pb_grpc.add_PredictionServiceServicer_to_server(self.servicer, self.server)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
+        )
+        self.address = f"{host}:{port}"
+        self.port = self.server.add_insecure_port(self.address)
+        if self.port == 0:
+            raise OSError(f"gRPC: cannot bind {self.address}")
+        self._watch: asyncio.Task | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
+
+    async def start(self) -> None:
+        self.loop = asyncio.get_running_loop()  # for callers on other threads (tests)
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        await self.server.start()
+        self._watch = asyncio.create_task(self._serve_when_ready())
+
+    async def _serve_when_ready(self) -> None:
+        while not self.registry.loaded:
+            await asyncio.sleep(HEALTH_POLL_S)
+        if self.registry.ready:
+            for name in ("", SERVICE_NAME):
+                await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+    async def stop(self, grace_s: float) -> None:
+        """Drain: health says NOT_SERVING, streams end after their current frame, unary
+        calls in flight get ``grace_s`` to finish."""
+        if self._watch is not None:
+            self._watch.cancel()
+        await self.health.enter_graceful_shutdown()
+        self.servicer.drain()
+        await self.server.stop(grace_s)

@@ -1,0 +1,283 @@
+"""The fast request and response paths give what the schemas give (service/parse.py,
+service/resample.py's batched resampling, service/results.py).
+
+The columnar reader must accept only what ``PredictRequest`` accepts, read it the same way,
+and leave every error's wording to pydantic: each mutation of a valid body below is parsed
+both ways and the outcomes (the parsed arrays, or the error fields and messages) compared.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import random
+import sys
+from typing import Any
+
+import numpy as np
+import orjson
+import pytest
+from pydantic import ValidationError
+
+from tests.helpers.paths import REPO
+
+sys.path.insert(0, str(REPO / "bench"))
+from scenes import request as standard_request  # noqa: E402
+
+from service.errors import ServiceError, from_pydantic  # noqa: E402
+from service.request.parse import ParsedRequest, from_schema, parse_body, parse_json, parse_plain  # noqa: E402
+from service.request.resample import (  # noqa: E402
+    complete_track,
+    complete_tracks,
+    history_times,
+    resample,
+    resample_tracks,
+)
+from service.request.results import AgentModes, PredictResult  # noqa: E402
+from service.schemas import PredictRequest, PredictResponse, Skipped  # noqa: E402
+
+
+def small_body() -> dict[str, Any]:
+    return {
+        "model": "pop",
+        "session_id": "s",
+        "timestamp": 10.0,
+        "num_modes": 3,
+        "agents": [
+            {
+                "id": "a",
+                "type": "vehicle",
+                "history": [
+                    {"t": 9.8, "x": 0.0, "y": 0.0, "heading": 0.1, "vx": 1.0, "vy": 0.0},
+                    {"t": 9.9, "x": 1, "y": 0.5},
+                    {"t": 10.0, "x": 2.0, "y": 1.0, "heading": None, "vx": 2, "vy": -1},
+                ],
+            },
+            {"id": "b", "type": "cyclist", "predict": False, "history": []},
+        ],
+        "map": {"lanes": [{"id": "l", "centerline": [[0, 0], [10.0, 0]]}]},
+    }
+
+
+def reference(body: Any) -> ParsedRequest | list[tuple[str, str]]:
+    """What the schema alone makes of ``body``: the parsed request or the errors."""
+    try:
+        return from_schema(PredictRequest.model_validate(body))
+    except ValidationError as e:
+        return _errors(from_pydantic(e.errors()))
+
+
+def ours(body: Any) -> ParsedRequest | list[tuple[str, str]]:
+    try:
+        return parse_body(body)
+    except ServiceError as e:
+        return _errors(e)
+
+
+def _errors(e: ServiceError) -> list[tuple[str, str]]:
+    return [(f.field, f.message) for f in e.errors]
+
+
+def same(a: ParsedRequest | list, b: ParsedRequest | list) -> bool:
+    if isinstance(a, list) or isinstance(b, list):
+        return a == b
+    head = ("model", "session_id", "timestamp", "map", "map_id", "num_modes")
+    if any(getattr(a, k) != getattr(b, k) for k in head) or len(a.agents) != len(b.agents):
+        return False
+    return all(
+        (x.id, x.object_type, x.predict) == (y.id, y.object_type, y.predict)
+        and x.points.shape == y.points.shape
+        and np.array_equal(x.points, y.points, equal_nan=True)
+        for x, y in zip(a.agents, b.agents, strict=True)
+    )
+
+
+def test_plain_bodies_take_the_columnar_reader_and_read_as_the_schema_does() -> None:
+    for built in (small_body(), standard_request(), standard_request(session_id="x")):
+        body = json.loads(json.dumps(built))  # as a JSON parser hands it over
+        assert parse_plain(body) is not None
+        assert same(ours(body), reference(body))
+    # and through the JSON bytes, as HTTP receives them
+    raw = json.dumps(standard_request()).encode()
+    assert same(parse_json(raw), reference(json.loads(raw)))
+
+
+ODD_VALUES: list[Any] = [
+    "1.5", "x", True, False, None, float("nan"), float("inf"), -float("inf"), 1e13, -1e13,
+    101.0, 7, 0, -1, 6.0, [], {}, [1.0], "", "a" * 65, "a" * 129, "VEHICLE", "vehicle",
+    "pedestrian", "ab", "hivt", 10**30,
+]  # fmt: skip
+
+
+def _paths(value: Any, prefix: tuple = ()) -> list[tuple]:
+    """Every path into a JSON value (dict keys and list indices)."""
+    out = [prefix]
+    if isinstance(value, dict):
+        for k, v in value.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            out += _paths(v, (*prefix, i))
+    return out
+
+
+def _mutate(body: dict, rng: random.Random) -> dict:
+    body = copy.deepcopy(body)
+    path = rng.choice(_paths(body)[1:])
+    *parents, last = path
+    node: Any = body
+    for p in parents:
+        node = node[p]
+    action = rng.random()
+    if action < 0.15 and isinstance(node, dict):
+        del node[last]
+    elif action < 0.25 and isinstance(node, dict):
+        node["unknown"] = 1.0
+    else:
+        node[last] = rng.choice(ODD_VALUES)
+    return body
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_every_mutation_is_parsed_or_refused_as_the_schema_does(seed: int) -> None:
+    rng = random.Random(seed)
+    fast = 0
+    for _ in range(400):
+        body = _mutate(small_body(), rng)
+        if rng.random() < 0.3:
+            body = _mutate(body, rng)
+        expected = reference(body)
+        got = ours(body)
+        assert same(got, expected), (body, got, expected)
+        fast += parse_plain(body) is not None
+    assert fast > 20  # the mutations that stay plain (e.g. 7 for 7.0) took the fast reader
+
+
+def test_what_only_pydantic_parses_is_worded_by_pydantic() -> None:
+    nan = b'{"agents": [{"id": "a", "type": "vehicle", "history": [{"t": NaN, "x": 0, "y": 0}]}]}'
+    with pytest.raises(ServiceError) as e:
+        parse_json(nan)
+    assert e.value.errors[0].field == "agents[0].history[0].t"
+    for broken in (b'{"agents": [', b"", b'{"agents": ' + b"[" * 5000 + b"]" * 5000 + b"}"):
+        with pytest.raises(ServiceError) as e:
+            parse_json(broken)
+        assert e.value.code == "malformed_request" and e.value.errors[0].field == "body"
+
+
+def _track(rng: np.random.Generator, now: float) -> np.ndarray:
+    n = int(rng.integers(0, 25))
+    t = np.unique(
+        np.round(now + rng.choice([-1e6, -30.0, 0.0, 40.0], n) + rng.uniform(-6, 1, n), 3)
+    )
+    points = np.full((len(t), 6), np.nan)
+    points[:, 0] = t
+    points[:, 1:3] = rng.normal(0, 20, (len(t), 2))
+    return complete_track(points, 0.5)
+
+
+def test_batched_resampling_keeps_every_track_to_itself() -> None:
+    """Tracks side by side (empty ones, ones far before or after the window, dense and
+    sparse ones) resample as each does alone, for sorted and unsorted query times."""
+    rng = np.random.default_rng(0)
+    valid_steps = 0
+    for trial in range(300):
+        now = float(rng.choice([0.0, 1e6]))
+        tracks = [_track(rng, now) for _ in range(int(rng.integers(1, 9)))]
+        times = history_times(now) if trial % 2 else now + rng.uniform(-8, 8, 40)
+        together = resample_tracks(tracks, times, 0.5, 0.3)
+        for a, track in enumerate(tracks):
+            alone = resample(track, times, 0.5, 0.3)
+            for name in ("position", "heading", "velocity", "valid"):
+                np.testing.assert_allclose(
+                    getattr(together, name)[a], getattr(alone, name), rtol=0, atol=1e-9
+                )
+        valid_steps += int(together.valid.sum())
+    assert valid_steps > 1000  # the tracks do reach the window, so values were compared
+
+
+def test_batched_completion_keeps_every_track_to_itself() -> None:
+    """Missing velocities and headings are derived per track, never from a neighbour in the
+    track laid before or after it (empty tracks and lone points among them)."""
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        tracks = []
+        for _ in range(int(rng.integers(1, 7))):
+            n = int(rng.choice([0, 1, 2, 5, 20]))
+            points = np.full((n, 6), np.nan)
+            points[:, 0] = np.sort(rng.uniform(0, 6, n))
+            points[:, 1:3] = rng.normal(0, 5, (n, 2))
+            points[rng.random(n) < 0.3, 3] = rng.normal()
+            with_v = rng.random(n) < 0.4
+            points[with_v, 4:6] = rng.normal(0, 2, (int(with_v.sum()), 2))
+            tracks.append(points)
+        for track, together in zip(tracks, complete_tracks(tracks, 0.5), strict=True):
+            np.testing.assert_array_equal(together, complete_track(track.copy(), 0.5))
+
+
+def test_the_json_answer_is_the_documented_schema() -> None:
+    rng = np.random.default_rng(0)
+    traj, prob = rng.normal(0, 50, (3, 6, 60, 2)), rng.dirichlet(np.ones(6), 3)
+    result = PredictResult(
+        model="pop",
+        model_version="v",
+        session_id=None,
+        timestamp=12.5,
+        time_step=0.1,
+        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], [None, "vehicle", None], traj, prob),
+        skipped=[Skipped(agent_id="d", reason="no history")],
+        cache="off",
+    )
+    raw = result.json()
+    value = orjson.loads(raw)
+    assert set(value) == set(PredictResponse.model_fields)
+    answer = PredictResponse.model_validate_json(raw)
+    assert set(value["predictions"][0]) == set(type(answer.predictions[0]).model_fields)
+    mode = answer.predictions[0].modes[0]
+    assert set(value["predictions"][0]["modes"][0]) == set(type(mode).model_fields)
+    got = np.array([[m.trajectory for m in p.modes] for p in answer.predictions])
+    np.testing.assert_array_equal(got, np.round(traj, 4))
+    assert [p.history_steps for p in answer.predictions] == [50, 3, 1]
+    assert [p.assumed_type for p in answer.predictions] == [None, "vehicle", None]
+    assert answer.skipped[0].agent_id == "d"
+
+
+def test_history_errors_in_order_and_never_across_agents() -> None:
+    from service.assembly import assemble
+    from service.ops.settings import Settings
+
+    core = assemble(Settings(max_points=4)).core
+
+    def agent(name: str, points: list[dict]) -> dict:
+        return {"id": name, "type": "vehicle", "history": points}
+
+    body = {
+        "timestamp": 1.0,
+        "agents": [
+            agent("a", [{"t": 0.5, "x": 0, "y": 0}, {"t": 0.9, "x": 0, "y": 0, "vx": 1.0}]),
+            # starts before "a" ends: no error, the agents' points are not one sequence
+            agent(
+                "b",
+                [
+                    {"t": 0.1, "x": 0, "y": 0},
+                    {"t": 0.1, "x": 1, "y": 0},
+                    {"t": 1.5, "x": 2, "y": 0, "vy": 0.0},
+                ],
+            ),  # fmt: skip
+            agent("a", [{"t": 0.0, "x": 0, "y": 0}]),
+            agent("c", [{"t": 0.1 * i, "x": 0, "y": 0} for i in range(5)]),
+        ],
+    }
+    with pytest.raises(ServiceError) as e:
+        core.validate(parse_body(body))
+    assert _errors(e.value) == [
+        ("agents[0].history[1].vy", "give vx and vy together"),
+        (
+            "agents[1].history[1].t",
+            "0.1 is not after the previous point's t 0.1 "
+            "(t must increase strictly, by more than 1 ms)",
+        ),
+        ("agents[1].history[2].vx", "give vx and vy together"),
+        ("agents[1].history[2].t", "1.5 is after timestamp 1.0"),
+        ("agents[2].id", "duplicate id 'a' (agents[0])"),
+        ("agents[3].history", "at most 4 points, got 5"),
+    ]

@@ -1,0 +1,526 @@
+"""The gRPC face against the real server of ``pop serve`` (uvicorn hosting grpc.aio) on
+loopback ports, with the raw generated stubs: parity with HTTP, status codes, streaming,
+deadlines and cancellation, health, reflection, limits, and a SIGTERM drain of a real
+``pop serve`` process."""
+
+from __future__ import annotations
+
+import filecmp
+import shutil
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from pop.v1 import prediction_pb2 as pb
+from pop.v1 import prediction_pb2_grpc as pb_grpc
+
+from tests.helpers.paths import REPO
+from tests.helpers.processes import LiveServer, ServeProcess, serve, wait_until
+from tests.helpers.scenes import av2_agents, av2_map
+
+SERVING = health_pb2.HealthCheckResponse.SERVING
+NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
+
+
+# -- JSON bodies (the HTTP contract) as messages -----------------------------------------------
+
+
+def flat(points: list) -> list[float]:
+    return [float(c) for xy in points for c in xy]
+
+
+def request_message(body: dict) -> pb.PredictRequest:
+    agents = [
+        pb.Agent(
+            id=a["id"],
+            type=a["type"],
+            predict=a.get("predict", True),
+            history=[pb.Point(**p) for p in a["history"]],
+        )
+        for a in body["agents"]
+    ]
+    fields = {
+        k: body[k] for k in ("model", "session_id", "timestamp", "map_id", "num_modes") if k in body
+    }
+    if "map" in body:
+        fields["map"] = pb.Map(
+            lanes=[
+                pb.Lane(
+                    id=lane["id"],
+                    centerline=flat(lane["centerline"]),
+                    left_boundary=flat(lane.get("left_boundary") or []),
+                    right_boundary=flat(lane.get("right_boundary") or []),
+                    type=lane.get("type", "vehicle"),
+                    is_intersection=lane.get("is_intersection", False),
+                    successors=lane.get("successors", []),
+                )
+                for lane in body["map"]["lanes"]
+            ]
+        )
+    return pb.PredictRequest(agents=agents, **fields)
+
+
+def mode_arrays(prediction: pb.AgentPrediction) -> tuple[np.ndarray, np.ndarray]:
+    traj = np.array([np.reshape(m.trajectory, (-1, 2)) for m in prediction.modes])
+    return traj, np.array([m.probability for m in prediction.modes])
+
+
+def json_arrays(prediction: dict) -> tuple[np.ndarray, np.ndarray]:
+    traj = np.array([m["trajectory"] for m in prediction["modes"]])
+    return traj, np.array([m["probability"] for m in prediction["modes"]])
+
+
+# -- fixtures ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def live(registry, av2_scene) -> Iterator[LiveServer]:
+    with serve(registry, max_body_bytes=512 << 10) as server:
+        assert server.http.put("/v1/maps/av2", json=av2_map(av2_scene)).status_code == 201
+        yield server
+
+
+@pytest.fixture(scope="module")
+def stub(live) -> Iterator[pb_grpc.PredictionServiceStub]:
+    with grpc.insecure_channel(live.grpc_target) as channel:
+        yield pb_grpc.PredictionServiceStub(channel)
+
+
+def session() -> str:
+    return f"grpc-{uuid.uuid4().hex[:8]}"
+
+
+def focal_id(scene) -> str:
+    return scene.agents.ids[scene.focal_index]
+
+
+def frames(scene, sid: str, steps: range, focal: str) -> Iterator[pb.StreamFrame]:
+    """The scene replayed as a sensor stream: each frame carries the one point per agent
+    seen at that step."""
+    for step in steps:
+        body = {
+            "model": "pop",
+            "session_id": sid,
+            "timestamp": round(step * 0.1, 6),
+            "map_id": "av2",
+            "agents": av2_agents(scene, range(step, step + 1), {focal}),
+        }
+        yield pb.StreamFrame(sequence=step, request=request_message(body))
+
+
+def rpc_error(call, *args, **kwargs) -> grpc.RpcError:
+    with pytest.raises(grpc.RpcError) as caught:
+        call(*args, **kwargs)
+    return caught.value
+
+
+# -- the contract ------------------------------------------------------------------------------
+
+
+def test_committed_stubs_match_the_proto_sources(tmp_path: Path) -> None:
+    sys.path.insert(0, str(REPO / "proto"))
+    try:
+        from generate import generate
+    finally:
+        sys.path.pop(0)
+    fresh = generate(tmp_path)
+    assert fresh, "protoc generated nothing"
+    for path in fresh:
+        committed = REPO / "proto" / path.relative_to(tmp_path)
+        assert committed.is_file(), f"{committed} missing: run make proto"
+        assert filecmp.cmp(path, committed, shallow=False), f"{committed} is stale: make proto"
+
+
+def test_http_and_grpc_give_the_same_predictions(live, stub, av2_scene) -> None:
+    scene = av2_scene
+    body = {
+        "model": "hivt",
+        "num_modes": 3,
+        "map": av2_map(scene),
+        "agents": av2_agents(scene, range(20, 50), set(scene.agents.ids)),
+    }
+    over_http = live.predict(body)
+    over_grpc = stub.Predict(request_message(body))
+    assert (over_grpc.model, over_grpc.cache) == ("hivt", "off")
+    assert over_grpc.model_version == over_http["model_version"]
+    assert over_grpc.timestamp == pytest.approx(over_http["timestamp"])
+    assert len(over_grpc.predictions) == len(over_http["predictions"]) > 1
+    for g, h in zip(over_grpc.predictions, over_http["predictions"], strict=True):
+        assert (g.agent_id, g.history_steps) == (h["agent_id"], h["history_steps"])
+        assert (g.assumed_type if g.HasField("assumed_type") else None) == h["assumed_type"]
+        g_traj, g_prob = mode_arrays(g)
+        h_traj, h_prob = json_arrays(h)
+        assert g_traj.shape == (3, 60, 2)
+        np.testing.assert_allclose(g_traj, h_traj, atol=1e-6)
+        np.testing.assert_allclose(g_prob, h_prob, atol=1e-9)
+
+    compared = stub.Compare(request_message(body))
+    over_http = live.http.post("/v1/compare", json=body).json()
+    assert set(compared.results) == {"hivt", "pop"}
+    for name in ("hivt", "pop"):
+        for g, h in zip(
+            compared.results[name].predictions,
+            over_http["results"][name]["predictions"],
+            strict=True,
+        ):
+            np.testing.assert_allclose(mode_arrays(g)[0], json_arrays(h)[0], atol=1e-6)
+    assert [d.agent_id for d in compared.distances] == [
+        d["agent_id"] for d in over_http["distances"]
+    ]
+
+
+def test_models_maps_and_ab_report(stub, av2_scene) -> None:
+    models = stub.ListModels(pb.ListModelsRequest())
+    assert {m.name for m in models.models} == {"hivt", "pop"}
+    assert all(m.ready and m.modes == 6 for m in models.models)
+    assert models.models[0].manifest_metrics["val"]["complete"]["minFDE6"] > 0
+    map_id = f"m-{uuid.uuid4().hex[:6]}"
+    lanes = request_message({"agents": [], "map": av2_map(av2_scene)}).map
+    put = stub.PutMap(pb.PutMapRequest(map_id=map_id, map=lanes))
+    assert put.created and put.info.lanes == len(lanes.lanes) and put.info.HasField("bounds")
+    assert not stub.PutMap(pb.PutMapRequest(map_id=map_id, map=lanes)).created
+    assert stub.GetMap(pb.GetMapRequest(map_id=map_id)).points == put.info.points
+    stub.DeleteMap(pb.DeleteMapRequest(map_id=map_id))
+    assert (
+        rpc_error(stub.GetMap, pb.GetMapRequest(map_id=map_id)).code() == grpc.StatusCode.NOT_FOUND
+    )
+    report = stub.GetABReport(pb.GetABReportRequest())
+    assert {a.model for a in report.arms} == {"hivt", "pop"}
+    assert report.scope == "local"  # no REDIS_URL: this process's report
+
+
+def test_reflection_lists_the_services(live) -> None:
+    with grpc.insecure_channel(live.grpc_target) as channel:
+        stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+        request = reflection_pb2.ServerReflectionRequest(list_services="")
+        [answer] = list(stub.ServerReflectionInfo(iter([request])))
+    names = {s.name for s in answer.list_services_response.service}
+    assert {"pop.v1.PredictionService", "grpc.health.v1.Health"} <= names
+
+
+BAD = {
+    "nan": (
+        {
+            "agents": [
+                {"id": "a", "type": "vehicle", "history": [{"t": 0, "x": float("nan"), "y": 0}]}
+            ]
+        },
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].history[0].x",
+    ),
+    "infinity": (
+        {
+            "agents": [
+                {"id": "a", "type": "vehicle", "history": [{"t": 0, "x": 0, "y": float("inf")}]}
+            ]
+        },
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].history[0].y",
+    ),
+    "duplicate agent": (
+        {"agents": [{"id": "a", "type": "vehicle", "history": [{"t": 0, "x": 0, "y": 0}]}] * 2},
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[1].id",
+    ),
+    "unknown type": (
+        {"agents": [{"id": "a", "type": "tank", "history": [{"t": 0, "x": 0, "y": 0}]}]},
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].type",
+    ),
+    "time going back": (
+        {
+            "agents": [
+                {
+                    "id": "a",
+                    "type": "vehicle",
+                    "history": [{"t": 1, "x": 0, "y": 0}, {"t": 0.5, "x": 1, "y": 0}],
+                }
+            ]
+        },
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].history[1].t",
+    ),
+    "no agents": ({"agents": []}, grpc.StatusCode.INVALID_ARGUMENT, "agents"),
+    "unknown model": (
+        {
+            "model": "gpt",
+            "agents": [{"id": "a", "type": "vehicle", "history": [{"t": 0, "x": 0, "y": 0}]}],
+        },
+        grpc.StatusCode.NOT_FOUND,
+        "model",
+    ),
+    "unknown map": (
+        {
+            "map_id": "nowhere",
+            "agents": [{"id": "a", "type": "vehicle", "history": [{"t": 0, "x": 0, "y": 0}]}],
+        },
+        grpc.StatusCode.NOT_FOUND,
+        "map_id",
+    ),
+    "too many modes": (
+        {
+            "num_modes": 7,
+            "agents": [{"id": "a", "type": "vehicle", "history": [{"t": 0, "x": 0, "y": 0}]}],
+        },
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "num_modes",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", BAD)
+def test_bad_requests_get_a_status_naming_the_field(stub, case) -> None:
+    body, code, field = BAD[case]
+    error = rpc_error(stub.Predict, request_message(body))
+    assert error.code() == code, error.details()
+    assert error.details().startswith(field)
+    assert dict(error.trailing_metadata())["pop-error-field"] == field
+
+
+def test_odd_coordinates_and_oversized_messages(stub) -> None:
+    agent = pb.Agent(id="a", type="vehicle", history=[pb.Point(t=0, x=0, y=0)])
+    odd = pb.PredictRequest(
+        agents=[agent], map=pb.Map(lanes=[pb.Lane(id="l", centerline=[0, 0, 1])])
+    )
+    error = rpc_error(stub.Predict, odd)
+    assert error.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert error.details().startswith("map.lanes[0].centerline")
+    # over POP_MAX_BODY_BYTES (512 KiB here) but under the transport's limit
+    big = pb.PredictRequest(
+        agents=[
+            pb.Agent(
+                id="a", type="vehicle", history=[pb.Point(t=i, x=i, y=0) for i in range(30000)]
+            )
+        ]
+    )
+    assert rpc_error(stub.Predict, big).code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+# -- streaming ---------------------------------------------------------------------------------
+
+
+def test_a_replayed_av2_scene_streams_in_order_and_grows_the_history(live, stub, av2_scene) -> None:
+    scene, sid = av2_scene, session()
+    focal = focal_id(scene)
+    # the client writes every frame at once: answers must still come one per frame, in order
+    results = list(stub.StreamPredict(frames(scene, sid, range(50), focal)))
+    assert [r.sequence for r in results] == list(range(50))
+    assert all(r.WhichOneof("outcome") == "response" for r in results)
+    assert [r.response.predictions[0].history_steps for r in results] == list(range(1, 51))
+    assert [r.response.cache for r in results[:2]] == ["miss", "hit"]
+    assert all(r.response.session_id == sid and r.server_ms > 0 for r in results)
+    # the stream's last answer is the stateless answer from the whole history
+    stateless = live.predict(
+        {"model": "pop", "map_id": "av2", "agents": av2_agents(scene, range(50), {focal})}
+    )
+    last = results[-1].response.predictions[0]
+    np.testing.assert_allclose(
+        mode_arrays(last)[0], json_arrays(stateless["predictions"][0])[0], atol=1e-3
+    )
+
+
+def test_a_bad_frame_is_answered_with_an_error_and_changes_nothing(stub, av2_scene) -> None:
+    scene = av2_scene
+    focal = focal_id(scene)
+    clean = list(stub.StreamPredict(frames(scene, session(), range(10), focal)))
+
+    sid = session()
+    good = list(frames(scene, sid, range(10), focal))
+    nan = pb.StreamFrame()
+    nan.CopyFrom(good[5])
+    nan.sequence = 100
+    nan.request.agents[0].history[0].x = float("nan")
+    duplicate = pb.StreamFrame()
+    duplicate.CopyFrom(good[5])
+    duplicate.sequence = 101
+    duplicate.request.agents.append(duplicate.request.agents[0])
+    stale = pb.StreamFrame()
+    stale.CopyFrom(good[2])
+    stale.sequence = 102
+    other = pb.StreamFrame()
+    other.CopyFrom(good[5])
+    other.sequence = 103
+    other.request.session_id = "someone-else"
+    sent = [*good[:5], nan, duplicate, stale, other, *good[5:]]
+    results = list(stub.StreamPredict(iter(sent)))
+    assert [r.sequence for r in results] == [f.sequence for f in sent]
+    errors = {r.sequence: r.error for r in results if r.WhichOneof("outcome") == "error"}
+    assert set(errors) == {100, 101, 102, 103}
+    assert all(e.code == "INVALID_ARGUMENT" for e in errors.values())
+    assert errors[100].field == "request.agents[0].history[0].x"
+    assert errors[101].field.startswith("request.agents[") and errors[101].field.endswith("].id")
+    assert errors[102].field == "request.timestamp"
+    assert errors[103].field == "request.session_id"
+    # the refused frames left no trace: the answers are those of the clean stream
+    answered = [r for r in results if r.WhichOneof("outcome") == "response"]
+    for a, b in zip(answered, clean, strict=True):
+        assert a.response.predictions[0].history_steps == b.response.predictions[0].history_steps
+        np.testing.assert_allclose(
+            mode_arrays(a.response.predictions[0])[0],
+            mode_arrays(b.response.predictions[0])[0],
+            atol=1e-6,
+        )
+
+
+def streams_open(server: LiveServer) -> float:
+    return server.metric("pop_grpc_streams_open")
+
+
+def test_deadline_exceeded_and_cancelled_streams_leave_nothing_open(live, stub, av2_scene) -> None:
+    scene = av2_scene
+    focal = focal_id(scene)
+    hold = threading.Event()
+
+    def slow_frames(sid: str) -> Iterator[pb.StreamFrame]:
+        yield from frames(scene, sid, range(3), focal)
+        hold.wait(10)  # the client keeps the stream open without sending
+
+    stream = stub.StreamPredict(slow_frames(session()), timeout=1.5)
+    answered = []
+    with pytest.raises(grpc.RpcError) as caught:
+        for result in stream:
+            answered.append(result.sequence)
+    assert caught.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert answered == [0, 1, 2]
+    assert wait_until(lambda: streams_open(live) == 0)
+
+    stream = stub.StreamPredict(slow_frames(session()))
+    assert next(stream).sequence == 0
+    assert wait_until(lambda: streams_open(live) == 1)
+    stream.cancel()
+    assert wait_until(lambda: streams_open(live) == 0)
+    hold.set()
+    assert live.metric("pop_grpc_requests_total", method="StreamPredict", code="CANCELLED") >= 1
+    # the server is fine afterwards
+    assert len(list(stub.StreamPredict(frames(scene, session(), range(2), focal)))) == 2
+
+
+def test_calls_past_the_concurrency_limit_are_refused(registry, av2_scene) -> None:
+    hold = threading.Event()
+
+    def held(sid: str) -> Iterator[pb.StreamFrame]:
+        yield from frames(av2_scene, sid, range(1), focal_id(av2_scene))
+        hold.wait(10)
+
+    with serve(registry, grpc_max_concurrent_rpcs=1) as server:
+        assert server.http.put("/v1/maps/av2", json=av2_map(av2_scene)).status_code == 201
+        with grpc.insecure_channel(server.grpc_target) as channel:
+            stub = pb_grpc.PredictionServiceStub(channel)
+            stream = stub.StreamPredict(held(session()))
+            assert next(stream).sequence == 0
+            error = rpc_error(stub.ListModels, pb.ListModelsRequest())
+            assert error.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            hold.set()
+            stream.cancel()
+            assert wait_until(lambda: _ok(stub))
+
+
+def _ok(stub) -> bool:
+    try:
+        stub.ListModels(pb.ListModelsRequest())
+        return True
+    except grpc.RpcError:
+        return False
+
+
+# -- health and lifecycle ----------------------------------------------------------------------
+
+
+def health(target: str, service: str = "") -> int:
+    with grpc.insecure_channel(target) as channel:
+        return (
+            health_pb2_grpc.HealthStub(channel)
+            .Check(health_pb2.HealthCheckRequest(service=service), timeout=5)
+            .status
+        )
+
+
+def test_health_says_not_serving_until_the_models_are_ready(checkpoint_dir) -> None:
+    from service.assembly import assemble
+    from service.inference.registry import ModelRegistry
+    from service.ops.settings import Settings
+
+    release = threading.Event()
+
+    class SlowRegistry(ModelRegistry):
+        """The real registry, whose loading waits for the test."""
+
+        def load(self) -> None:
+            release.wait(30)
+            super().load()
+
+    settings = Settings(checkpoint_dir=checkpoint_dir)
+    service = assemble(settings, registry=SlowRegistry(settings))
+    with (
+        LiveServer(service, wait_ready=False) as server,
+        grpc.insecure_channel(server.grpc_target) as ch,
+    ):
+        assert health(server.grpc_target) == NOT_SERVING
+        assert health(server.grpc_target, "pop.v1.PredictionService") == NOT_SERVING
+        stub = pb_grpc.PredictionServiceStub(ch)
+        body = {"agents": [{"id": "a", "type": "vehicle", "history": [{"t": 0, "x": 0, "y": 0}]}]}
+        error = rpc_error(stub.Predict, request_message(body))
+        assert error.code() == grpc.StatusCode.UNAVAILABLE
+        release.set()
+        assert wait_until(lambda: health(server.grpc_target) == SERVING, 30)
+        assert stub.Predict(request_message(body)).predictions
+
+
+def test_an_unusable_checkpoint_keeps_grpc_not_serving(checkpoint_dir, tmp_path) -> None:
+    from model.checkpoint import shipped_checkpoint
+    from service.assembly import assemble
+    from service.ops.settings import Settings
+
+    for name in ("hivt", "pop"):
+        for suffix in (".pt", ".json"):
+            shutil.copy(shipped_checkpoint(name).with_suffix(suffix), tmp_path)
+    (tmp_path / "pop.pt").write_bytes(b"not a checkpoint")
+    with LiveServer(assemble(Settings(checkpoint_dir=tmp_path)), wait_ready=False) as server:
+        assert wait_until(lambda: server.http.get("/readyz").json()["status"] == "failed", 30)
+        time.sleep(0.2)
+        assert health(server.grpc_target) == NOT_SERVING
+
+
+def test_sigterm_ends_open_streams_cleanly_and_the_process_exits(av2_scene, tmp_path) -> None:
+    with ServeProcess(tmp_path / "serve.log") as served:
+        proc, target = served.proc, served.grpc_target
+        assert wait_until(lambda: _serving(target), 60), served.log()
+        hold = threading.Event()
+        scene, focal = av2_scene, focal_id(av2_scene)
+
+        def open_frames() -> Iterator[pb.StreamFrame]:
+            body = {
+                "session_id": "drain",
+                "timestamp": 4.9,
+                "agents": av2_agents(scene, range(40, 50), {focal}),
+            }
+            yield pb.StreamFrame(sequence=1, request=request_message(body))
+            hold.wait(30)
+
+        with grpc.insecure_channel(target) as channel:
+            stream = pb_grpc.PredictionServiceStub(channel).StreamPredict(open_frames())
+            assert next(stream).response.predictions
+            proc.send_signal(signal.SIGTERM)
+            with pytest.raises(grpc.RpcError) as caught:
+                next(stream)
+            hold.set()
+        assert caught.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert "shutting down" in caught.value.details()
+        proc.wait(30)
+        assert "Application shutdown complete" in served.log()
+
+
+def _serving(target: str) -> bool:
+    try:
+        return health(target) == SERVING
+    except grpc.RpcError:
+        return False
