@@ -1,6 +1,9 @@
 """FastAPI dependencies of the routes: the parts of the service they use, and the caller's
 tenant. ``create_app`` keeps the :class:`~service.assembly.Service` on its own ``app.state``;
-routes never reach for it any other way."""
+routes never reach for it any other way.
+
+The dependencies are coroutines: FastAPI runs a plain ``def`` dependency in its thread pool,
+a thread hop per dependency on every request."""
 
 from __future__ import annotations
 
@@ -13,15 +16,15 @@ from service.ops.auth import DEFAULT_TENANT
 from service.request.core import PredictionCore
 
 
-def service_of(request: Request) -> Service:
+async def service_of(request: Request) -> Service:
     return request.app.state.service
 
 
-def core_of(request: Request) -> PredictionCore:
+async def core_of(request: Request) -> PredictionCore:
     return request.app.state.service.core
 
 
-def tenant_of(request: Request) -> str:
+async def tenant_of(request: Request) -> str:
     # TenantGate resolved it (from the API key, else POP_TENANT_HEADER: service/ops/auth.py)
     return getattr(request.state, "tenant", DEFAULT_TENANT)
 

@@ -23,10 +23,7 @@ OPEN_GRPC_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
 
 
 class GrpcTenantGate(grpc.aio.ServerInterceptor):
-    """gRPC: every PredictionService call authenticated (when keys are configured), held to
-    its tenant's limits, and its bytes checked to be a message; a refused call is answered by
-    a handler that only aborts, so the servicer never runs (health and reflection pass
-    untouched)."""
+    """The interceptor of the module's rule; ``metrics`` counts what it refuses."""
 
     def __init__(
         self, tenants: Tenants, limits: TenantLimits, metrics: Metrics | None = None
