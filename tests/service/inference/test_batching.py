@@ -21,9 +21,9 @@ from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.inference.batching import Job, MicroBatcher
 from service.ops.metrics import Metrics
+from tests.helpers.messages import request_message
 from tests.helpers.processes import LiveServer, serve
 from tests.helpers.scenes import av2_agents, av2_map
-from tests.service.rpc.test_grpc_api import request_message
 
 
 @contextmanager

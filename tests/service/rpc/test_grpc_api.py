@@ -23,6 +23,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
+from tests.helpers.messages import request_message
 from tests.helpers.paths import REPO
 from tests.helpers.processes import LiveServer, ServeProcess, serve, wait_until
 from tests.helpers.scenes import av2_agents, av2_map
@@ -32,41 +33,6 @@ NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
 
 
 # -- JSON bodies (the HTTP contract) as messages -----------------------------------------------
-
-
-def flat(points: list) -> list[float]:
-    return [float(c) for xy in points for c in xy]
-
-
-def request_message(body: dict) -> pb.PredictRequest:
-    agents = [
-        pb.Agent(
-            id=a["id"],
-            type=a["type"],
-            predict=a.get("predict", True),
-            history=[pb.Point(**p) for p in a["history"]],
-        )
-        for a in body["agents"]
-    ]
-    fields = {
-        k: body[k] for k in ("model", "session_id", "timestamp", "map_id", "num_modes") if k in body
-    }
-    if "map" in body:
-        fields["map"] = pb.Map(
-            lanes=[
-                pb.Lane(
-                    id=lane["id"],
-                    centerline=flat(lane["centerline"]),
-                    left_boundary=flat(lane.get("left_boundary") or []),
-                    right_boundary=flat(lane.get("right_boundary") or []),
-                    type=lane.get("type", "vehicle"),
-                    is_intersection=lane.get("is_intersection", False),
-                    successors=lane.get("successors", []),
-                )
-                for lane in body["map"]["lanes"]
-            ]
-        )
-    return pb.PredictRequest(agents=agents, **fields)
 
 
 def mode_arrays(prediction: pb.AgentPrediction) -> tuple[np.ndarray, np.ndarray]:
