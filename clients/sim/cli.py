@@ -85,6 +85,11 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         help="predictions-only: the ego avoids others only through their predictions (no "
         "ground-truth leader, no SUMO right of way); sumo-assisted: both on as a safety net",
     )
+    parser.add_argument(
+        "--no-occlusion",
+        action="store_true",
+        help="sense every vehicle within 50 m, hidden or not (the loop before issue 17)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     return parser  # fmt: skip
 
@@ -98,7 +103,7 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
             predictor_factory, args.scenarios, args.seed, k,
             progress=not args.no_progress, workers=args.workers, data_dir=args.data_dir,
             networks=tuple(args.networks), duration_s=args.duration, trace=args.trace,
-            planner=PLANNERS[args.planner],
+            planner=PLANNERS[args.planner], occlusion=not args.no_occlusion,
         )  # fmt: skip
         folder = write_results(result, args.out / f"{result.model}_k{k}")
         print(f"{result.model} K={k}: {len(result.episodes)} episodes in {result.wall_s:.0f} s "
@@ -107,7 +112,10 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
     table = markdown_table(summaries)
     paired = paired_table(args.out)
     if paired:
-        table += "\npop − hivt, paired by scenario (mean ± standard error):\n\n" + paired
+        table += (
+            "\npop − hivt, paired by scenario (mean [bootstrap 95 % interval]; McNemar's exact"
+            " test on the scenarios with a collision):\n\n" + paired
+        )
     (args.out / "table.md").write_text(table)
     (args.out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
     plot_runs(args.out, args.out / "table.png")
@@ -130,8 +138,9 @@ def add_sim_command(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "sim",
         help="SUMO closed loop: an ego plans against the service's predictions of its neighbours",
-        description="Each 0.1 s the vehicles within 50 m of the ego are streamed to the service "
-        "(one StreamPredict stream per episode); the ego takes the fastest speed profile whose "
+        description="Each 0.1 s the vehicles within 50 m of the ego and in its line of sight "
+        "are streamed to the service with the ego as context (one StreamPredict stream per "
+        "episode); the ego takes the fastest speed profile whose "
         "6 s rollout stays clear of the neighbours' top-K predicted trajectories.",
     )
     add_sim_arguments(parser)

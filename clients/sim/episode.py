@@ -1,6 +1,7 @@
 """One closed-loop episode: SUMO steps at 0.1 s; each step the ego senses the vehicles within
-50 m, the predictor forecasts them, the planner picks the ego's speed, and the metrics log
-what happened."""
+50 m that are in its line of sight (:mod:`clients.sim.sensing`), the predictor forecasts them
+with the ego as a context agent, the planner picks the ego's speed, and the metrics log what
+happened."""
 
 from __future__ import annotations
 
@@ -49,16 +50,17 @@ from clients.sim.scenario import (
     prepare_files,
     start_sumo,
 )
+from clients.sim.sensing import NEAR_APPEARANCE_M, Body, sensed
 from model.data.paths import default_data_dir
 from model.data.sumo.vtypes import MAX_SPEED
 from model.scene import TIME_STEP
 
-SENSOR_RADIUS_M = 50.0  # what the ego sees, and so what the predictor gets
 # Vehicles are tracked a little further out, so that the front-bumper path behind each
 # centre is known by the time it comes into sensor range.
 TRACK_RADIUS_M = 70.0
 # The ego's path ahead covers the fastest rollout (29 m/s for 6 s) plus a margin.
 PATH_AHEAD_M = MAX_SPEED * 6.0 + 20.0
+APPEARANCE_SCORE_STEPS = 10  # the first second after an agent appears is scored online
 LANE_CHANGE_RAMP_M = 15.0  # a lane change the route needs is drawn as a ramp this long
 
 # SUMO vehicle classes as the service's agent types (ObjectType names); cars, vans and
@@ -97,6 +99,13 @@ class EpisodeResult:
     loop_s: float
     wall_s: float
     steps_per_s: float
+    # agents first seen after the first step, and those of them first seen within 30 m (from
+    # behind an occluder, not at the range's edge)
+    appearances: int = 0
+    near_appearances: int = 0
+    # per appeared agent the model predicted, the mean error (m) of its most likely mode over
+    # the first second after it appeared
+    appearance_ade_1s: list[float] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -114,12 +123,14 @@ def run_episode(
     data_dir: Path | None = None,
     planner: PlannerConfig = DEFAULT_PLANNER,
     trace: bool = False,
+    occlusion: bool = True,
 ) -> EpisodeResult:
     """Run ``scenario`` with ``predictor`` for the neighbours, planning against their top-K
     modes. The predictor is opened and closed here; SUMO is started and closed here.
     ``data_dir`` caches networks and demand (default ``$POP_DATA_DIR`` or ``./data``);
     ``trace`` keeps a per-step log (time, ego speed, command, fallback, conflict, agents)
-    in ``extra["trace"]``."""
+    in ``extra["trace"]``; ``occlusion`` False senses by range alone (the loop before
+    issue 17)."""
     started = time.perf_counter()
     net, types, routes = prepare_files(scenario, data_dir or default_data_dir())
     sumo = start_sumo(scenario, net, types, routes)
@@ -128,7 +139,7 @@ def run_episode(
         lanes = network_lanes(net.resolve())
         predictor.open(scenario.id, lanes)
         try:
-            loop = _Loop(sumo, scenario, route, predictor, top_k, planner, trace)
+            loop = _Loop(sumo, scenario, route, predictor, top_k, planner, trace, occlusion)
             setup_s = time.perf_counter() - started
             loop.run()
         finally:
@@ -149,8 +160,18 @@ class _Loop:
         top_k: int,
         planner: PlannerConfig,
         trace: bool,
+        occlusion: bool = True,
     ) -> None:
         self.sumo, self.scenario, self.route = sumo, scenario, route
+        self.occlusion = occlusion
+        self.first_seen_m: dict[str, float] = {}  # per agent, its distance when first seen
+        self.appearances = 0
+        self.near_appearances = 0
+        self.new_this_step: list[str] = []
+        # agents that appeared: the step, the first second of the mode predicted then, and
+        # the errors so far; then each one's mean error (the first second after appearing)
+        self.appeared: dict[str, tuple[int, np.ndarray, list[float]]] = {}
+        self.appearance_errors: list[float] = []
         self.trace: list[dict] | None = [] if trace else None
         self.predictor, self.top_k, self.planner = predictor, top_k, planner
         self.geometry = RouteGeometry(sumo, route.edges)
@@ -210,23 +231,39 @@ class _Loop:
         ex, ey, eh = poses[EGO_ID]
         ego_xy = np.array([ex, ey])
 
+        self.new_this_step = []
+        bodies = [
+            Body(vid, *poses[vid], var[tc.VAR_LENGTH], var[tc.VAR_WIDTH])
+            for vid, var in context.items()
+        ]
+        visible = sensed((ex, ey), bodies, self.occlusion)
         seen: list[SeenAgent] = []
         for vid, var in context.items():
-            if vid == EGO_ID:
+            if vid == EGO_ID or vid not in visible:
                 continue
             x, y, h = poses[vid]
-            if math.hypot(x - ex, y - ey) > SENSOR_RADIUS_M:
-                continue
             v = var[tc.VAR_SPEED]
             seen.append(SeenAgent(vid, sensed_type(var[tc.VAR_VEHICLECLASS]), x, y, h,
                                   v * math.cos(h), v * math.sin(h)))  # fmt: skip
+            if vid not in self.first_seen_m:
+                self.first_seen_m[vid] = distance = math.hypot(x - ex, y - ey)
+                if step > 0:  # present from the start is no appearance
+                    self.appearances += 1
+                    self.near_appearances += distance < NEAR_APPEARANCE_M
+                    self.new_this_step.append(vid)
         self.agent_counts.append(len(seen))
 
         predictions: dict[str, list[PredictedMode]] = {}
         if seen:  # a frame without vehicles in range is not sent
+            # the ego goes with every frame as context: the models see the car the others
+            # react to, and never predict it
+            v = context[EGO_ID][tc.VAR_SPEED]
+            ego = SeenAgent(EGO_ID, "vehicle", ex, ey, eh, v * math.cos(eh), v * math.sin(eh),
+                            predict=False)  # fmt: skip
             clock = time.perf_counter()
-            predictions = self.predictor.predict(now, seen)
+            predictions = self.predictor.predict(now, [ego, *seen])
             self.predict_s.append(time.perf_counter() - clock)
+        self._score_appearances(step, poses, predictions)
 
         obstacles = []
         for agent in seen:
@@ -273,6 +310,27 @@ class _Loop:
                 np.array([poses[v][2] for v in others]),
                 np.array([context[v][tc.VAR_ACCELERATION] for v in others]),
             ))  # fmt: skip
+
+    def _score_appearances(
+        self,
+        step: int,
+        poses: dict[str, tuple[float, float, float]],
+        predictions: dict[str, list[PredictedMode]],
+    ) -> None:
+        """The online error of the most likely mode predicted when an agent appeared, over
+        its first second: the mean distance to where the agent really was (SUMO's truth,
+        hidden or not) on each of the next ten steps it stays tracked."""
+        for vid, (since, trajectory, errors) in list(self.appeared.items()):
+            if vid in poses:  # trajectory[j] is the prediction for j + 1 steps after since
+                errors.append(math.dist(poses[vid][:2], trajectory[step - since - 1]))
+            if step - since >= APPEARANCE_SCORE_STEPS or vid not in poses:
+                if errors:
+                    self.appearance_errors.append(float(np.mean(errors)))
+                del self.appeared[vid]
+        for vid in self.new_this_step:
+            modes = predictions.get(vid)
+            if modes:  # the model's own answer, not the fallback
+                self.appeared[vid] = (step, modes[0].trajectory[:APPEARANCE_SCORE_STEPS], [])
 
     def _remember_front(self, front: tuple[float, float]) -> None:
         if not self.ego_fronts or math.dist(self.ego_fronts[-1], front) > 1e-6:
@@ -344,6 +402,9 @@ class _Loop:
             loop_s=self.loop_s,
             wall_s=wall_s,
             steps_per_s=self.steps / self.loop_s if self.loop_s > 0 else 0.0,
+            appearances=self.appearances,
+            near_appearances=self.near_appearances,
+            appearance_ade_1s=[round(e, 3) for e in self.appearance_errors],
             extra={"trace": self.trace} if self.trace is not None else {},
         )
 

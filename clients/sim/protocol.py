@@ -29,6 +29,7 @@ class SeenAgent:
     heading: float
     vx: float
     vy: float
+    predict: bool = True  # False: context only (the ego), never predicted
 
 
 @dataclass(frozen=True)
@@ -46,8 +47,9 @@ class FramePredictor(Protocol):
         ...
 
     def predict(self, t: float, agents: Sequence[SeenAgent]) -> dict[str, list[PredictedMode]]:
-        """Predictions at time ``t`` for the agents of this frame, modes sorted by
-        probability, descending. Agents left out are treated as unpredicted."""
+        """Predictions at time ``t`` for the agents of this frame with ``predict`` set (the
+        others, the ego, are context), modes sorted by probability, descending. Agents left
+        out are treated as unpredicted."""
         ...
 
     def close(self) -> None: ...
@@ -72,6 +74,8 @@ class ConstantVelocityPredictor:
     def predict(self, t: float, agents: Sequence[SeenAgent]) -> dict[str, list[PredictedMode]]:
         out: dict[str, list[PredictedMode]] = {}
         for agent in agents:
+            if not agent.predict:
+                continue
             start = np.array([agent.x, agent.y])
             velocity = np.array([agent.vx, agent.vy])
             out[agent.id] = [PredictedMode(1.0, start + self._offsets * velocity)]

@@ -65,6 +65,7 @@ class ServicePredictor:
                     id=a.id,
                     type=a.type,
                     history=(Point(t=t, x=a.x, y=a.y, heading=a.heading, vx=a.vx, vy=a.vy),),
+                    predict=a.predict,
                 )
                 for a in agents
             ],

@@ -18,6 +18,7 @@ from clients.sim.episode import EpisodeResult, run_episode
 from clients.sim.planner import DEFAULT_PLANNER, PlannerConfig
 from clients.sim.protocol import FramePredictor, PredictorFactory
 from clients.sim.scenario import EPISODE_S, NETWORKS, Scenario, ScenarioError, make_scenario
+from clients.sim.stats import mcnemar_exact, paired_bootstrap
 
 
 @dataclass
@@ -46,6 +47,8 @@ def aggregate(episodes: Sequence[EpisodeResult]) -> dict:
     def mean(key: str) -> float:
         return float(np.mean([getattr(e, key) for e in episodes]))
 
+    first_second = [x for e in episodes for x in e.appearance_ade_1s]
+
     return {
         "episodes": len(episodes),
         "dist_m": mean("dist_m"),
@@ -58,6 +61,10 @@ def aggregate(episodes: Sequence[EpisodeResult]) -> dict:
         "mean_predict_ms": sum(e.mean_predict_ms * e.steps for e in episodes) / steps,
         "mean_agents": sum(e.mean_agents * e.steps for e in episodes) / steps,
         "missing_predictions": sum(e.missing_predictions for e in episodes),
+        "appearances": sum(e.appearances for e in episodes),
+        "near_appearances": sum(e.near_appearances for e in episodes),
+        # the online error in the first second after an agent appeared (issue 17)
+        "appearance_ade_1s": float(np.mean(first_second)) if first_second else None,
         "arrived": sum(e.arrived for e in episodes),
         "mean_speed": mean("mean_speed"),
         "jerk_authors": mean("jerk_authors"),
@@ -91,6 +98,7 @@ def run_experiment(
     duration_s: float = EPISODE_S,
     trace: bool = False,
     planner: PlannerConfig = DEFAULT_PLANNER,
+    occlusion: bool = True,
 ) -> ExperimentResult:
     """Every scenario once with a predictor from ``predictor_factory`` (one per process,
     reused across its episodes: ``open``/``close`` bracket each episode).
@@ -100,7 +108,7 @@ def run_experiment(
     """
     started = time.perf_counter()
     todo = scenario_list(scenarios, seed, networks, duration_s)
-    jobs = [(s, top_k, data_dir, trace, planner) for s in todo]
+    jobs = [(s, top_k, data_dir, trace, planner, occlusion) for s in todo]
     episodes: list[EpisodeResult] = []
     skipped: list[dict] = []
     bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc=f"sim top-{top_k}")
@@ -142,12 +150,18 @@ def _init_worker(factory: PredictorFactory) -> None:
 
 
 def _run_job(
-    job: tuple[Scenario, int, Path | None, bool, PlannerConfig],
+    job: tuple[Scenario, int, Path | None, bool, PlannerConfig, bool],
 ) -> EpisodeResult | dict:
-    scenario, top_k, data_dir, trace, planner = job
+    scenario, top_k, data_dir, trace, planner, occlusion = job
     try:
         return run_episode(
-            scenario, _WORKER["predictor"], top_k, data_dir, planner=planner, trace=trace
+            scenario,
+            _WORKER["predictor"],
+            top_k,
+            data_dir,
+            planner=planner,
+            trace=trace,
+            occlusion=occlusion,
         )
     except ScenarioError as error:
         return {"scenario": scenario.id, "error": str(error)}
@@ -267,13 +281,14 @@ def _episodes(root: Path, model: str, k: int) -> dict[str, dict]:
 
 def paired_table(root: Path, a: str = "pop", b: str = "hivt") -> str:
     """Model ``a`` against model ``b`` scenario by scenario (the same scenarios, the same
-    seeds): the mean per-scenario difference of each metric with its standard error, and the
-    scenarios where only one of them collided. Scenario-to-scenario spread (DIST ranges over
-    hundreds of metres) cancels in the pairs."""
+    seeds): the mean per-scenario difference ``a - b`` of each metric with its bootstrap 95 %
+    interval, the scenarios where only one of them collided, and McNemar's exact p of those
+    collision outcomes (:mod:`clients.sim.stats`). Scenario-to-scenario spread (DIST ranges
+    over hundreds of metres) cancels in the pairs."""
     lines = [
         f"| K | scenarios | Δ DIST (m) | Δ JERK (m/s³) | Δ RC (m/s²) | Δ CT | collided: only {a} "
-        f"| only {b} | both |",
-        "|---:|---:|---:|---:|---:|---:|---|---|---|",
+        f"| only {b} | both | McNemar p |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for k in sorted({s["top_k"] for s in collect_summaries(root)}):
         ea, eb = _episodes(root, a, k), _episodes(root, b, k)
@@ -282,11 +297,16 @@ def paired_table(root: Path, a: str = "pop", b: str = "hivt") -> str:
             continue
         cells = []
         for key in ("dist_m", "jerk", "rc", "ct"):
-            d = np.array([ea[s][key] - eb[s][key] for s in common], float)
-            sem = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
-            cells.append(f"{d.mean():+.2f} ± {sem:.2f}")
-        hit_a = {s for s in common if ea[s]["ct"] + ea[s]["rct"] > 0}
-        hit_b = {s for s in common if eb[s]["ct"] + eb[s]["rct"] > 0}
-        only = [", ".join(sorted(x)) or "–" for x in (hit_a - hit_b, hit_b - hit_a, hit_a & hit_b)]
-        lines.append(f"| {k} | {len(common)} | {' | '.join(cells)} | {' | '.join(only)} |")
+            mean, low, high = paired_bootstrap(
+                [eb[s][key] for s in common], [ea[s][key] for s in common]
+            )
+            cells.append(f"{mean:+.2f} [{low:+.2f}, {high:+.2f}]")
+        hit_a = [ea[s]["ct"] + ea[s]["rct"] > 0 for s in common]
+        hit_b = [eb[s]["ct"] + eb[s]["rct"] > 0 for s in common]
+        test = mcnemar_exact(hit_a, hit_b)
+        both = sum(x and y for x, y in zip(hit_a, hit_b, strict=True))
+        lines.append(
+            f"| {k} | {len(common)} | {' | '.join(cells)} | {test.only_a} | {test.only_b} "
+            f"| {both} | {test.p_value:.3f} |"
+        )
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""

@@ -56,13 +56,15 @@ class RecordingPredictor(ConstantVelocityPredictor):
         self.opened: list[tuple[str, int]] = []
         self.closed = 0
         self.frames: list[tuple[float, list[SeenAgent]]] = []
+        self.answers: list[dict[str, list[PredictedMode]]] = []
 
     def open(self, scenario_id: str, lanes: list[dict]) -> None:
         self.opened.append((scenario_id, len(lanes)))
 
     def predict(self, t: float, agents: Sequence[SeenAgent]) -> dict[str, list[PredictedMode]]:
         self.frames.append((t, list(agents)))
-        return super().predict(t, agents)
+        self.answers.append(super().predict(t, agents))
+        return self.answers[-1]
 
     def close(self) -> None:
         self.closed += 1
@@ -94,11 +96,14 @@ def test_closed_loop_with_cv_reports_all_metrics(data_dir: Path, tmp_path: Path)
     assert "| cv | 1 |" in table and "DIST" in table and "RCT" in table
 
 
-def test_sensor_sees_only_the_vehicles_within_50_m(data_dir: Path) -> None:
+def test_sensor_sees_only_the_vehicles_within_50_m_and_the_ego_is_context(
+    data_dir: Path,
+) -> None:
     from clients.sim.episode import run_episode
+    from clients.sim.scenario import EGO_ID
 
     predictor = RecordingPredictor()
-    scenario = make_scenario(QUICK[1], 0, duration_s=6.0)
+    scenario = make_scenario(QUICK[1], 0, duration_s=12.0)  # long enough for agents to appear
     result = run_episode(scenario, predictor, 1, data_dir, trace=True)
     assert predictor.opened == [(scenario.id, predictor.opened[0][1])]
     assert predictor.opened[0][1] > 100 and predictor.closed == 1
@@ -106,8 +111,14 @@ def test_sensor_sees_only_the_vehicles_within_50_m(data_dir: Path) -> None:
     ego_at = {round(step["t"], 1): step for step in result.extra["trace"]}
     assert len(ego_at) == result.steps >= len(predictor.frames) > 0.9 * result.steps
     first_seen: dict[str, int] = {}
-    for k, (t, agents) in enumerate(predictor.frames):
+    for k, (t, frame) in enumerate(predictor.frames):
         step = ego_at[round(t, 1)]
+        # the ego goes first in every frame, as context at its own pose, and is never predicted
+        ego, agents = frame[0], frame[1:]
+        assert ego.id == EGO_ID and not ego.predict and all(a.predict for a in agents)
+        assert math.dist((ego.x, ego.y), (step["x"], step["y"])) < 1e-2  # the trace rounds
+        assert EGO_ID not in predictor.answers[k]
+        assert set(predictor.answers[k]) == {a.id for a in agents}
         assert len(agents) == step["agents"]
         for a in agents:
             assert a.type in SERVICE_TYPES
@@ -115,8 +126,18 @@ def test_sensor_sees_only_the_vehicles_within_50_m(data_dir: Path) -> None:
             assert math.hypot(a.vx, a.vy) < 40.0
             first_seen.setdefault(a.id, k)
         assert len({a.id for a in agents}) == len(agents)
-    # traffic flows through the sensor range: some vehicles appear after the first frame
+    # traffic flows through the sensor range: some vehicles appear after the first frame,
+    # and the episode counts them (those first seen at a later step than the first)
     assert any(k > 0 for k in first_seen.values())
+    start = result.extra["trace"][0]["t"]
+    later = {a.id for t, frame in predictor.frames if t > start + 1e-6 for a in frame[1:]}
+    early = {a.id for t, frame in predictor.frames if t <= start + 1e-6 for a in frame[1:]}
+    assert result.appearances == len(later - early) > 0
+    assert 0 <= result.near_appearances <= result.appearances
+    # cv predicted every appeared agent: each that stayed tracked has its first-second error,
+    # small for constant velocity over 1 s in city traffic
+    assert 0 < len(result.appearance_ade_1s) <= result.appearances
+    assert all(0.0 <= e < 10.0 for e in result.appearance_ade_1s)
 
 
 # ---------------------------------------------------------------------------------------

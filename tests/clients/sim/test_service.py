@@ -55,6 +55,9 @@ def test_the_paired_table_compares_the_same_scenarios(tmp_path) -> None:
     run("pop", [("a", 110.0, 0), ("b", 50.0, 1), ("c", 20.0, 0)])
     run("hivt", [("a", 100.0, 1), ("b", 40.0, 1), ("d", 5.0, 0)])  # d: pop never ran it
     [row] = paired_table(tmp_path).splitlines()[2:]
-    assert (
-        row == "| 1 | 2 | +10.00 ± 0.00 | +0.00 ± 0.00 | +0.00 ± 0.00 | -0.50 ± 0.50 | – | a | b |"
-    )
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:5] == ["1", "2", "+10.00 [+10.00, +10.00]", "+0.00 [+0.00, +0.00]",
+                         "+0.00 [+0.00, +0.00]"]  # fmt: skip
+    assert cells[5] == "-0.50 [-1.00, +0.00]"  # CT: -1 on a, 0 on b
+    # a: only hivt collided; b: both did; one discordant scenario: McNemar p = 1
+    assert cells[6:] == ["0", "1", "1", "1.000"]
