@@ -214,6 +214,21 @@ def markdown_table(summaries: Sequence[dict]) -> str:
             f"{s['mean_predict_ms']:.2f} | {s['mean_agents']:.1f} | {s['steps_per_s']:.0f} | "
             f"{s['episode_wall_s']:.2f} |"
         )
+    lines += [
+        "",
+        "| model | K | appearances | first seen within 30 m | top-mode error, first second (m) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for s in rows:
+        if not s.get("episodes") or "appearances" not in s:
+            continue  # a run from before issue 17 did not count them
+        appeared, near = s["appearances"], s["near_appearances"]
+        share = f"{near} ({100 * near / appeared:.0f} %)" if appeared else "0"
+        error = s.get("appearance_ade_1s")
+        lines.append(
+            f"| {s['model']} | {s['top_k']} | {appeared} | {share} | "
+            f"{'–' if error is None else f'{error:.2f}'} |"
+        )
     return "\n".join(lines) + "\n"
 
 

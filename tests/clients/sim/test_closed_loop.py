@@ -94,6 +94,11 @@ def test_closed_loop_with_cv_reports_all_metrics(data_dir: Path, tmp_path: Path)
         assert abs(integrated - e["dist_m"]) < 0.1 * e["dist_m"] + 3.0
     table = (out / "table.md").read_text()
     assert "| cv | 1 |" in table and "DIST" in table and "RCT" in table
+    # the appearances, summed over the episodes, in the third table
+    appeared = sum(e["appearances"] for e in episodes)
+    assert summary["appearances"] == appeared
+    assert summary["near_appearances"] == sum(e["near_appearances"] for e in episodes)
+    assert f"| cv | 1 | {appeared} |" in table
 
 
 def test_sensor_sees_only_the_vehicles_within_50_m_and_the_ego_is_context(
