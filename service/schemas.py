@@ -27,11 +27,14 @@ def type_name(object_type: int) -> str:
     return ObjectType(object_type).name.lower()
 
 
+# the wire names of agent types: the taxonomy's, and "other", what evaluation formats (as
+# ../shared/tools/service_eval.py) call an agent of none of their types: read as unknown
+AGENT_TYPES: dict[str, int] = {type_name(t): int(t) for t in ObjectType} | {
+    "other": int(ObjectType.UNKNOWN)
+}
 # members computed from the model's enums, so that the two cannot drift apart; mypy cannot
 # read an enum whose members are computed, hence the ignores
-AgentType = StrEnum(  # type: ignore[misc]
-    "AgentType", [(type_name(t), type_name(t)) for t in ObjectType]
-)
+AgentType = StrEnum("AgentType", [(name, name) for name in AGENT_TYPES])  # type: ignore[misc]
 LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])  # type: ignore[misc]
 
 Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]

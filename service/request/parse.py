@@ -25,11 +25,11 @@ import numpy as np
 import orjson
 from pydantic import ValidationError
 
-from model.scene import ObjectType
 from service.errors import from_pydantic
 from service.ops.settings import ROUTES
 from service.request.resample import NUM_COLUMNS
 from service.schemas import (
+    AGENT_TYPES,
     MAX_COORD_M,
     MAX_HEADING,
     MAX_SPEED_MPS,
@@ -38,14 +38,12 @@ from service.schemas import (
     MapIn,
     Point,
     PredictRequest,
-    type_name,
 )
 
 REQUEST_KEYS = frozenset(PredictRequest.model_fields)
 AGENT_KEYS = frozenset(AgentIn.model_fields)
 POINT_KEYS = frozenset(Point.model_fields)
 ALL_COLUMNS = itemgetter("t", "x", "y", "heading", "vx", "vy")
-AGENT_TYPES = {type_name(t): int(t) for t in ObjectType}
 NUMBER_TYPES = (int, float)
 PLAIN_VALUE_TYPES = {int, float, type(None)}  # bool is not among them
 # per column of a track (t, x, y, heading, vx, vy): the schema's bound on |value|

@@ -21,6 +21,7 @@ APART_M = 200.0  # agents this far apart do not interact
 # sent type -> the assumed_type of the answer (None: predicted as sent)
 ASSUMED = {
     "unknown": "vehicle",
+    "other": "vehicle",  # the evaluation format's name for an agent of none of its types
     "riderless_bicycle": "pedestrian",
     "pedestrian": None,
     "vehicle": None,
