@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import shutil
 import time
 import zlib
@@ -26,16 +25,14 @@ from tqdm import tqdm
 
 from model.data.store import ShardScene, save_lane_graph, write_shard
 from model.data.sumo.networks import (
-    Buildings,
     load_lane_graph,
+    network_buildings,
     network_city,
     network_file,
-    street_buildings,
 )
 from model.data.sumo.observed import ObserverConfig, observed_windows
 from model.data.sumo.simulate import SimulationRun, simulate
 from model.data.sumo.windows import WindowConfig, cut_windows
-from model.scene import LaneGraph
 
 SPLITS = ("train", "val", "test")
 SENSOR_RANGE_M = (50.0, 120.0)  # drawn per run
@@ -357,7 +354,7 @@ def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
     if job.observed:
         sensor = replace(plan.observer.sensor, range_m=round(float(rng.uniform(*SENSOR_RANGE_M))))
         config = replace(plan.observer, sensor=sensor, max_windows=job.max_windows)
-        buildings = _buildings(job.run.network, net_file, lanes, network_dir)
+        buildings = network_buildings(job.run.network, net_file, network_dir, lanes=lanes)
         windows = observed_windows(tracks, lanes, job.run.name, city, config, rng, buildings)
     else:
         config = WindowConfig(**{**asdict(plan.window), "max_windows": job.max_windows})
@@ -387,20 +384,6 @@ def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
         "simulate_s": round(t_sim, 2),
         "total_s": round(time.time() - t0, 2),
     }
-
-
-def _buildings(network: str, net_file: Path, lanes: LaneGraph, network_dir: Path) -> Buildings:
-    """The network's street facades (``street_buildings``), made once and kept beside it."""
-    path = network_dir / f"{network}.buildings.npz"
-    if path.exists():
-        with np.load(path) as d:
-            return Buildings(d["centre"], d["heading"], d["half_length"], d["half_width"])
-    buildings = street_buildings(net_file, lanes, seed=_stable_hash(network))
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **asdict(buildings))
-    tmp.replace(path)
-    return buildings
 
 
 def _observed(jobs: list[Job | NgsimJob]) -> bool:

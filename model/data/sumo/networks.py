@@ -8,7 +8,8 @@ import gzip
 import os
 import shutil
 import subprocess
-from dataclasses import dataclass
+import zlib
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -349,6 +350,27 @@ def street_buildings(net_file: Path, lanes: LaneGraph, seed: int) -> Buildings:
     half_length, half_width = np.asarray(lengths) / 2, np.full(len(centre), BUILDING_DEPTH_M / 2)
     keep = _clear_of_lanes(centre, heading, half_length, half_width, lanes)
     return Buildings(centre[keep], heading[keep], half_length[keep], half_width[keep])
+
+
+def network_buildings(
+    network: str, net_file: Path, network_dir: Path, lanes: LaneGraph | None = None
+) -> Buildings:
+    """The network's street facades (``street_buildings`` on its walkable lanes, seeded by
+    its name), made once and kept beside the network file: the training data's observer
+    and the closed loop see the same buildings."""
+    path = network_dir / f"{network}.buildings.npz"
+    if path.exists():
+        with np.load(path) as d:
+            return Buildings(d["centre"], d["heading"], d["half_length"], d["half_width"])
+    if lanes is None:
+        lanes = load_lane_graph(net_file, walkable=True)
+    # crc32, not hash(): Python salts hash() per process
+    buildings = street_buildings(net_file, lanes, seed=zlib.crc32(network.encode()))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **asdict(buildings))
+    tmp.replace(path)
+    return buildings
 
 
 def _clear_of_lanes(

@@ -100,11 +100,11 @@ def simulate(run: SimulationRun, work_dir: Path, network_dir: Path) -> Tracks:
     random_trips(net, routes, run, work_dir)
     route_files = [routes]
     if run.stop_share > 0:
-        _add_kerb_stops(net, routes, run)
+        add_kerb_stops(net, routes, run)
     if run.bicycle_density > 0:
-        route_files.append(_random_bicycle_trips(net, run, work_dir))
+        route_files.append(random_bicycle_trips(net, run, work_dir))
     if run.pedestrian_density > 0:
-        route_files.append(_random_walks(net, run, work_dir))
+        route_files.append(random_walks(net, run, work_dir))
     fcd = work_dir / "fcd.parquet"
     collisions = work_dir / "collisions.xml"
     _run_libsumo(net, types_file, route_files, fcd, collisions, run)
@@ -127,7 +127,7 @@ def random_trips(net: Path, routes: Path, run: SimulationRun, work_dir: Path) ->
     )  # fmt: skip
 
 
-def _random_bicycle_trips(net: Path, run: SimulationRun, work_dir: Path) -> Path:
+def random_bicycle_trips(net: Path, run: SimulationRun, work_dir: Path) -> Path:
     routes = work_dir / "bicycles.rou.xml"
     _run_random_trips(
         net, work_dir / "bicycle_trips.xml", routes, run.bicycle_density, run, work_dir,
@@ -139,7 +139,7 @@ def _random_bicycle_trips(net: Path, run: SimulationRun, work_dir: Path) -> Path
     return routes
 
 
-def _random_walks(net: Path, run: SimulationRun, work_dir: Path) -> Path:
+def random_walks(net: Path, run: SimulationRun, work_dir: Path) -> Path:
     """Walkers on the sidewalks and crossings; they take the ``DEFAULT_PEDTYPE`` walkers."""
     routes = work_dir / "walks.rou.xml"
     _run_random_trips(
@@ -183,7 +183,7 @@ def _run_tool(cmd: list[str], run: SimulationRun, work_dir: Path, what: str) -> 
 KERB_STOP_S = (10.0, 90.0)  # how long a car that pulls over stays at the kerb
 
 
-def _add_kerb_stops(net: Path, routes: Path, run: SimulationRun) -> None:
+def add_kerb_stops(net: Path, routes: Path, run: SimulationRun) -> None:
     """A share of the cars pulls over on an edge in the middle of its route, parks at the kerb
     (off the lane, so traffic passes) for 10-90 s and pulls out again."""
     import sumolib
