@@ -17,8 +17,16 @@ from types import ModuleType
 
 import numpy as np
 
-from model.data.sumo.networks import network_file, sumo_binary, sumo_home
-from model.data.sumo.simulate import SimulationRun, quiet_stdout, random_trips
+from clients.sim.families import CONFLICT_WINDOW_M, LinkTable, family
+from model.data.sumo.networks import WALKABLE, network_file, sumo_binary, sumo_home
+from model.data.sumo.simulate import (
+    SimulationRun,
+    add_kerb_stops,
+    quiet_stdout,
+    random_bicycle_trips,
+    random_trips,
+    random_walks,
+)
 from model.data.sumo.vtypes import MAX_SPEED, vtype_additional
 from model.scene import TIME_STEP
 
@@ -29,6 +37,7 @@ NETWORKS: tuple[str, ...] = ("braunschweig", "ingolstadt", "berlin")
 # whole-city simulation (about half the steps/s at 110) more than it adds neighbours
 DENSITY: dict[str, float] = {"berlin": 90.0, "braunschweig": 120.0, "ingolstadt": 300.0}
 WARMUP_S = 120.0  # the networks fill from empty; by then traffic is in a steady state
+DEMANDS_PER_NETWORK = 10  # a family's demand files per network (see make_scenario)
 EPISODE_S = 20.0  # 200 planner steps
 
 EGO_ID = "ego"
@@ -49,7 +58,6 @@ EGO_VTYPE = (
 MIN_ROUTE_M = 250.0
 MAX_ROUTE_M = 1500.0
 JUNCTION_WINDOW_M = 200.0
-MIN_JUNCTIONS = 2
 MIN_NEIGHBOURS = 3  # vehicles within 50 m when the ego enters: dense traffic
 MIN_MEAN_SPEED = 2.0  # m/s, their mean: traffic that flows, not a standing queue
 RED_LIGHT_REJECT_M = 80.0  # no start with a red or yellow light this close ahead
@@ -72,10 +80,12 @@ class Scenario:
     sumo_seed: int
     warmup_s: float = WARMUP_S
     duration_s: float = EPISODE_S
+    family: str = "traffic"  # clients.sim.families: the demand mix and the route's conflict
 
     @property
     def id(self) -> str:
-        return f"{self.network}-s{self.seed}-{self.index:03d}"
+        base = f"{self.network}-s{self.seed}-{self.index:03d}"
+        return base if self.family == "traffic" else f"{self.family}-{base}"
 
     @property
     def steps(self) -> int:
@@ -88,22 +98,52 @@ class Scenario:
 def make_scenario(
     index: int,
     seed: int,
-    networks: tuple[str, ...] = NETWORKS,
+    networks: tuple[str, ...] | None = None,
     duration_s: float = EPISODE_S,
+    family_name: str = "traffic",
 ) -> Scenario:
-    """Scenario ``index`` of the list drawn with ``seed``: networks in turn, seeds drawn."""
-    rng = np.random.default_rng([seed, index])
-    network = networks[index % len(networks)]
-    demand_seed, sumo_seed = (int(x) for x in rng.integers(0, 2**31 - 1, size=2))
-    return Scenario(index, seed, network, DENSITY.get(network, 60.0), demand_seed, sumo_seed,
-                    duration_s=duration_s)  # fmt: skip
+    """Scenario ``index`` of the list drawn with ``seed`` in a family: the family's networks
+    (or ``networks``) in turn, seeds drawn. Families draw from their own streams, so
+    scenario ``i`` of one family does not depend on the others."""
+    pool = networks or family(family_name).networks
+    network = pool[index % len(pool)]
+    density = DENSITY.get(network.removesuffix(WALKABLE), 60.0)
+    if family_name == "traffic":  # the loop before issue 17: its own demand per scenario
+        rng = np.random.default_rng([seed, index])
+        demand_seed, sumo_seed = (int(x) for x in rng.integers(0, 2**31 - 1, size=2))
+        return Scenario(index, seed, network, density, demand_seed, sumo_seed,
+                        duration_s=duration_s)  # fmt: skip
+    # A family draws each scenario's SUMO seed (and so its ego start) but its demand from
+    # a pool of DEMANDS_PER_NETWORK per network: randomTrips takes seconds, and hundreds of
+    # scenarios need not as many demand files. Streams of their own per family, so that
+    # scenario i of one family does not depend on the others.
+    tag = [*family_name.encode()]
+    slot = (index // len(pool)) % DEMANDS_PER_NETWORK
+    demand_seed = int(
+        np.random.default_rng([seed, *tag, *network.encode(), slot]).integers(2**31 - 1)
+    )
+    sumo_seed = int(np.random.default_rng([seed, index, *tag]).integers(2**31 - 1))
+    return Scenario(index, seed, network, density, demand_seed, sumo_seed,
+                    duration_s=duration_s, family=family_name)  # fmt: skip
+
+
+def simulation_run(scenario: Scenario) -> SimulationRun:
+    """The demand of ``scenario``: its cars, and its family's walkers, cyclists and kerbside
+    stops."""
+    spec = family(scenario.family)
+    return SimulationRun(
+        scenario.network, scenario.density, scenario.demand_seed,
+        duration_s=scenario.warmup_s + scenario.duration_s + 60.0,
+        pedestrian_density=spec.pedestrian_density, bicycle_density=spec.bicycle_density,
+        stop_share=spec.stop_share,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class EgoRoute:
     edges: tuple[str, ...]
     length_m: float
-    junctions: tuple[str, ...]  # junctions with foe traffic in the first 200 m
+    junctions: tuple[str, ...]  # the junctions ahead with the family's conflict
     start_time_s: float  # when the ego entered
     neighbours_at_start: int
 
@@ -116,37 +156,46 @@ def libsumo() -> ModuleType:
     return module
 
 
-def prepare_files(scenario: Scenario, data_dir: Path) -> tuple[Path, Path, Path]:
-    """Network, vehicle types and routes of ``scenario``, built once and cached on disk
-    (``data_dir/networks``, ``data_dir/sim``): randomTrips is most of the set-up time."""
+def prepare_files(scenario: Scenario, data_dir: Path) -> tuple[Path, Path, tuple[Path, ...]]:
+    """Network, vehicle types and route files of ``scenario`` (cars; cyclists and walkers
+    when its family has them), built once and cached on disk (``data_dir/networks``,
+    ``data_dir/sim``): randomTrips is most of the set-up time."""
     net = network_file(scenario.network, data_dir / "networks")
-    run = SimulationRun(scenario.network, scenario.density, scenario.demand_seed,
-                        duration_s=scenario.warmup_s + scenario.duration_s + 60.0)  # fmt: skip
+    run = simulation_run(scenario)
     # absolute: randomTrips runs with its scratch folder as working directory
     folder = (data_dir / "sim" / f"{run.name}_{run.duration_s:g}s").resolve()
-    routes = folder / "routes.rou.xml"
     types = folder / "types.add.xml"
-    if not routes.exists():
+    done = folder / "done"
+    if not done.exists():
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            tmp_routes = Path(tmp) / "routes.rou.xml"
-            random_trips(net.resolve(), tmp_routes, run, Path(tmp))
-            additional, _ = vtype_additional(scenario.demand_seed)
-            (Path(tmp) / "types.add.xml").write_text(
+            scratch = Path(tmp)
+            made = [scratch / "routes.rou.xml"]
+            random_trips(net.resolve(), made[0], run, scratch)
+            if run.stop_share > 0:
+                add_kerb_stops(net.resolve(), made[0], run)
+            if run.bicycle_density > 0:
+                made.append(random_bicycle_trips(net.resolve(), run, scratch))
+            if run.pedestrian_density > 0:
+                made.append(random_walks(net.resolve(), run, scratch))
+            additional, _ = vtype_additional(scenario.demand_seed, varied=run.varied)
+            (scratch / "types.add.xml").write_text(
                 additional.replace("</additional>", EGO_VTYPE + "</additional>")
             )
-            # types first: a concurrent reader that sees the routes also sees the types
-            os.replace(Path(tmp) / "types.add.xml", types)
-            os.replace(tmp_routes, routes)
+            for path in [scratch / "types.add.xml", *made]:
+                os.replace(path, folder / path.name)
+            # last: a concurrent reader that sees the marker sees every file
+            done.write_text("\n".join(p.name for p in made) + "\n")
+    routes = tuple(folder / name for name in done.read_text().split())
     return net, types, routes
 
 
-def start_sumo(scenario: Scenario, net: Path, types: Path, routes: Path) -> ModuleType:
+def start_sumo(scenario: Scenario, net: Path, types: Path, routes: tuple[Path, ...]) -> ModuleType:
     """libsumo started on the scenario (one simulation per process), warmed up."""
     sumo = libsumo()
     sumo.start([
         sumo_binary("sumo"),
-        "-n", str(net), "-a", str(types), "-r", str(routes),
+        "-n", str(net), "-a", str(types), "-r", ",".join(str(r) for r in routes),
         "--step-length", f"{TIME_STEP:g}",
         "--lanechange.duration", "3",  # no lateral teleports, as in the training data
         # collisions: reported, cars drive on; physical overlap only, junctions included
@@ -183,7 +232,7 @@ def insert_ego(sumo: ModuleType, scenario: Scenario) -> EgoRoute:
             tried.add(start)
             if len(tried) > MAX_START_TRIES:
                 break
-            route = _route_from(sumo, topology, start, rng)
+            route = _route_from(sumo, topology, start, rng, scenario.family)
             if route is None:
                 continue
             edges, length, junctions = route
@@ -228,10 +277,11 @@ def _moving_neighbours(sumo: ModuleType) -> int | None:
 
 
 class _Topology:
-    """Edges that allow cars, their lengths and midpoints, and junction incidences."""
+    """Edges that allow cars, their lengths and midpoints, and the junctions' links."""
 
     def __init__(self, sumo: ModuleType) -> None:
         self.sumo = sumo
+        self.links = LinkTable(sumo)
         self.drivable: dict[str, np.ndarray] = {}  # edge -> midpoint of its first lane
         for edge in sumo.edge.getIDList():
             if edge.startswith(":"):
@@ -243,32 +293,20 @@ class _Topology:
                 self.drivable[edge] = shape[len(shape) // 2]
         self.names = sorted(self.drivable)
         self.midpoints = np.stack([self.drivable[e] for e in self.names])
-        self._incoming: dict[str, list[str]] = {}
-
-    def incoming(self, junction: str) -> list[str]:
-        if junction not in self._incoming:
-            self._incoming[junction] = [
-                e for e in self.sumo.junction.getIncomingEdges(junction) if not e.startswith(":")
-            ]
-        return self._incoming[junction]
-
-    def has_foes(self, edge_in: str, edge_out: str) -> bool:
-        """Whether traffic from another edge enters the junction between ``edge_in`` and
-        ``edge_out`` (a crossing, a merge, a T), not just the oncoming direction of a road."""
-        node = self.sumo.edge.getToJunction(edge_in)
-        beyond = self.sumo.edge.getToJunction(edge_out)
-        for other in self.incoming(node):
-            if other == edge_in:
-                continue
-            if self.sumo.edge.getFromJunction(other) == beyond:
-                continue  # the reverse of the outgoing edge: oncoming traffic
-            return True
-        return False
 
 
 def _route_from(
-    sumo: ModuleType, topology: _Topology, start: str, rng: np.random.Generator
+    sumo: ModuleType,
+    topology: _Topology,
+    start: str,
+    rng: np.random.Generator,
+    family_name: str = "traffic",
 ) -> tuple[tuple[str, ...], float, tuple[str, ...]] | None:
+    """A route from ``start`` whose first junctions have the family's conflict: the old
+    loop's two junctions with foes in 200 m, or one conflict of the family's kind in the
+    first ``CONFLICT_WINDOW_M`` (where an 8-20 s episode gets to)."""
+    spec = family(family_name)
+    window = JUNCTION_WINDOW_M if family_name == "traffic" else CONFLICT_WINDOW_M
     dist = np.linalg.norm(topology.midpoints - topology.drivable[start], axis=1)
     candidates = [topology.names[i] for i in np.flatnonzero((dist > 150.0) & (dist < 800.0))]
     if not candidates:
@@ -283,10 +321,10 @@ def _route_from(
         junctions, arc = [], 0.0
         for a, b in zip(edges[:-1], edges[1:], strict=True):
             arc += sumo.lane.getLength(f"{a}_0")
-            if arc > JUNCTION_WINDOW_M:
+            if arc > window:
                 break
-            if topology.has_foes(a, b):
+            if spec.conflict in topology.links.conflicts_of(a, b):
                 junctions.append(sumo.edge.getToJunction(a))
-        if len(junctions) >= MIN_JUNCTIONS:
+        if len(junctions) >= spec.min_conflicts:
             return edges, float(stage.length), tuple(junctions)
     return None
