@@ -1,22 +1,25 @@
-"""One closed-loop episode: SUMO steps at 0.1 s; each step the ego senses the vehicles within
-50 m that are in its line of sight (:mod:`clients.sim.sensing`), the predictor forecasts them
-with the ego as a context agent, the planner picks the ego's speed, and the metrics log what
-happened."""
+"""One closed-loop episode: SUMO steps at 0.1 s; each step the ego senses the road users
+(vehicles, cyclists, walkers) within 50 m that are in its line of sight, through a tracker
+(:mod:`clients.sim.sensing`), the predictor forecasts them with the ego as a context agent,
+the planner picks the ego's speed, and the metrics log what happened: collisions, near misses
+and how long the sensor had seen the other road user of each."""
 
 from __future__ import annotations
 
 import math
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 
-from clients.sim.geometry import BodyTracker, Polyline, front_to_centre
+from clients.sim.geometry import BodyTracker, Polyline, boxes_overlap, front_to_centre
 from clients.sim.lanes import network_lanes
 from clients.sim.metrics import (
+    NEAR_MISS_M,
+    NEAR_MISS_MIN_SPEED,
     Collision,
     CollisionCounter,
     authors_jerk,
@@ -50,8 +53,9 @@ from clients.sim.scenario import (
     prepare_files,
     start_sumo,
 )
-from clients.sim.sensing import NEAR_APPEARANCE_M, Body, sensed
+from clients.sim.sensing import NEAR_APPEARANCE_M, Body, Tracker, sensed
 from model.data.paths import default_data_dir
+from model.data.sumo.networks import Buildings, network_buildings
 from model.data.sumo.vtypes import MAX_SPEED
 from model.scene import TIME_STEP
 
@@ -87,9 +91,10 @@ class EpisodeResult:
     rct: int
     stopped_collisions: int
     collisions: list[dict]
+    near_misses: list[dict]  # gaps under 0.5 m to a road user the ego did not collide with
     planner_failure_rate: float
     mean_predict_ms: float  # per frame sent to the predictor
-    mean_agents: float  # vehicles in sensor range per frame
+    mean_agents: float  # road users sensed per frame
     missing_predictions: int  # agent-frames the predictor returned nothing for (cv used)
     mean_speed: float
     jerk_authors: float
@@ -130,16 +135,21 @@ def run_episode(
     ``data_dir`` caches networks and demand (default ``$POP_DATA_DIR`` or ``./data``);
     ``trace`` keeps a per-step log (time, ego speed, command, fallback, conflict, agents)
     in ``extra["trace"]``; ``occlusion`` False senses by range alone (the loop before
-    issue 17)."""
+    issue 17), and True also lets the street's buildings hide what is behind them."""
     started = time.perf_counter()
-    net, types, routes = prepare_files(scenario, data_dir or default_data_dir())
+    data_dir = data_dir or default_data_dir()
+    net, types, routes = prepare_files(scenario, data_dir)
+    buildings = (
+        network_buildings(scenario.network, net, data_dir / "networks") if occlusion else None
+    )
     sumo = start_sumo(scenario, net, types, routes)
     try:
         route = insert_ego(sumo, scenario)
         lanes = network_lanes(net.resolve())
         predictor.open(scenario.id, lanes)
         try:
-            loop = _Loop(sumo, scenario, route, predictor, top_k, planner, trace, occlusion)
+            loop = _Loop(sumo, scenario, route, predictor, top_k, planner, trace, occlusion,
+                         buildings)  # fmt: skip
             setup_s = time.perf_counter() - started
             loop.run()
         finally:
@@ -161,10 +171,15 @@ class _Loop:
         planner: PlannerConfig,
         trace: bool,
         occlusion: bool = True,
+        buildings: Buildings | None = None,
     ) -> None:
         self.sumo, self.scenario, self.route = sumo, scenario, route
-        self.occlusion = occlusion
+        self.occlusion, self.buildings = occlusion, buildings
+        self.tracker = Tracker(np.random.default_rng([scenario.seed, scenario.index, 2]))
+        # per road user: length, width and the service's type name
+        self.sizes: dict[str, tuple[float, float, str]] = {}
         self.first_seen_m: dict[str, float] = {}  # per agent, its distance when first seen
+        self.first_seen_step: dict[str, int] = {}
         self.appearances = 0
         self.near_appearances = 0
         self.new_this_step: list[str] = []
@@ -179,6 +194,7 @@ class _Loop:
         self.fallback = ConstantVelocityPredictor()
         self.ego_fronts: deque[tuple[float, float]] = deque()
         self.collisions = CollisionCounter()
+        self.near_misses = CollisionCounter()
         self.speeds: list[float] = []
         self.rc_accels: list[np.ndarray] = []
         self.predict_s: list[float] = []
@@ -198,6 +214,11 @@ class _Loop:
             EGO_ID, tc.CMD_GET_VEHICLE_VARIABLE, TRACK_RADIUS_M,
             [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ACCELERATION,
              tc.VAR_LENGTH, tc.VAR_WIDTH, tc.VAR_VEHICLECLASS],
+        )  # fmt: skip
+        # walkers too: their entries land in the same results (without a vehicle class)
+        sumo.vehicle.subscribeContext(
+            EGO_ID, tc.CMD_GET_PERSON_VARIABLE, TRACK_RADIUS_M,
+            [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED],
         )  # fmt: skip
         self.tc = tc
         self.odometer_start = sumo.vehicle.getDistance(EGO_ID)
@@ -226,26 +247,26 @@ class _Loop:
         poses: dict[str, tuple[float, float, float]] = {}
         for vid, var in context.items():
             x, y = var[tc.VAR_POSITION]
-            poses[vid] = self.bodies.update(vid, step, x, y, var[tc.VAR_ANGLE], var[tc.VAR_LENGTH])
+            length = self._size(vid, var)[0]
+            poses[vid] = self.bodies.update(vid, step, x, y, var[tc.VAR_ANGLE], length)
         self.bodies.forget_except(set(context))
         ex, ey, eh = poses[EGO_ID]
         ego_xy = np.array([ex, ey])
+        self._near_misses(step, poses, context)
 
         self.new_this_step = []
-        bodies = [
-            Body(vid, *poses[vid], var[tc.VAR_LENGTH], var[tc.VAR_WIDTH])
-            for vid, var in context.items()
-        ]
-        visible = sensed((ex, ey), bodies, self.occlusion)
+        bodies = [Body(vid, *poses[vid], *self.sizes[vid][:2]) for vid in context]
+        visible = sensed((ex, ey), bodies, self.occlusion, buildings=self.buildings)
+        self.tracker.forget_except(visible)
         seen: list[SeenAgent] = []
-        for vid, var in context.items():
+        for vid in context:
             if vid == EGO_ID or vid not in visible:
                 continue
-            x, y, h = poses[vid]
-            v = var[tc.VAR_SPEED]
-            seen.append(SeenAgent(vid, sensed_type(var[tc.VAR_VEHICLECLASS]), x, y, h,
-                                  v * math.cos(h), v * math.sin(h)))  # fmt: skip
+            kind = self.sizes[vid][2]
+            x, y, h, vx, vy = self.tracker.report(vid, kind, step, *poses[vid])
+            seen.append(SeenAgent(vid, kind, x, y, h, vx, vy))
             if vid not in self.first_seen_m:
+                self.first_seen_step[vid] = step
                 self.first_seen_m[vid] = distance = math.hypot(x - ex, y - ey)
                 if step > 0:  # present from the start is no appearance
                     self.appearances += 1
@@ -272,9 +293,8 @@ class _Loop:
                 self.missing += 1
                 modes = self.fallback.predict(now, [agent])[agent.id]
             kept = select_top_k(modes, self.top_k)
-            var = context[agent.id]
-            obstacles.append(Obstacle(agent.id, agent.x, agent.y, agent.heading,
-                                      var[tc.VAR_LENGTH], var[tc.VAR_WIDTH],
+            length, width, _ = self.sizes[agent.id]
+            obstacles.append(Obstacle(agent.id, agent.x, agent.y, agent.heading, length, width,
                                       np.stack([m.trajectory for m in kept])))  # fmt: skip
 
         ego_var = context[EGO_ID]
@@ -302,7 +322,8 @@ class _Loop:
                 "lane": sumo.vehicle.getLaneID(EGO_ID),
             })  # fmt: skip
 
-        others = [vid for vid in context if vid != EGO_ID]
+        # vehicles only: the reaction cost is braking imposed on traffic
+        others = [v for v in context if v != EGO_ID and tc.VAR_ACCELERATION in context[v]]
         if others:
             self.rc_accels.append(reaction_samples(
                 ego_xy, eh,
@@ -310,6 +331,56 @@ class _Loop:
                 np.array([poses[v][2] for v in others]),
                 np.array([context[v][tc.VAR_ACCELERATION] for v in others]),
             ))  # fmt: skip
+
+    def _size(self, vid: str, var: dict) -> tuple[float, float, str]:
+        """Length, width and type name of a road user, read once: a vehicle's come with its
+        subscription, a walker's from its person type."""
+        if vid not in self.sizes:
+            tc = self.tc
+            if tc.VAR_VEHICLECLASS in var:
+                self.sizes[vid] = (var[tc.VAR_LENGTH], var[tc.VAR_WIDTH],
+                                   sensed_type(var[tc.VAR_VEHICLECLASS]))  # fmt: skip
+            else:
+                person = self.sumo.person
+                self.sizes[vid] = (person.getLength(vid), person.getWidth(vid), "pedestrian")
+        return self.sizes[vid]
+
+    def _near_misses(
+        self, step: int, poses: dict[str, tuple[float, float, float]], context: dict
+    ) -> None:
+        """Road users (seen or not) whose box comes within ``NEAR_MISS_M`` of the moving
+        ego's without touching it, not from behind; collisions are dropped from them at the
+        end."""
+        tc = self.tc
+        speed = context[EGO_ID][tc.VAR_SPEED]
+        others = [v for v in context if v != EGO_ID]
+        if speed < NEAR_MISS_MIN_SPEED or not others:
+            return
+        ex, ey, eh = poses[EGO_ID]
+        centre = np.array([poses[v][:2] for v in others])
+        heading = np.array([poses[v][2] for v in others])
+        half_l = np.array([self.sizes[v][0] / 2 for v in others])
+        half_w = np.array([self.sizes[v][1] / 2 for v in others])
+        args = (centre, heading, half_l, half_w)
+        near = boxes_overlap(np.array([ex, ey]), eh, EGO_LENGTH / 2 + NEAR_MISS_M,
+                             EGO_WIDTH / 2 + NEAR_MISS_M, *args)  # fmt: skip
+        touching = boxes_overlap(np.array([ex, ey]), eh, EGO_LENGTH / 2, EGO_WIDTH / 2, *args)
+        for k in np.flatnonzero(near & ~touching):
+            vid = others[k]
+            kind = classify_collision((ex, ey), eh, speed, centre[k], heading[k])
+            if kind != "front_side":
+                continue
+            event = Collision(step, self.sumo.simulation.getTime(), vid, "near_miss", "gap",
+                              speed, context[vid][tc.VAR_SPEED], self.sizes[vid][2])  # fmt: skip
+            self.near_misses.report(self._seen(event))
+
+    def _seen(self, event: Collision) -> Collision:
+        """``event`` with how long the sensor had seen its other road user."""
+        first = self.first_seen_step.get(event.other)
+        if first is None:
+            return event
+        return replace(event, seen_for_s=round((event.step - first) * TIME_STEP, 1),
+                       appeared=first > 0)  # fmt: skip
 
     def _score_appearances(
         self,
@@ -365,7 +436,7 @@ class _Loop:
 
     def _collisions(self, step: int) -> None:
         for event in ego_collisions(self.sumo, step):
-            self.collisions.report(event)
+            self.collisions.report(self._seen(event))
 
     def result(self, model: str, setup_s: float, wall_s: float) -> EpisodeResult:
         rc = np.concatenate(self.rc_accels) if self.rc_accels else np.zeros(0)
@@ -390,6 +461,11 @@ class _Loop:
             rct=self.collisions.count("rear"),
             stopped_collisions=self.collisions.count("stopped"),
             collisions=[asdict(e) for e in self.collisions.events],
+            near_misses=[
+                asdict(e)
+                for e in self.near_misses.events
+                if e.other not in {c.other for c in self.collisions.events}
+            ],
             planner_failure_rate=self.failures / steps,
             mean_predict_ms=1000.0 * float(np.mean(self.predict_s)) if self.predict_s else 0.0,
             mean_agents=float(np.mean(self.agent_counts)) if self.agent_counts else 0.0,
@@ -410,25 +486,32 @@ class _Loop:
 
 
 def ego_collisions(sumo: ModuleType, step: int) -> list[Collision]:
-    """The collisions SUMO reported in the last step that involve the ego, classified."""
+    """The collisions SUMO reported in the last step that involve the ego (with a vehicle,
+    a cyclist or a walker), classified."""
     events = []
     for c in sumo.simulation.getCollisions():
         if EGO_ID not in (c.collider, c.victim):
             continue
         other = c.victim if c.collider == EGO_ID else c.collider
-        if other not in sumo.vehicle.getIDList():
+        if other in sumo.vehicle.getIDList():
+            domain, other_type = sumo.vehicle, sensed_type(sumo.vehicle.getVehicleClass(other))
+        elif other in sumo.person.getIDList():
+            domain, other_type = sumo.person, "pedestrian"
+        else:
             continue
-        ego, them = _centre_of(sumo, EGO_ID), _centre_of(sumo, other)
+        ego, them = _centre_of(sumo.vehicle, EGO_ID), _centre_of(domain, other)
         ego_speed = sumo.vehicle.getSpeed(EGO_ID)
         kind = classify_collision(ego[:2], ego[2], ego_speed, them[:2], them[2])
         events.append(Collision(step, sumo.simulation.getTime(), other, kind, c.type, ego_speed,
-                                sumo.vehicle.getSpeed(other)))  # fmt: skip
+                                domain.getSpeed(other), other_type))  # fmt: skip
     return events
 
 
-def _centre_of(sumo: ModuleType, vid: str) -> tuple[float, float, float]:
-    x, y = sumo.vehicle.getPosition(vid)
-    return front_to_centre(x, y, sumo.vehicle.getAngle(vid), sumo.vehicle.getLength(vid))
+def _centre_of(domain: ModuleType, vid: str) -> tuple[float, float, float]:
+    """A vehicle's or a walker's centre and heading (``domain``: ``sumo.vehicle`` or
+    ``sumo.person``)."""
+    x, y = domain.getPosition(vid)
+    return front_to_centre(x, y, domain.getAngle(vid), domain.getLength(vid))
 
 
 class RouteGeometry:

@@ -80,9 +80,20 @@ class Collision:
     time_s: float
     other: str
     kind: str  # "front_side" (CT), "rear" (RCT) or "stopped" (ego standing, not rear)
-    sumo_type: str  # SUMO's own label: collision, junction, frontal, ...
+    sumo_type: str  # SUMO's own label: collision, junction, frontal, ... ("gap": a near miss)
     ego_speed: float
     other_speed: float
+    other_type: str = "vehicle"  # the service's type name of the other road user
+    # how long the ego's sensor had seen the other by then (None: never), and whether it was
+    # first seen after the episode's first step (it appeared, from behind something or range)
+    seen_for_s: float | None = None
+    appeared: bool = False
+
+    @property
+    def after_appearance(self) -> bool:
+        """Whether the other was unseen, or had appeared within the last second: the events
+        partial observation causes (issue 17)."""
+        return self.seen_for_s is None or (self.appeared and self.seen_for_s <= 1.0)
 
 
 def classify_collision(
@@ -103,9 +114,14 @@ def classify_collision(
     return "front_side"
 
 
+NEAR_MISS_M = 0.5  # a gap below this between the ego's box and another's is a near miss
+NEAR_MISS_MIN_SPEED = 1.0  # m/s of the ego: standing, it is passed close, not a near miss
+
+
 class CollisionCounter:
-    """Counts a collision with the same vehicle again only after ``REPEAT_STEPS`` steps
-    without a report of it (with ``collision.action warn`` cars drive through each other)."""
+    """Counts a collision (or near miss) with the same road user again only after
+    ``REPEAT_STEPS`` steps without a report of it (with ``collision.action warn`` cars drive
+    through each other)."""
 
     def __init__(self) -> None:
         self.events: list[Collision] = []
