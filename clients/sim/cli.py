@@ -11,18 +11,18 @@ import sys
 from pathlib import Path
 
 from clients.sdk.grpc import DEFAULT_TARGET
+from clients.sim.families import FAMILIES, REPORTED_FAMILIES
 from clients.sim.planner import DEFAULT_PLANNER, PREDICTIONS_ONLY
 from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory
+from clients.sim.report import family_of, load_runs, paired_table, plot_metrics
 from clients.sim.runner import (
     collect_summaries,
     markdown_table,
-    paired_table,
-    plot_runs,
     run_experiment,
     write_results,
 )
-from clients.sim.scenario import EPISODE_S, NETWORKS
-from model.data.sumo.networks import CITY_NETWORKS
+from clients.sim.scenario import EPISODE_S
+from model.data.sumo.networks import CITY_NETWORKS, WALKABLE
 
 MODELS = ("hivt", "pop", "cv")
 PLANNERS = {"predictions-only": PREDICTIONS_ONLY, "sumo-assisted": DEFAULT_PLANNER}
@@ -61,11 +61,17 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         "--duration", type=float, default=EPISODE_S, help="simulated seconds per episode"
     )
     parser.add_argument(
+        "--family",
+        choices=[*FAMILIES, "all"],
+        default="traffic",
+        help="scenario family (clients/sim/README.md); all: the reported families in turn",
+    )
+    parser.add_argument(
         "--networks",
         nargs="+",
-        default=list(NETWORKS),
-        choices=sorted(CITY_NETWORKS),
-        help="cities, used in turn",
+        default=None,
+        choices=sorted(CITY_NETWORKS) + sorted(f"{c}{WALKABLE}" for c in CITY_NETWORKS),
+        help="cities, used in turn (default: the family's)",
     )
     parser.add_argument(
         "--data-dir",
@@ -90,8 +96,18 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         action="store_true",
         help="sense every vehicle within 50 m, hidden or not (the loop before issue 17)",
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the episodes of an interrupted run with the same options "
+        "(OUT/<model>_k<K>.journal.jsonl) and run only the rest",
+    )
     parser.add_argument("--no-progress", action="store_true")
     return parser  # fmt: skip
+
+
+def families_of(name: str) -> tuple[str, ...]:
+    return REPORTED_FAMILIES if name == "all" else (name,)
 
 
 def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> int:
@@ -102,23 +118,27 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
         result = run_experiment(
             predictor_factory, args.scenarios, args.seed, k,
             progress=not args.no_progress, workers=args.workers, data_dir=args.data_dir,
-            networks=tuple(args.networks), duration_s=args.duration, trace=args.trace,
-            planner=PLANNERS[args.planner], occlusion=not args.no_occlusion,
+            networks=tuple(args.networks) if args.networks else None,
+            duration_s=args.duration, trace=args.trace, planner=PLANNERS[args.planner],
+            occlusion=not args.no_occlusion, families=families_of(args.family),
+            journal=args.out / f"{args.model}_k{k}.journal.jsonl", resume=args.resume,
         )  # fmt: skip
         folder = write_results(result, args.out / f"{result.model}_k{k}")
         print(f"{result.model} K={k}: {len(result.episodes)} episodes in {result.wall_s:.0f} s "
               f"-> {folder}", file=sys.stderr)  # fmt: skip
     summaries = collect_summaries(args.out)
     table = markdown_table(summaries)
-    paired = paired_table(args.out)
+    runs = load_runs(args.out)
+    families = sorted({family_of(e) for episodes in runs.values() for e in episodes})
+    paired = paired_table(runs, families)
     if paired:
         table += (
             "\npop − hivt, paired by scenario (mean [bootstrap 95 % interval]; McNemar's exact"
-            " test on the scenarios with a collision):\n\n" + paired
+            " test on the per-scenario outcome CT > 0):\n\n" + paired
         )
     (args.out / "table.md").write_text(table)
     (args.out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
-    plot_runs(args.out, args.out / "table.png")
+    plot_metrics(runs, families, args.out)
     print(table)
     return 0
 

@@ -17,8 +17,8 @@ from tqdm import tqdm
 from clients.sim.episode import EpisodeResult, run_episode
 from clients.sim.planner import DEFAULT_PLANNER, PlannerConfig
 from clients.sim.protocol import FramePredictor, PredictorFactory
-from clients.sim.scenario import EPISODE_S, NETWORKS, Scenario, ScenarioError, make_scenario
-from clients.sim.stats import mcnemar_exact, paired_bootstrap
+from clients.sim.report import MODEL_ORDER
+from clients.sim.scenario import EPISODE_S, Scenario, ScenarioError, make_scenario
 
 
 @dataclass
@@ -78,12 +78,17 @@ def aggregate(episodes: Sequence[EpisodeResult]) -> dict:
 def scenario_list(
     scenarios: int | Sequence[int],
     seed: int,
-    networks: tuple[str, ...] = NETWORKS,
+    networks: tuple[str, ...] | None = None,
     duration_s: float = EPISODE_S,
+    families: tuple[str, ...] = ("traffic",),
 ) -> list[Scenario]:
-    """``scenarios`` is a count (indices 0..N-1) or explicit indices."""
+    """``scenarios`` is a count (indices 0..N-1) or explicit indices; scenario ``i`` is of
+    family ``families[i % len(families)]``, on that family's networks in turn (or
+    ``networks``)."""
     indices = range(scenarios) if isinstance(scenarios, int) else scenarios
-    return [make_scenario(i, seed, networks, duration_s) for i in indices]
+    return [
+        make_scenario(i, seed, networks, duration_s, families[i % len(families)]) for i in indices
+    ]
 
 
 def run_experiment(
@@ -94,24 +99,44 @@ def run_experiment(
     progress: bool = True,
     workers: int = 1,
     data_dir: Path | None = None,
-    networks: tuple[str, ...] = NETWORKS,
+    networks: tuple[str, ...] | None = None,
     duration_s: float = EPISODE_S,
     trace: bool = False,
     planner: PlannerConfig = DEFAULT_PLANNER,
     occlusion: bool = True,
+    families: tuple[str, ...] = ("traffic",),
+    journal: Path | None = None,
+    resume: bool = False,
 ) -> ExperimentResult:
     """Every scenario once with a predictor from ``predictor_factory`` (one per process,
     reused across its episodes: ``open``/``close`` bracket each episode).
 
     libsumo runs one simulation per process, so ``workers > 1`` runs episodes in spawned
-    processes; the factory must then be picklable.
+    processes; the factory must then be picklable. ``journal`` (a JSON-lines file) gets
+    every outcome as it comes; with ``resume`` the outcomes already there are kept and only
+    the scenarios the journal lacks are run (the caller keeps the other settings the same),
+    without it the journal starts afresh.
     """
     started = time.perf_counter()
-    todo = scenario_list(scenarios, seed, networks, duration_s)
-    jobs = [(s, top_k, data_dir, trace, planner, occlusion) for s in todo]
+    todo = scenario_list(scenarios, seed, networks, duration_s, families)
     episodes: list[EpisodeResult] = []
     skipped: list[dict] = []
+    if journal is not None and resume and journal.is_file():
+        for line in journal.read_text().splitlines():
+            if line.strip():
+                entry = json.loads(line)
+                if "error" in entry:
+                    skipped.append(entry)
+                else:
+                    episodes.append(EpisodeResult(**entry))
+        done = {e.scenario["id"] for e in episodes} | {s["scenario"] for s in skipped}
+        todo = [s for s in todo if s.id not in done]
+    jobs = [(s, top_k, data_dir, trace, planner, occlusion) for s in todo]
     bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc=f"sim top-{top_k}")
+    if journal is not None:
+        journal.parent.mkdir(parents=True, exist_ok=True)
+    # closed below, after the last outcome
+    log = open(journal, "a" if resume else "w") if journal is not None else None  # noqa: SIM115
 
     def record(outcome: EpisodeResult | dict) -> None:
         if isinstance(outcome, EpisodeResult):
@@ -119,6 +144,10 @@ def run_experiment(
         else:
             skipped.append(outcome)
             tqdm.write(f"skipped {outcome['scenario']}: {outcome['error']}", file=sys.stderr)
+        if log is not None:
+            log.write(json.dumps(outcome.to_dict() if isinstance(outcome, EpisodeResult)
+                                 else outcome) + "\n")  # fmt: skip
+            log.flush()
         bar.update(1)
         if episodes:
             summary = aggregate(episodes)
@@ -135,6 +164,8 @@ def run_experiment(
         for job in jobs:
             record(_run_job(job))
     bar.close()
+    if log is not None:
+        log.close()
     episodes.sort(key=lambda e: e.scenario["index"])
     model = episodes[0].model if episodes else getattr(_WORKER.get("predictor"), "name", "?")
     return ExperimentResult(model, top_k, seed, episodes, skipped,
@@ -181,9 +212,6 @@ def write_results(result: ExperimentResult, out_dir: Path) -> Path:
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out_dir / "table.md").write_text(markdown_table([result.summary()]))
     return out_dir
-
-
-MODEL_ORDER = {"cv": 0, "hivt": 1, "pop": 2}
 
 
 def markdown_table(summaries: Sequence[dict]) -> str:
@@ -238,90 +266,3 @@ def collect_summaries(root: Path) -> list[dict]:
     for path in sorted(root.glob("*/summary.json")):
         found.append(json.loads(path.read_text()))
     return found
-
-
-PLOTTED = (  # (summary key, episode key, label, aggregate)
-    ("dist_m", "dist_m", "DIST ↑ (m)", "mean"),
-    ("jerk", "jerk", "JERK ↓ (m/s³)", "mean"),
-    ("rc", "rc", "RC ↓ (m/s²)", "mean"),
-    ("ct", "ct", "CT ↓ (collisions)", "sum"),
-    ("rct", "rct", "RCT ↓ (rear-end)", "sum"),
-)
-
-
-def plot_runs(root: Path, path: Path) -> Path:
-    """One panel per metric, one bar per run (model, K) under ``root``; means carry their
-    standard error over episodes, sums are counts."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    runs = []
-    for summary in collect_summaries(root):
-        folder = root / f"{summary['model']}_k{summary['top_k']}"
-        lines = (folder / "episodes.jsonl").read_text().splitlines()
-        runs.append((summary, [json.loads(line) for line in lines if line.strip()]))
-    runs.sort(key=lambda r: (MODEL_ORDER.get(r[0]["model"], 9), r[0]["model"], r[0]["top_k"]))
-    colours = {"cv": "#888888", "hivt": "#e07b00", "pop": "#1f6fd1"}
-    fig, axes = plt.subplots(1, len(PLOTTED), figsize=(3.2 * len(PLOTTED), 3.4))
-    names = [f"{s['model']}\nK={s['top_k']}" for s, _ in runs]
-    for ax, (key, episode_key, label, how) in zip(axes, PLOTTED, strict=True):
-        values, errors = [], []
-        for summary, episodes in runs:
-            per_episode = np.array([e[episode_key] for e in episodes], float)
-            values.append(summary[key])
-            sem = per_episode.std(ddof=1) / np.sqrt(len(per_episode)) if len(per_episode) > 1 else 0
-            errors.append(sem if how == "mean" else 0.0)
-        ax.bar(names, values, yerr=errors if how == "mean" else None, capsize=3,
-               color=[colours.get(s["model"], "#555555") for s, _ in runs])  # fmt: skip
-        ax.set_title(label, fontsize=10)
-        ax.tick_params(axis="x", labelsize=8)
-    scenarios = {len(e) for _, e in runs}
-    fig.suptitle(f"SUMO closed loop: {'/'.join(map(str, sorted(scenarios)))} scenarios per run "
-                 "(bars: mean ± standard error, or total)", fontsize=10)  # fmt: skip
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _episodes(root: Path, model: str, k: int) -> dict[str, dict]:
-    path = root / f"{model}_k{k}" / "episodes.jsonl"
-    if not path.is_file():
-        return {}
-    lines = path.read_text().splitlines()
-    return {e["scenario"]["id"]: e for e in (json.loads(line) for line in lines if line.strip())}
-
-
-def paired_table(root: Path, a: str = "pop", b: str = "hivt") -> str:
-    """Model ``a`` against model ``b`` scenario by scenario (the same scenarios, the same
-    seeds): the mean per-scenario difference ``a - b`` of each metric with its bootstrap 95 %
-    interval, the scenarios where only one of them collided, and McNemar's exact p of those
-    collision outcomes (:mod:`clients.sim.stats`). Scenario-to-scenario spread (DIST ranges
-    over hundreds of metres) cancels in the pairs."""
-    lines = [
-        f"| K | scenarios | Δ DIST (m) | Δ JERK (m/s³) | Δ RC (m/s²) | Δ CT | collided: only {a} "
-        f"| only {b} | both | McNemar p |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for k in sorted({s["top_k"] for s in collect_summaries(root)}):
-        ea, eb = _episodes(root, a, k), _episodes(root, b, k)
-        common = sorted(set(ea) & set(eb))
-        if not common:
-            continue
-        cells = []
-        for key in ("dist_m", "jerk", "rc", "ct"):
-            mean, low, high = paired_bootstrap(
-                [eb[s][key] for s in common], [ea[s][key] for s in common]
-            )
-            cells.append(f"{mean:+.2f} [{low:+.2f}, {high:+.2f}]")
-        hit_a = [ea[s]["ct"] + ea[s]["rct"] > 0 for s in common]
-        hit_b = [eb[s]["ct"] + eb[s]["rct"] > 0 for s in common]
-        test = mcnemar_exact(hit_a, hit_b)
-        both = sum(x and y for x, y in zip(hit_a, hit_b, strict=True))
-        lines.append(
-            f"| {k} | {len(common)} | {' | '.join(cells)} | {test.only_a} | {test.only_b} "
-            f"| {both} | {test.p_value:.3f} |"
-        )
-    return "\n".join(lines) + "\n" if len(lines) > 2 else ""

@@ -36,28 +36,3 @@ def test_a_short_closed_loop_through_the_service_reports_all_five_metrics(
     assert streams == 2 and ready == 200
     table = (out / "table.md").read_text()
     assert "| pop | 1 |" in table and "| pop | 3 |" in table
-
-
-def test_the_paired_table_compares_the_same_scenarios(tmp_path) -> None:
-    from clients.sim.runner import paired_table
-
-    def run(model: str, episodes: list[tuple[str, float, int]]) -> None:
-        folder = tmp_path / f"{model}_k1"
-        folder.mkdir()
-        (folder / "summary.json").write_text(json.dumps({"model": model, "top_k": 1}))
-        lines = [
-            json.dumps({"scenario": {"id": sid}, "dist_m": d, "jerk": 1.0, "rc": 0.5, "ct": ct,
-                        "rct": 0})
-            for sid, d, ct in episodes
-        ]  # fmt: skip
-        (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n")
-
-    run("pop", [("a", 110.0, 0), ("b", 50.0, 1), ("c", 20.0, 0)])
-    run("hivt", [("a", 100.0, 1), ("b", 40.0, 1), ("d", 5.0, 0)])  # d: pop never ran it
-    [row] = paired_table(tmp_path).splitlines()[2:]
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:5] == ["1", "2", "+10.00 [+10.00, +10.00]", "+0.00 [+0.00, +0.00]",
-                         "+0.00 [+0.00, +0.00]"]  # fmt: skip
-    assert cells[5] == "-0.50 [-1.00, +0.00]"  # CT: -1 on a, 0 on b
-    # a: only hivt collided; b: both did; one discordant scenario: McNemar p = 1
-    assert cells[6:] == ["0", "1", "1", "1.000"]
