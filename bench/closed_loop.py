@@ -1,7 +1,8 @@
 """The closed-loop experiment of docs/results.md in one command (issue 17): the service started
 on free loopback ports with the shipped checkpoints, every reported scenario family, `cv`,
 `hivt` and `pop` at K = 1 and 3 on the same scenarios, then the report (tables, paired
-statistics, one plot per metric) written to OUT/report.md and into docs/results.md.
+statistics, one plot per metric) written to OUT/report.md and into docs/results.md, the
+plots and each run's summary into docs/closed_loop/.
 
     python bench/closed_loop.py --scenarios 600 --workers 2 --out runs/closed-loop
     python bench/closed_loop.py --out runs/closed-loop --report-only   # tables from the runs
@@ -12,6 +13,7 @@ Interrupted? The same command with ``--resume`` keeps the finished episodes.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -24,7 +26,7 @@ from clients.sim.cli import PLANNERS, families_of  # noqa: E402
 from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory  # noqa: E402
 from clients.sim.remote import ServicePredictor  # noqa: E402
 from clients.sim.report import render_report, update_docs  # noqa: E402
-from clients.sim.runner import run_experiment, write_results  # noqa: E402
+from clients.sim.runner import collect_summaries, run_experiment, write_results  # noqa: E402
 
 RUNS: tuple[tuple[str, int], ...] = (("cv", 1), ("hivt", 1), ("pop", 1), ("hivt", 3), ("pop", 3))
 DURATION_S = 8.0  # the paper's episode length; the families' conflicts lie in the first 80 m
@@ -64,10 +66,17 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{model} K={k}: {len(result.episodes)} episodes in {result.wall_s:.0f} s",
                       file=sys.stderr)  # fmt: skip
         print(f"all runs: {time.perf_counter() - started:.0f} s", file=sys.stderr)
-    command = "python bench/closed_loop.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    # the command that makes these runs (a report-only call names the runs' options)
+    command = (
+        f"python bench/closed_loop.py --scenarios {args.scenarios} --seed {args.seed} "
+        f"--duration {args.duration:g} --family {args.family} "
+        f"--top-k {' '.join(map(str, args.top_k))} --workers {args.workers} --out {args.out}"
+    )
     (args.out / "report.md").write_text(render_report(args.out, command, args.out, args.out))
     figures = args.docs.parent / "closed_loop"
     update_docs(args.docs, render_report(args.out, command, figures, args.docs.parent))
+    summaries = collect_summaries(args.out)
+    (figures / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
     print(f"report: {args.out / 'report.md'}; {args.docs} and {figures}/ updated", file=sys.stderr)
     return 0
 

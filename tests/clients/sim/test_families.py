@@ -117,3 +117,34 @@ def test_the_tracker_noise_has_the_measured_deviation_per_type() -> None:
         sigma = DEFAULT_NOISE[group]
         assert np.std(xs[:, 0]) == pytest.approx(sigma.position_m, rel=0.1)
         assert np.std(xs[:, 2]) == pytest.approx(sigma.heading_rad, rel=0.1)
+
+
+class BlindPredictor(RecordingPredictor):
+    """Every prediction far away: the ego drives as if the road were empty."""
+
+    def predict(self, t, agents):  # type: ignore[no-untyped-def]
+        answer = super().predict(t, agents)
+        return {
+            aid: [type(m)(m.probability, m.trajectory + 5000.0) for m in modes]
+            for aid, modes in answer.items()
+        }
+
+
+def test_a_blind_ego_has_near_misses_and_collisions_that_say_who_and_how_long_seen(
+    data_dir: Path,
+) -> None:
+    from clients.sim.episode import run_episode
+    from clients.sim.planner import PREDICTIONS_ONLY
+
+    # an ego that ignores everyone (and has no help from SUMO) runs into traffic in 8 s
+    scenario = make_scenario(2, 0, duration_s=8.0, family_name="merge")
+    result = run_episode(scenario, BlindPredictor(), 1, data_dir, planner=PREDICTIONS_ONLY)
+    events = result.collisions + result.near_misses
+    assert result.ct > 0 and result.near_misses
+    collided = {c["other"] for c in result.collisions}
+    assert not collided & {n["other"] for n in result.near_misses}
+    for n in result.near_misses:
+        assert n["kind"] == "near_miss" and n["ego_speed"] >= 1.0
+    for e in events:  # the sensor saw them, or says it never did
+        assert e["seen_for_s"] is None or 0.0 <= e["seen_for_s"] <= 8.0
+        assert e["appeared"] in (True, False)
