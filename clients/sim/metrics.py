@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from clients.sim.geometry import to_frame
-from model.scene import TIME_STEP, wrap_angle
+from model.scene import NUM_HISTORY, TIME_STEP, wrap_angle
 
 RC_RADIUS_M = 40.0
 RC_BEHIND_M = -8.0
@@ -94,6 +94,12 @@ class Collision:
         """Whether the other was unseen, or had appeared within the last second: the events
         partial observation causes (issue 17)."""
         return self.seen_for_s is None or (self.appeared and self.seen_for_s <= 1.0)
+
+    @property
+    def partially_observed(self) -> bool:
+        """Whether the other had been seen for less than the teacher's full 5 s history (or
+        never): every prediction of it before the event saw a partial track."""
+        return self.seen_for_s is None or self.seen_for_s < NUM_HISTORY * TIME_STEP
 
 
 def classify_collision(

@@ -49,6 +49,7 @@ def metrics_row(episodes: Sequence[dict]) -> dict:
     """The paper's aggregates (means of DIST, JERK, RC; sums of CT, RCT) and the events."""
     events = [e for ep in episodes for e in critical_events(ep)]
     after = sum(e.after_appearance for e in events)
+    partial = sum(e.partially_observed for e in events)
     first_second = [x for ep in episodes for x in ep.get("appearance_ade_1s", [])]
     appeared = sum(ep.get("appearances", 0) for ep in episodes)
     near = sum(ep.get("near_appearances", 0) for ep in episodes)
@@ -62,6 +63,7 @@ def metrics_row(episodes: Sequence[dict]) -> dict:
         "near_misses": sum(len(ep.get("near_misses", [])) for ep in episodes),
         "events": len(events),
         "after_appearance": after,
+        "partially_observed": partial,
         "appearances": appeared,
         "near_appearances": near,
         "first_second_m": float(np.mean(first_second)) if first_second else None,
@@ -75,13 +77,14 @@ def _share(part: int, whole: int) -> str:
 def metrics_table(runs: dict[Run, list[dict]], families: Sequence[str]) -> str:
     """Per family (and over all), per run: the five metrics, the near misses, the share of
     critical events (CT collisions and near misses) that follow an agent unseen or seen for
-    at most a second since it appeared, the appearances within 30 m and the first-second
-    error of the most likely mode."""
+    at most a second since it appeared, and of those whose agent had been seen for less
+    than 5 s; the appearances within 30 m and the first-second error of the most likely
+    mode."""
     lines = [
         "| family | model | K | episodes | DIST ↑ (m) | JERK ↓ (m/s³) | RC ↓ (m/s²) | CT ↓ | "
-        "RCT ↓ | near misses | events after an appearance | appeared within 30 m | "
-        "first-second error (m) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "RCT ↓ | near misses | events after an appearance | events, other seen < 5 s | "
+        "appeared within 30 m | first-second error (m) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in [*families, "all"]:
         for (model, k), episodes in runs.items():
@@ -95,6 +98,7 @@ def metrics_table(runs: dict[Run, list[dict]], families: Sequence[str]) -> str:
                 f"| {label} | {model} | {k} | {m['episodes']} | {m['dist_m']:.1f} | "
                 f"{m['jerk']:.2f} | {m['rc']:.3f} | {m['ct']} | {m['rct']} | {m['near_misses']} "
                 f"| {_share(m['after_appearance'], m['events'])} | "
+                f"{_share(m['partially_observed'], m['events'])} | "
                 f"{_share(m['near_appearances'], m['appearances'])} | {error} |"
             )
     return "\n".join(lines) + "\n"
@@ -229,7 +233,9 @@ def render_report(root: Path, command: str, figures: Path, link_base: Path) -> s
         "The paper's metrics per family (DIST, JERK, RC: means over episodes; CT, RCT, near "
         "misses: totals). *Events after an appearance*: the CT collisions and near misses "
         "(gap under 0.5 m, ego moving, not from behind) whose other road user the sensor had "
-        "not seen, or had seen for at most a second since it appeared.",
+        "not seen, or had seen for at most a second since it appeared; *other seen < 5 s*: "
+        "those whose other road user every prediction before the event saw with less than "
+        "the teacher's full 5 s of history (partially observed, the paper's case).",
         "",
         metrics_table(runs, families),
         "`pop` − `hivt`, paired by scenario (mean [bootstrap 95 % interval]; McNemar's exact "

@@ -62,16 +62,17 @@ def test_events_after_an_appearance_are_counted_per_family(tmp_path: Path) -> No
         ("a", "crossing", 10.0, [event("hidden", None, False)], [event("new", 0.6, True,
                                                                       "near_miss")]),
         ("b", "crossing", 12.0, [event("old", 0.5, False)], []),  # seen from the start
-        ("c", "cyclist", 12.0, [event("late", 1.5, True), event("rear", None, False, "rear")],
+        ("c", "cyclist", 12.0, [event("late", 6.0, True), event("rear", None, False, "rear")],
          []),
     ])  # fmt: skip
     table = metrics_table(load_runs(tmp_path), ["crossing", "cyclist"])
     rows = {r.split("|")[1].strip(): r for r in table.splitlines()[2:]}
     # crossing: unseen and 0.6 s since appearing count; seen since the start does not
-    assert "| 2 | 0 | 1 | 2/3 (67 %) |" in rows["crossing"]
+    # (and all three had been seen for less than 5 s; the cyclist's for 6 s)
+    assert "| 2 | 0 | 1 | 2/3 (67 %) | 3/3 (100 %) |" in rows["crossing"]
     # the rear-end collision is RCT, not a critical event of the ego's
-    assert "| 1 | 1 | 0 | 0/1 (0 %) |" in rows["cyclist"]
-    assert "| 3 | 1 | 1 | 2/4 (50 %) |" in rows["**all**"]
+    assert "| 1 | 1 | 0 | 0/1 (0 %) | 0/1 (0 %) |" in rows["cyclist"]
+    assert "| 3 | 1 | 1 | 2/4 (50 %) | 3/4 (75 %) |" in rows["**all**"]
     paths = plot_metrics(load_runs(tmp_path), ["crossing", "cyclist"], tmp_path / "plots")
     assert [p.name for p in paths][0] == "closed_loop_dist_m.png"
     assert all(p.stat().st_size > 1000 for p in paths)
