@@ -200,9 +200,11 @@ def plot_metrics(runs: dict[Run, list[dict]], families: Sequence[str], out_dir: 
 
 
 def run_details(root: Path, runs: dict[Run, list[dict]]) -> str:
+    """Per run: episodes, skipped scenarios, the time its episodes took (summed over the
+    parallel workers), the loop's speed, the predictor's latency and the sensor's load."""
     lines = [
-        "| model | K | episodes | skipped | wall (min) | s/episode | steps/s | predict ms/frame "
-        "| agents/frame | planner fallback |",
+        "| model | K | episodes | skipped | episode time (min) | s/episode | steps/s "
+        "| predict ms/frame | agents/frame | planner fallback |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for model, k in runs:
@@ -210,8 +212,10 @@ def run_details(root: Path, runs: dict[Run, list[dict]]) -> str:
         if not path.is_file():
             continue
         s = json.loads(path.read_text())
+        # the episodes' own wall times (a resumed run's summary has only its last part's)
+        minutes = sum(e["wall_s"] for e in runs[(model, k)]) / 60
         lines.append(
-            f"| {model} | {k} | {s['episodes']} | {s.get('skipped', 0)} | {s['wall_s'] / 60:.1f} "
+            f"| {model} | {k} | {s['episodes']} | {s.get('skipped', 0)} | {minutes:.1f} "
             f"| {s['episode_wall_s']:.2f} | {s['steps_per_s']:.0f} | {s['mean_predict_ms']:.1f} "
             f"| {s['mean_agents']:.1f} | {100 * s['planner_failure_rate']:.1f} % |"
         )
