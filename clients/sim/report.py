@@ -125,8 +125,12 @@ def paired_row(a: dict[str, dict], b: dict[str, dict], label: str, seed: int = 0
     ratio = f"{ct_a / ct_b:.2f}" if ct_b else "–"
     return (
         f"| {label} | {len(common)} | {' | '.join(cells)} | {ct_a} / {ct_b} = {ratio} | "
-        f"{test.only_a} | {test.only_b} | {both} | {test.p_value:.3f} |"
+        f"{test.only_a} | {test.only_b} | {both} | {_p(test.p_value)} |"
     )
+
+
+def _p(p_value: float) -> str:
+    return f"{p_value:.3f}" if p_value >= 0.001 else f"{p_value:.1e}"
 
 
 def paired_table(
