@@ -239,7 +239,7 @@ def test_mixture_classification_targets_the_mode_closest_to_the_truth() -> None:
     assert loc.grad is None and scale.grad is None and good.grad is not None
     # steps that are not supervised do not count: hide every step where mode 0 is right
     mask[:, :] = False
-    assert float(mixture_classification(loc, scale, good, target, mask)) == 0.0
+    assert float(mixture_classification(loc, scale, good, target, mask).detach()) == 0.0
 
 
 def test_reconstruction_loss_ignores_visible_steps() -> None:
