@@ -11,10 +11,10 @@ import sys
 from pathlib import Path
 
 from clients.sdk.grpc import DEFAULT_TARGET
-from clients.sim.families import FAMILIES, REPORTED_FAMILIES
+from clients.sim.families import DEFAULT_FAMILY, FAMILIES, REPORTED_FAMILIES
 from clients.sim.planner import DEFAULT_PLANNER, PREDICTIONS_ONLY
 from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory
-from clients.sim.report import family_of, load_runs, paired_table, plot_metrics
+from clients.sim.report import families_in, load_runs, paired_table, plot_metrics
 from clients.sim.runner import (
     collect_summaries,
     markdown_table,
@@ -63,7 +63,7 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument(
         "--family",
         choices=[*FAMILIES, "all"],
-        default="traffic",
+        default=DEFAULT_FAMILY,
         help="scenario family (clients/sim/README.md); all: the reported families in turn",
     )
     parser.add_argument(
@@ -129,7 +129,7 @@ def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> in
     summaries = collect_summaries(args.out)
     table = markdown_table(summaries)
     runs = load_runs(args.out)
-    families = sorted({family_of(e) for episodes in runs.values() for e in episodes})
+    families = families_in(runs)
     paired = paired_table(runs, families)
     if paired:
         table += (

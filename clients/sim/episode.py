@@ -440,6 +440,7 @@ class _Loop:
 
     def result(self, model: str, setup_s: float, wall_s: float) -> EpisodeResult:
         rc = np.concatenate(self.rc_accels) if self.rc_accels else np.zeros(0)
+        collided = {c.other for c in self.collisions.events}  # their near misses drop
         steps = max(self.steps, 1)
         return EpisodeResult(
             scenario=self.scenario.to_dict(),
@@ -461,11 +462,7 @@ class _Loop:
             rct=self.collisions.count("rear"),
             stopped_collisions=self.collisions.count("stopped"),
             collisions=[asdict(e) for e in self.collisions.events],
-            near_misses=[
-                asdict(e)
-                for e in self.near_misses.events
-                if e.other not in {c.other for c in self.collisions.events}
-            ],
+            near_misses=[asdict(e) for e in self.near_misses.events if e.other not in collided],
             planner_failure_rate=self.failures / steps,
             mean_predict_ms=1000.0 * float(np.mean(self.predict_s)) if self.predict_s else 0.0,
             mean_agents=float(np.mean(self.agent_counts)) if self.agent_counts else 0.0,

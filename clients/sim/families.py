@@ -18,6 +18,8 @@ from types import ModuleType
 # the OpenStreetMap test cities (never seen in training) with sidewalks and crossings guessed
 TEST_NETWORKS: tuple[str, ...] = ("braunschweig-walk", "ingolstadt-walk")
 CONFLICT_WINDOW_M = 80.0  # the conflict lies within this arc of the start edge's beginning
+DEMANDS_PER_NETWORK = 10  # a family's demand files per network (see scenario.make_scenario)
+DEFAULT_FAMILY = "traffic"
 
 # SUMO link states of a link with priority (major, green major, off-blinking): the rest must
 # yield. A traffic light's states change; read at the route's choice, as the light shows.
@@ -37,19 +39,25 @@ class Family:
     pedestrian_density: float = 0.0  # randomTrips --insertion-density of walkers
     bicycle_density: float = 0.0  # ... of cyclists
     stop_share: float = 0.0  # cars that pull over at the kerb for 10-90 s on their way
-    min_conflicts: int = 1
+    min_conflicts: int = 1  # junctions with the conflict the route must cross...
+    conflict_window_m: float = CONFLICT_WINDOW_M  # ... within this arc of its start edge
+    # demand files per network the scenarios share (randomTrips takes seconds); None: each
+    # scenario draws its own, as the loop before issue 17 did
+    demand_pool: int | None = DEMANDS_PER_NETWORK
 
 
 FAMILIES: dict[str, Family] = {
     f.name: f
     for f in (
         Family(
-            "traffic",
+            DEFAULT_FAMILY,
             "cars only; two junctions with foe traffic in the first 200 m (the loop before "
             "issue 17)",
             "foes",
             networks=("braunschweig", "ingolstadt", "berlin"),
             min_conflicts=2,
+            conflict_window_m=200.0,
+            demand_pool=None,
         ),
         Family(
             "crossing",

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.sim.families import DEFAULT_FAMILY, FAMILIES
 from clients.sim.metrics import Collision
 from clients.sim.stats import mcnemar_exact, paired_bootstrap
 
@@ -42,7 +43,13 @@ def critical_events(episode: dict) -> list[Collision]:
 
 
 def family_of(episode: dict) -> str:
-    return episode["scenario"].get("family", "traffic")
+    return episode["scenario"].get("family", DEFAULT_FAMILY)
+
+
+def families_in(runs: dict[Run, list[dict]]) -> list[str]:
+    """The families the runs' episodes are of, in ``FAMILIES`` order."""
+    present = {family_of(e) for episodes in runs.values() for e in episodes}
+    return [f for f in FAMILIES if f in present]
 
 
 def metrics_row(episodes: Sequence[dict]) -> dict:
@@ -229,11 +236,8 @@ def run_details(root: Path, runs: dict[Run, list[dict]]) -> str:
 def render_report(root: Path, command: str, figures: Path, link_base: Path) -> str:
     """The report over every run under ``root``, its plots written to ``figures`` and
     linked relative to ``link_base`` (the folder of the markdown it goes into)."""
-    from clients.sim.families import FAMILIES
-
     runs = load_runs(root)
-    present = {family_of(e) for episodes in runs.values() for e in episodes}
-    families = [f for f in FAMILIES if f in present]
+    families = families_in(runs)
     plots = plot_metrics(runs, families, figures) if runs else []
     parts = [
         f"Command: `{command}`",

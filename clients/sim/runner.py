@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.sim.episode import EpisodeResult, run_episode
+from clients.sim.families import DEFAULT_FAMILY
 from clients.sim.planner import DEFAULT_PLANNER, PlannerConfig
 from clients.sim.protocol import FramePredictor, PredictorFactory
 from clients.sim.report import MODEL_ORDER
@@ -80,7 +81,7 @@ def scenario_list(
     seed: int,
     networks: tuple[str, ...] | None = None,
     duration_s: float = EPISODE_S,
-    families: tuple[str, ...] = ("traffic",),
+    families: tuple[str, ...] = (DEFAULT_FAMILY,),
 ) -> list[Scenario]:
     """``scenarios`` is a count (indices 0..N-1) or explicit indices; scenario ``i`` is of
     family ``families[i % len(families)]``, on that family's networks in turn (or
@@ -104,7 +105,7 @@ def run_experiment(
     trace: bool = False,
     planner: PlannerConfig = DEFAULT_PLANNER,
     occlusion: bool = True,
-    families: tuple[str, ...] = ("traffic",),
+    families: tuple[str, ...] = (DEFAULT_FAMILY,),
     journal: Path | None = None,
     resume: bool = False,
 ) -> ExperimentResult:

@@ -17,7 +17,7 @@ from types import ModuleType
 
 import numpy as np
 
-from clients.sim.families import CONFLICT_WINDOW_M, LinkTable, family
+from clients.sim.families import DEFAULT_FAMILY, LinkTable, family
 from model.data.sumo.networks import WALKABLE, network_file, sumo_binary, sumo_home
 from model.data.sumo.simulate import (
     SimulationRun,
@@ -37,7 +37,6 @@ NETWORKS: tuple[str, ...] = ("braunschweig", "ingolstadt", "berlin")
 # whole-city simulation (about half the steps/s at 110) more than it adds neighbours
 DENSITY: dict[str, float] = {"berlin": 90.0, "braunschweig": 120.0, "ingolstadt": 300.0}
 WARMUP_S = 120.0  # the networks fill from empty; by then traffic is in a steady state
-DEMANDS_PER_NETWORK = 10  # a family's demand files per network (see make_scenario)
 EPISODE_S = 20.0  # 200 planner steps
 
 EGO_ID = "ego"
@@ -57,7 +56,6 @@ EGO_VTYPE = (
 # junctions with foe traffic in its first 200 m, where the ego actually drives.
 MIN_ROUTE_M = 250.0
 MAX_ROUTE_M = 1500.0
-JUNCTION_WINDOW_M = 200.0
 MIN_NEIGHBOURS = 3  # vehicles within 50 m when the ego enters: dense traffic
 MIN_MEAN_SPEED = 2.0  # m/s, their mean: traffic that flows, not a standing queue
 RED_LIGHT_REJECT_M = 80.0  # no start with a red or yellow light this close ahead
@@ -80,12 +78,12 @@ class Scenario:
     sumo_seed: int
     warmup_s: float = WARMUP_S
     duration_s: float = EPISODE_S
-    family: str = "traffic"  # clients.sim.families: the demand mix and the route's conflict
+    family: str = DEFAULT_FAMILY  # clients.sim.families: the demand mix, the route's conflict
 
     @property
     def id(self) -> str:
         base = f"{self.network}-s{self.seed}-{self.index:03d}"
-        return base if self.family == "traffic" else f"{self.family}-{base}"
+        return base if self.family == DEFAULT_FAMILY else f"{self.family}-{base}"
 
     @property
     def steps(self) -> int:
@@ -100,25 +98,26 @@ def make_scenario(
     seed: int,
     networks: tuple[str, ...] | None = None,
     duration_s: float = EPISODE_S,
-    family_name: str = "traffic",
+    family_name: str = DEFAULT_FAMILY,
 ) -> Scenario:
     """Scenario ``index`` of the list drawn with ``seed`` in a family: the family's networks
     (or ``networks``) in turn, seeds drawn. Families draw from their own streams, so
     scenario ``i`` of one family does not depend on the others."""
-    pool = networks or family(family_name).networks
+    spec = family(family_name)
+    pool = networks or spec.networks
     network = pool[index % len(pool)]
     density = DENSITY.get(network.removesuffix(WALKABLE), 60.0)
-    if family_name == "traffic":  # the loop before issue 17: its own demand per scenario
+    if spec.demand_pool is None:  # the loop before issue 17: its own demand per scenario
         rng = np.random.default_rng([seed, index])
         demand_seed, sumo_seed = (int(x) for x in rng.integers(0, 2**31 - 1, size=2))
         return Scenario(index, seed, network, density, demand_seed, sumo_seed,
                         duration_s=duration_s)  # fmt: skip
     # A family draws each scenario's SUMO seed (and so its ego start) but its demand from
-    # a pool of DEMANDS_PER_NETWORK per network: randomTrips takes seconds, and hundreds of
-    # scenarios need not as many demand files. Streams of their own per family, so that
-    # scenario i of one family does not depend on the others.
+    # a pool per network: randomTrips takes seconds, and hundreds of scenarios need not as
+    # many demand files. Streams of their own per family, so that scenario i of one family
+    # does not depend on the others.
     tag = [*family_name.encode()]
-    slot = (index // len(pool)) % DEMANDS_PER_NETWORK
+    slot = (index // len(pool)) % spec.demand_pool
     demand_seed = int(
         np.random.default_rng([seed, *tag, *network.encode(), slot]).integers(2**31 - 1)
     )
@@ -300,13 +299,12 @@ def _route_from(
     topology: _Topology,
     start: str,
     rng: np.random.Generator,
-    family_name: str = "traffic",
+    family_name: str = DEFAULT_FAMILY,
 ) -> tuple[tuple[str, ...], float, tuple[str, ...]] | None:
-    """A route from ``start`` whose first junctions have the family's conflict: the old
-    loop's two junctions with foes in 200 m, or one conflict of the family's kind in the
-    first ``CONFLICT_WINDOW_M`` (where an 8-20 s episode gets to)."""
+    """A route from ``start`` whose first junctions have the family's conflict, at least
+    ``min_conflicts`` of them within ``conflict_window_m`` (the old loop: two junctions with
+    foes in 200 m; the families: one in 80 m, where an 8 s episode gets to)."""
     spec = family(family_name)
-    window = JUNCTION_WINDOW_M if family_name == "traffic" else CONFLICT_WINDOW_M
     dist = np.linalg.norm(topology.midpoints - topology.drivable[start], axis=1)
     candidates = [topology.names[i] for i in np.flatnonzero((dist > 150.0) & (dist < 800.0))]
     if not candidates:
@@ -321,7 +319,7 @@ def _route_from(
         junctions, arc = [], 0.0
         for a, b in zip(edges[:-1], edges[1:], strict=True):
             arc += sumo.lane.getLength(f"{a}_0")
-            if arc > window:
+            if arc > spec.conflict_window_m:
                 break
             if spec.conflict in topology.links.conflicts_of(a, b):
                 junctions.append(sumo.edge.getToJunction(a))

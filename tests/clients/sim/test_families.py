@@ -10,9 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.sim.families import FAMILIES, REPORTED_FAMILIES, TEST_NETWORKS, LinkTable
-from clients.sim.scenario import (
+from clients.sim.families import (
     DEMANDS_PER_NETWORK,
+    FAMILIES,
+    REPORTED_FAMILIES,
+    TEST_NETWORKS,
+    LinkTable,
+)
+from clients.sim.scenario import (
     insert_ego,
     make_scenario,
     prepare_files,
