@@ -6,6 +6,14 @@ that agent's own frame at the current step (translated to its position, rotated 
 heading). Pairwise geometry (agent–agent, agent–lane) is computed inside the network from
 scene-centred coordinates, so one scene's features are O(A·T + L), not O(A²).
 
+Interaction is blocked so that its cost grows linearly in agents: the agents are cut into
+spatially compact blocks of at most ``block_size`` (median splits of their current positions),
+and the agents of one block attend to ``block_sources`` agents (the block itself and the
+agents nearest its centre) and to the ``max_lane_vectors`` lane vectors nearest its centre.
+A scene of up to ``block_size`` agents is one block around the scene's anchor, and a scene of
+up to ``block_sources`` agents lets every agent see every other: the dense interaction of the
+design, which is what every training scene (at most ``max_agents`` = 32 agents) is.
+
 A missing history step carries zeros *and* a cleared validity flag; the network replaces
 fully missing patches by learned padding tokens and masks them, so zeros never pose as data.
 Features are built from the scene as given: apply the observation mask first
@@ -32,6 +40,17 @@ class FeatureConfig:
     lane_radius_m: float = 60.0  # lane vectors farther than this from the anchor are dropped
     max_lane_vectors: int = 192  # nearest first
     lane_vector_length_m: float = 5.0  # centrelines are cut into vectors about this long
+    block_size: int = 32  # agents per interaction block
+    block_sources: int = 64  # agents a block attends to: itself, then the nearest to its centre
+
+    def __post_init__(self) -> None:
+        if self.block_size < 1:
+            raise ValueError(f"block_size must be at least 1, got {self.block_size}")
+        if self.block_sources < self.block_size:
+            raise ValueError(
+                f"block_sources ({self.block_sources}) must be at least block_size "
+                f"({self.block_size}): a block attends to its own agents"
+            )
 
 
 @dataclass
@@ -49,6 +68,10 @@ class SceneFeatures:
     lane_start: np.ndarray  # (L, 2) float32, scene-centred
     lane_vector: np.ndarray  # (L, 2) float32
     lane_flags: np.ndarray  # (L,) int64: lane_type * 2 + is_intersection
+    # interaction blocks (indices into the rows above, -1 = padding): see the module doc
+    block_members: np.ndarray  # (N, S) int64, every agent in exactly one block
+    block_agents: np.ndarray  # (N, M) int64, the agents a block attends to
+    block_lanes: np.ndarray  # (N, K) int64, the lane vectors a block attends to
     future: np.ndarray | None = None  # (A, 60, 2) agent frame
     future_valid: np.ndarray | None = None  # (A, 60) bool
 
@@ -102,8 +125,20 @@ def build_features(
     pos_now, head_now = position[:, -1], heading[:, -1]
     history = _history_features(position, heading, velocity, valid, pos_now, head_now)
 
-    lane_start, lane_vector, lane_flags = lane_vectors(
-        scene.lanes, origin, config.lane_radius_m, config.max_lane_vectors,
+    members = spatial_blocks(position[:, -1], config.block_size)
+    anchors = (
+        np.zeros((1, 2)) if len(members) == 1  # one block: the scene's anchor, i.e. origin
+        else np.stack([position[m, -1].mean(axis=0) for m in members]).astype(np.float64)
+    )  # fmt: skip
+    # one block measures its lanes from the scene's anchor (as every training scene did);
+    # several measure from their members, so that a block strung out along a road still has
+    # the lanes of its far ends
+    lane_points = (
+        [origin[None]] if len(members) == 1
+        else [position[m, -1].astype(np.float64) + origin for m in members]
+    )  # fmt: skip
+    lane_start, lane_vector, lane_flags, block_lanes = lane_vectors(
+        scene.lanes, lane_points, config.lane_radius_m, config.max_lane_vectors,
         config.lane_vector_length_m,
     )  # fmt: skip
     feats = SceneFeatures(
@@ -118,7 +153,11 @@ def build_features(
         lane_start=(lane_start - origin).astype(np.float32),
         lane_vector=lane_vector.astype(np.float32),
         lane_flags=lane_flags,
-    )
+        block_members=padded_rows(members),
+        block_agents=padded_rows(block_sources(position[:, -1], members, anchors,
+                                               config.block_sources)),
+        block_lanes=block_lanes,
+    )  # fmt: skip
     if with_future and scene.num_steps >= now + 1 + NUM_FUTURE:
         fut = slice(now + 1, now + 1 + NUM_FUTURE)
         fvalid = a.valid[rows, fut]
@@ -172,36 +211,117 @@ def _history_features(
     return feats
 
 
-def lane_vectors(
-    lanes: LaneGraph, center: np.ndarray, radius: float, max_vectors: int, length: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centrelines near ``center`` cut into vectors of about ``length`` metres, nearest first.
+def spatial_blocks(points: np.ndarray, size: int) -> list[np.ndarray]:
+    """Rows of ``points`` (A, 2) cut into spatially compact blocks of at most ``size``: split at
+    the median of the longer side, with every block but the last full. Up to ``size`` points
+    are one block in their own order."""
+    rows = np.arange(len(points))
+    if len(rows) <= size:
+        return [rows]
+    blocks: list[np.ndarray] = []
+    pending = [rows]
+    while pending:
+        part = pending.pop()
+        if len(part) <= size:
+            blocks.append(part)
+            continue
+        xy = points[part]
+        axis = int(np.argmax(xy.max(axis=0) - xy.min(axis=0)))
+        part = part[np.argsort(xy[:, axis], kind="stable")]
+        cut = -(-len(part) // size) // 2 * size  # half of the blocks, rounded down, full
+        pending += [part[cut:], part[:cut]]
+    return blocks
 
-    Returns world-frame starts (L, 2), vectors (L, 2) and flags (L,) =
-    lane_type * 2 + is_intersection.
+
+def block_sources(
+    points: np.ndarray, members: list[np.ndarray], anchors: np.ndarray, count: int
+) -> list[np.ndarray]:
+    """Per block, the agents it attends to: its members, then the others nearest its anchor,
+    ``count`` in all (every agent when there are no more)."""
+    if len(points) <= count:
+        everyone = np.arange(len(points))
+        if len(members) == 1:
+            return [everyone]
+        return [np.concatenate([m, np.setdiff1d(everyone, m)]) for m in members]
+    out = []
+    for block, anchor in zip(members, anchors, strict=True):
+        dist = np.linalg.norm(points - anchor, axis=1)
+        dist[block] = -1.0  # members first, always
+        out.append(np.argsort(dist, kind="stable")[:count])
+    return out
+
+
+def padded_rows(rows: list[np.ndarray]) -> np.ndarray:
+    """Index arrays of different lengths as one (len(rows), longest) int64 array, -1 padded."""
+    out = np.full((len(rows), max((len(r) for r in rows), default=0)), -1, np.int64)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out
+
+
+def lane_vectors(
+    lanes: LaneGraph, points: list[np.ndarray], radius: float, max_vectors: int, length: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Centrelines cut into vectors of about ``length`` metres, chosen per block.
+
+    ``points`` holds per block the world points (P, 2) its lanes are measured from; a block
+    keeps the (at most ``max_vectors``) vectors whose midpoint is within ``radius`` of its
+    nearest point, nearest first. Returns the world-frame starts (L, 2), vectors (L, 2) and
+    flags (L,) = lane_type * 2 + is_intersection of the vectors any block keeps, in the order
+    first kept, and per block its vectors as (N, K) indices into them (-1 padded).
     """
-    near = lanes.lanes_within(center, radius)
-    starts, vecs, flags = [], [], []
-    for i in near:
-        line = lanes.centerline(int(i)).astype(np.float64)
-        if len(line) < 2:
-            continue
-        total = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
-        if total < 1e-3:
-            continue
-        pts = resample_polyline(line, max(2, int(np.ceil(total / length)) + 1))
-        starts.append(pts[:-1])
-        vecs.append(np.diff(pts, axis=0))
-        lane_flag = int(lanes.lane_type[i]) * 2 + int(lanes.is_intersection[i])
-        flags.append(np.full(len(pts) - 1, lane_flag, np.int64))
-    if not starts:
-        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64)
-    start, vec, flag = np.concatenate(starts), np.concatenate(vecs), np.concatenate(flags)
+    seg_start, seg_end, seg_lane = lanes.segment_arrays()
+    seg_lo = np.minimum(seg_start, seg_end) - radius
+    seg_hi = np.maximum(seg_start, seg_end) + radius
+    # every lane any block touches, cut once: rows first[lane] … first[lane] + count - 1
+    pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    first: dict[int, int] = {}
+    count: dict[int, int] = {}
+    rows_so_far = 0
+    chosen: list[np.ndarray] = []
+    for pts in points:
+        # lanes with a segment whose box, padded by the radius, meets the points' box
+        touch = np.all((seg_lo <= pts.max(axis=0)) & (seg_hi >= pts.min(axis=0)), axis=1)
+        candidates = []
+        for lane in np.unique(seg_lane[touch]).tolist():
+            if lane not in first:
+                first[lane] = rows_so_far
+                pieces.append(_lane_pieces(lanes, lane, length))
+                count[lane] = len(pieces[-1][0])
+                rows_so_far += count[lane]
+            candidates.append(np.arange(first[lane], first[lane] + count[lane]))
+        chosen.append(np.concatenate(candidates) if candidates else np.zeros(0, np.int64))
+    if not rows_so_far:
+        empty = np.zeros((0, 2))
+        return empty, empty, np.zeros(0, np.int64), np.full((len(points), 0), -1, np.int64)
+    start = np.concatenate([p[0] for p in pieces])
+    vec = np.concatenate([p[1] for p in pieces])
+    flag = np.concatenate([p[2] for p in pieces])
     mid = start + 0.5 * vec
-    dist = np.linalg.norm(mid - center, axis=1)
-    order = np.argsort(dist, kind="stable")
-    order = order[dist[order] <= radius][:max_vectors]
-    return start[order], vec[order], flag[order]
+    for i, (pts, rows) in enumerate(zip(points, chosen, strict=True)):
+        dist = np.linalg.norm(mid[rows, None] - pts[None], axis=-1).min(axis=1, initial=np.inf)
+        order = np.argsort(dist, kind="stable")
+        chosen[i] = rows[order[dist[order] <= radius][:max_vectors]]
+    flat = np.concatenate(chosen)
+    _, first_seen = np.unique(flat, return_index=True)
+    kept = flat[np.sort(first_seen)]
+    where = np.full(len(start), -1, np.int64)
+    where[kept] = np.arange(len(kept))
+    return start[kept], vec[kept], flag[kept], padded_rows([where[c] for c in chosen])
+
+
+def _lane_pieces(
+    lanes: LaneGraph, lane: int, length: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One centreline cut into vectors of about ``length`` m: starts, vectors, flags (none
+    for a lane of one point or of no length)."""
+    line = lanes.centerline(lane).astype(np.float64)
+    total = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) if len(line) > 1 else 0.0
+    if total < 1e-3:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64)
+    pts = resample_polyline(line, max(2, int(np.ceil(total / length)) + 1))
+    flag = int(lanes.lane_type[lane]) * 2 + int(lanes.is_intersection[lane])
+    return pts[:-1], np.diff(pts, axis=0), np.full(len(pts) - 1, flag, np.int64)
 
 
 NUM_AGENT_TYPES = len(ObjectType)
@@ -223,6 +343,12 @@ class Batch:
     lane_vector: torch.Tensor  # (B, L, 2)
     lane_flags: torch.Tensor  # (B, L) long
     lane_mask: torch.Tensor  # (B, L) bool
+    # interaction blocks (SceneFeatures), -1 padded, and each agent's place in the flattened
+    # (N·S) members, to bring block outputs back to the agents (0 for padded agents)
+    block_members: torch.Tensor  # (B, N, S) long
+    block_agents: torch.Tensor  # (B, N, M) long
+    block_lanes: torch.Tensor  # (B, N, K) long
+    agent_slot: torch.Tensor  # (B, A) long
     future: torch.Tensor | None = None  # (B, A, 60, 2)
     future_valid: torch.Tensor | None = None  # (B, A, 60) bool
     # reconstruction targets: true history in the agent frame, and the hidden-but-recorded steps
@@ -251,11 +377,15 @@ def collate(
                 out[i, :n] = value
         return out
 
+    def blocks(name: str) -> torch.Tensor:
+        return torch.from_numpy(stack_blocks([getattr(f, name) for f in features]))
+
     agent_mask = np.zeros((b, a), bool)
     lane_mask = np.zeros((b, lanes), bool)
     for i, f in enumerate(features):
         agent_mask[i, : len(f.agent_rows)] = True
         lane_mask[i, : len(f.lane_start)] = True
+    members = blocks("block_members")
     batch = Batch(
         history=torch.from_numpy(pad("history", (a, NUM_HISTORY, HISTORY_FEATURES), np.float32)),
         history_valid=torch.from_numpy(pad("history_valid", (a, NUM_HISTORY), bool)),
@@ -268,6 +398,10 @@ def collate(
         lane_vector=torch.from_numpy(pad("lane_vector", (lanes, 2), np.float32)),
         lane_flags=torch.from_numpy(pad("lane_flags", (lanes,), np.int64)),
         lane_mask=torch.from_numpy(lane_mask),
+        block_members=members,
+        block_agents=blocks("block_agents"),
+        block_lanes=blocks("block_lanes"),
+        agent_slot=agent_slots(members, a),
     )  # fmt: skip
     if all(f.future is not None for f in features):
         batch.future = torch.from_numpy(pad("future", (a, NUM_FUTURE, 2), np.float32))
@@ -281,6 +415,27 @@ def collate(
         batch.recon_target = torch.from_numpy(target)
         batch.recon_mask = torch.from_numpy(mask)
     return batch
+
+
+def stack_blocks(arrays: list[np.ndarray]) -> np.ndarray:
+    """Per-scene (N, W) block index arrays as one (B, N, W) array, -1 padded (at least 1 x 1)."""
+    rows = max(max((x.shape[0] for x in arrays), default=0), 1)
+    width = max(max((x.shape[1] for x in arrays), default=0), 1)
+    out = np.full((len(arrays), rows, width), -1, np.int64)
+    for i, x in enumerate(arrays):
+        out[i, : x.shape[0], : x.shape[1]] = x
+    return out
+
+
+def agent_slots(members: torch.Tensor, agents: int) -> torch.Tensor:
+    """(B, A): each agent's place in its scene's flattened (N·S) ``block_members``; 0 for
+    padded agents, which no block holds."""
+    flat = members.flatten(1)
+    slot = torch.zeros(len(flat), agents + 1, dtype=torch.long)
+    place = torch.arange(flat.shape[1]).expand_as(flat)
+    # padding (-1) is written to the spare last column and dropped
+    slot.scatter_(1, torch.where(flat >= 0, flat, agents), place)
+    return slot[:, :agents]
 
 
 def reconstruction_targets(

@@ -124,22 +124,22 @@ class RelativeAttention(nn.Module):
         h, c = self.heads, self.dim
         e = edges.shape[-1]
         x = self.norm_q(target)
-        q = self.q(x).view(*lead, n, h, c)
+        q = self.q(x).view(*lead, n, h, c) * (1.0 / math.sqrt(c))
         k, v = self.kv(self.norm_kv(source)).view(*lead, m, 2, h, c).unbind(-3)
+        # scores are laid out (..., N, H, M), so that both edge terms are batched matmuls
+        # over the targets with no transposed copy of the pairs
         q_edge = torch.einsum("...nhc,ehc->...nhe", q, self.edge_k)
-        scores = torch.einsum("...nhc,...mhc->...hnm", q, k)
-        scores = scores + torch.einsum("...nhe,...nme->...hnm", q_edge, edges)
-        scores = scores / math.sqrt(c)
-        allowed = mask.unsqueeze(-3)  # broadcast over heads
-        scores = scores.masked_fill(~allowed, float("-inf"))
-        any_source = allowed.any(-1, keepdim=True)
-        alpha = torch.softmax(scores.masked_fill(~any_source, 0.0), dim=-1)
-        alpha = alpha.masked_fill(~allowed, 0.0)
-        msg = torch.einsum("...hnm,...mhc->...nhc", alpha, v)
-        edge_sum = torch.einsum("...hnm,...nme->...nhe", alpha, edges)  # (..., N, H, E)
+        scores = torch.einsum("...nhc,...mhc->...nhm", q, k)
+        scores = scores + q_edge @ edges.transpose(-1, -2)
+        allowed = mask.unsqueeze(-2)  # broadcast over heads
+        # a finite "minus infinity": a row with no source stays finite, and is zeroed below
+        scores = scores + torch.where(allowed, 0.0, -1e30)
+        alpha = torch.softmax(scores, dim=-1) * allowed
+        msg = torch.einsum("...nhm,...mhc->...nhc", alpha, v)
+        edge_sum = alpha @ edges  # (..., N, H, E)
         w = self.edge_v.weight.view(h, c, e)
         msg = msg + torch.einsum("...nhe,hce->...nhc", edge_sum, w)
-        msg = msg + self.edge_v.bias.view(h, c) * alpha.sum(-1).transpose(-1, -2).unsqueeze(-1)
+        msg = msg + self.edge_v.bias.view(h, c) * alpha.sum(-1, keepdim=True)
         msg = msg.reshape(*lead, n, d)
         gate = torch.sigmoid(self.gate(torch.cat([msg, x], dim=-1)))
         update = msg + gate * (self.self_proj(x) - msg)
@@ -148,27 +148,44 @@ class RelativeAttention(nn.Module):
 
 
 def pair_geometry(
-    pos: torch.Tensor, head: torch.Tensor, vel: torch.Tensor
+    pos: torch.Tensor,
+    head: torch.Tensor,
+    source_pos: torch.Tensor,
+    source_head: torch.Tensor,
+    source_vel: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Edge features of every (centre i, neighbour j) pair in i's frame, and distances.
 
-    pos (..., N, 2), head (..., N), vel (..., N, 2) → (..., N, N, 7), (..., N, N)."""
-    rel = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [i, j] = p_j - p_i
-    cos, sin = torch.cos(head), torch.sin(head)
-    c, s = cos.unsqueeze(-1), sin.unsqueeze(-1)  # per centre i
+    pos (..., N, 2), head (..., N) of the centres; source_pos (..., M, 2), source_head (..., M),
+    source_vel (..., M, 2) of the neighbours → (..., N, M, 7), (..., N, M)."""
+    rel = source_pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [i, j] = p_j - p_i
+    c, s = torch.cos(head).unsqueeze(-1), torch.sin(head).unsqueeze(-1)  # per centre i
+    cj, sj = torch.cos(source_head).unsqueeze(-2), torch.sin(source_head).unsqueeze(-2)
     rx = c * rel[..., 0] + s * rel[..., 1]
-    ry = -s * rel[..., 0] + c * rel[..., 1]
-    vx = vel[..., 0].unsqueeze(-2)
-    vy = vel[..., 1].unsqueeze(-2)
-    vrx = c * vx + s * vy
-    vry = -s * vx + c * vy
-    dtheta = head.unsqueeze(-2) - head.unsqueeze(-1)
+    ry = c * rel[..., 1] - s * rel[..., 0]
+    vx = source_vel[..., 0].unsqueeze(-2)
+    vy = source_vel[..., 1].unsqueeze(-2)
     dist = torch.sqrt(rx * rx + ry * ry + 1e-6)
+    # cos and sin of θj - θi from the agents' own, not one transcendental per pair
     feats = torch.stack(
-        [rx / 10.0, ry / 10.0, dist / 10.0, torch.cos(dtheta), torch.sin(dtheta),
-         vrx / 10.0, vry / 10.0], dim=-1,
-    )  # fmt: skip
+        [rx, ry, dist, (cj * c + sj * s) * 10.0, (sj * c - cj * s) * 10.0,
+         c * vx + s * vy, c * vy - s * vx], dim=-1,
+    ) * 0.1  # fmt: skip
     return feats, dist
+
+
+def gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Rows of each scene: x (B, R, ...), index (B, *I) into R (-1 = padding, read as row 0:
+    mask it) → (B, *I, ...)."""
+    b, r = x.shape[0], x.shape[1]
+    flat = index.clamp(min=0).reshape(b, -1) + torch.arange(b, device=x.device).unsqueeze(1) * r
+    rows = x.reshape(b * r, *x.shape[2:]).index_select(0, flat.reshape(-1))
+    return rows.view(*index.shape, *x.shape[2:])
+
+
+def scatter_blocks(x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+    """Block outputs (B, N, S, ...) back to the agents (B, A, ...) by ``Batch.agent_slot``."""
+    return gather(x.flatten(1, 2), slot)
 
 
 # Typical motion of each agent type relative to a car's: the initial per-type scale of the
@@ -346,20 +363,32 @@ class TrajectoryNetwork(nn.Module):
         tokens = tokens + self.type_embed(batch.agent_type).unsqueeze(2)
         tokens = torch.where(patch_valid.unsqueeze(-1), tokens, self.padding_token)
 
-        # interaction at the last step of each patch, between agents visible then
+        # interaction at the last step of each patch, between agents visible then, block by
+        # block: targets (B, N, n, S, ...) are a block's members, sources (B, N, n, M, ...)
+        # the agents it attends to
+        members, sources = batch.block_members, batch.block_agents
         last = torch.arange(p - 1, t, p, device=valid.device)
-        pos = batch.position[:, :, last].transpose(1, 2)  # (B, n, A, 2)
-        head = batch.heading[:, :, last].transpose(1, 2)
-        vel = batch.velocity[:, :, last].transpose(1, 2)
-        seen = valid[:, :, last].transpose(1, 2)  # (B, n, A)
+
+        def at_patches(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+            return gather(x, index).transpose(2, 3)
+
+        pos = batch.position[:, :, last]  # (B, A, n, 2)
+        head = batch.heading[:, :, last]
+        seen = valid[:, :, last]  # (B, A, n)
         # relative geometry is measured in each centre agent's own frame at that instant
-        edges, dist = pair_geometry(pos, head, vel)
+        edges, dist = pair_geometry(
+            at_patches(pos, members), at_patches(head, members), at_patches(pos, sources),
+            at_patches(head, sources), at_patches(batch.velocity[:, :, last], sources),
+        )  # fmt: skip
+        seen_t = at_patches(seen, members) & (members >= 0).unsqueeze(2)
+        seen_s = at_patches(seen, sources) & (sources >= 0).unsqueeze(2)
+        other = (members.unsqueeze(-1) != sources.unsqueeze(-2)).unsqueeze(2)
         near = dist <= self.config.local_radius_m
-        pair_ok = seen.unsqueeze(-1) & seen.unsqueeze(-2) & near
-        pair_ok = pair_ok & ~torch.eye(a, dtype=torch.bool, device=valid.device)
-        x = tokens.transpose(1, 2)  # (B, n, A, D)
-        x = self.agent_agent(x, x, edges, pair_ok)
-        x = x.transpose(1, 2)  # (B, A, n, D)
+        pair_ok = seen_t.unsqueeze(-1) & seen_s.unsqueeze(-2) & near & other
+        x = self.agent_agent(
+            at_patches(tokens, members), at_patches(tokens, sources), edges, pair_ok
+        )  # (B, N, n, S, D)
+        x = scatter_blocks(x.transpose(2, 3), batch.agent_slot)  # (B, A, n, D)
         tokens = torch.where(patch_valid.unsqueeze(-1), x, tokens)
 
         seq = torch.cat([tokens, self.cls_token.expand(b, a, 1, -1)], dim=2) + self.time_embed
@@ -371,37 +400,49 @@ class TrajectoryNetwork(nn.Module):
         return self.temporal_norm(out[:, -1].view(b, a, -1))
 
     def encode_map(self, batch: Batch, h_a: torch.Tensor) -> torch.Tensor:
-        """Each agent attends to lane vectors within range, in its frame → (B, A, D)."""
-        b, a, _ = h_a.shape
-        pos_now = batch.position[:, :, -1]  # (B, A, 2)
-        head_now = batch.heading[:, :, -1]
+        """Each agent attends to its block's lane vectors within range, in its frame →
+        (B, A, D)."""
+        members, lane_index = batch.block_members, batch.block_lanes  # (B, N, S), (B, N, K)
+        pos_now = gather(batch.position[:, :, -1], members)  # (B, N, S, 2)
+        head_now = gather(batch.heading[:, :, -1], members)
         c, s = torch.cos(head_now).unsqueeze(-1), torch.sin(head_now).unsqueeze(-1)
-        rel = batch.lane_start.unsqueeze(1) - pos_now.unsqueeze(2)  # (B, A, L, 2)
+        start = gather(batch.lane_start, lane_index)  # (B, N, K, 2)
+        rel = start.unsqueeze(2) - pos_now.unsqueeze(3)  # (B, N, S, K, 2)
         rx = c * rel[..., 0] + s * rel[..., 1]
         ry = -s * rel[..., 0] + c * rel[..., 1]
-        lv = batch.lane_vector.unsqueeze(1)
+        lv = gather(batch.lane_vector, lane_index).unsqueeze(2)
         lx = c * lv[..., 0] + s * lv[..., 1]
         ly = -s * lv[..., 0] + c * lv[..., 1]
         dist = torch.sqrt(rx * rx + ry * ry + 1e-6)
         edges = torch.stack([rx / 10.0, ry / 10.0, dist / 10.0, lx / 5.0, ly / 5.0], dim=-1)
-        mask = batch.lane_mask.unsqueeze(1) & (dist <= self.config.local_radius_m)
-        lanes = self.lane_embed(batch.lane_flags)  # (B, L, D)
+        lane_ok = gather(batch.lane_mask, lane_index) & (lane_index >= 0)
+        mask = lane_ok.unsqueeze(2) & (dist <= self.config.local_radius_m)
+        lanes = gather(self.lane_embed(batch.lane_flags), lane_index)  # (B, N, K, D)
         # a learned "no lane" source keeps agents without lanes nearby well defined
-        lanes = torch.cat([self.null_lane.expand(b, 1, -1), lanes], dim=1)
-        edges = torch.cat([edges.new_zeros(b, a, 1, edges.shape[-1]), edges], dim=2)
-        mask = torch.cat([mask.new_ones(b, a, 1), mask], dim=2)
-        return self.agent_lane(h_a, lanes, edges, mask) - h_a
+        b, n, _, d = lanes.shape
+        lanes = torch.cat([self.null_lane.expand(b, n, 1, d), lanes], dim=2)
+        edges = torch.cat([edges.new_zeros(*edges.shape[:3], 1, edges.shape[-1]), edges], dim=3)
+        mask = torch.cat([mask.new_ones(*mask.shape[:3], 1), mask], dim=3)
+        h = gather(h_a, members)
+        return scatter_blocks(self.agent_lane(h, lanes, edges, mask) - h, batch.agent_slot)
 
     def interact(self, batch: Batch, local: torch.Tensor) -> torch.Tensor:
-        """Global interaction among the agents present now (all of them, no radius)."""
+        """Global interaction among the agents present now (no radius: each block's members
+        with all the agents it attends to)."""
+        members, sources = batch.block_members, batch.block_agents
         present = batch.history_valid[:, :, -1] & batch.agent_mask
+        pos, head = batch.position[:, :, -1], batch.heading[:, :, -1]
         edges, _ = pair_geometry(
-            batch.position[:, :, -1], batch.heading[:, :, -1], batch.velocity[:, :, -1]
-        )
-        mask = present.unsqueeze(-1) & present.unsqueeze(-2)  # includes self: never empty
+            gather(pos, members), gather(head, members), gather(pos, sources),
+            gather(head, sources), gather(batch.velocity[:, :, -1], sources),
+        )  # fmt: skip
+        target_ok = gather(present, members) & (members >= 0)
+        source_ok = gather(present, sources) & (sources >= 0)
+        mask = target_ok.unsqueeze(-1) & source_ok.unsqueeze(-2)  # includes self: never empty
         x = local
         for layer in self.global_layers:
-            x = layer(x, x, edges, mask)
+            out = layer(gather(x, members), gather(x, sources), edges, mask)
+            x = scatter_blocks(out, batch.agent_slot)
         return self.global_norm(x)
 
 

@@ -21,14 +21,25 @@ import numpy as np
 import torch
 
 from model.checkpoint import LoadedModel, load_checkpoint, shipped_checkpoint
-from model.features import HISTORY_FEATURES, Batch, build_features, collate
+from model.features import (
+    HISTORY_FEATURES,
+    Batch,
+    agent_slots,
+    block_sources,
+    build_features,
+    collate,
+    padded_rows,
+    spatial_blocks,
+    stack_blocks,
+)
 from model.network import TrajectoryNetwork
 from model.prediction import Prediction
 from model.scene import NUM_HISTORY, Scene
 
 BATCH_FIELDS = (
     "history", "history_valid", "position", "heading", "velocity", "agent_type", "agent_mask",
-    "lane_start", "lane_vector", "lane_flags", "lane_mask",
+    "lane_start", "lane_vector", "lane_flags", "lane_mask", "block_members", "block_agents",
+    "block_lanes", "agent_slot",
 )  # fmt: skip
 
 
@@ -120,15 +131,28 @@ class _Outputs(torch.nn.Module):
 
 
 def example_batch(scenes: int = 2, agents: int = 3, lanes: int = 5, seed: int = 0) -> Batch:
-    """A synthetic batch of the given sizes: random features, a mixed validity pattern."""
+    """A synthetic batch of the given sizes: random features, a mixed validity pattern, and
+    interaction blocks of about half the agents that attend to about three quarters of them
+    (several blocks, each missing some agents, whenever there are two agents or more)."""
     g = torch.Generator().manual_seed(seed)
     b, a, t, n = scenes, agents, NUM_HISTORY, lanes
     valid = torch.rand(b, a, t, generator=g) > 0.3
     valid[..., -1] = True
+    position = torch.randn(b, a, t, 2, generator=g) * 20
+    members, sources, lane_sets = [], [], []
+    for scene in range(b):
+        now = position[scene, :, -1].numpy().astype(np.float64)
+        blocks = spatial_blocks(now, max(1, a // 2))
+        anchors = np.stack([now[m].mean(axis=0) for m in blocks])
+        members.append(padded_rows(blocks))
+        sources.append(padded_rows(block_sources(now, blocks, anchors, max(1, a // 2, 3 * a // 4))))
+        picks = [torch.randperm(n, generator=g)[: max(1, 2 * n // 3)].numpy() for _ in blocks]
+        lane_sets.append(padded_rows(picks))
+    block_members = torch.from_numpy(stack_blocks(members))
     return Batch(
         history=torch.randn(b, a, t, HISTORY_FEATURES, generator=g),
         history_valid=valid,
-        position=torch.randn(b, a, t, 2, generator=g) * 20,
+        position=position,
         heading=torch.randn(b, a, t, generator=g),
         velocity=torch.randn(b, a, t, 2, generator=g) * 5,
         agent_type=torch.zeros(b, a, dtype=torch.long),
@@ -137,6 +161,10 @@ def example_batch(scenes: int = 2, agents: int = 3, lanes: int = 5, seed: int = 
         lane_vector=torch.randn(b, n, 2, generator=g),
         lane_flags=torch.zeros(b, n, dtype=torch.long),
         lane_mask=torch.ones(b, n, dtype=torch.bool),
+        block_members=block_members,
+        block_agents=torch.from_numpy(stack_blocks(sources)),
+        block_lanes=torch.from_numpy(stack_blocks(lane_sets)),
+        agent_slot=agent_slots(block_members, a),
     )
 
 

@@ -1,0 +1,122 @@
+"""Blocked interaction (model/features.py, model/network.py): every agent in one block, a block
+attends to a bounded set of agents and lanes, and where that set covers the scene the
+network's outputs are those of one block over everything (the dense interaction)."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from model.features import (
+    FeatureConfig,
+    block_sources,
+    build_features,
+    collate,
+    lane_vectors,
+    spatial_blocks,
+)
+from model.network import NetworkConfig, TrajectoryNetwork
+from model.scene import LaneGraph
+from tests.helpers.paths import REPO
+
+sys.path.insert(0, str(REPO / "bench"))
+from scenes import scene as synthetic_scene  # noqa: E402
+
+
+def test_spatial_blocks_hold_every_agent_once_in_compact_blocks() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-500, 500, (1000, 2))
+    blocks = spatial_blocks(points, 32)
+    rows = np.concatenate(blocks)
+    assert sorted(rows.tolist()) == list(range(1000))
+    assert max(len(b) for b in blocks) == 32
+    assert sum(len(b) < 32 for b in blocks) <= 1  # every block but one is full
+    # compact: a block's spread is far below the scene's
+    spread = np.median([np.ptp(points[b], axis=0).max() for b in blocks])
+    assert spread < 250
+    # up to the block size, one block in the given order
+    [only] = spatial_blocks(points[:32], 32)
+    np.testing.assert_array_equal(only, np.arange(32))
+
+
+def test_a_block_attends_to_its_members_then_the_nearest_others() -> None:
+    points = np.stack([np.arange(100.0) * 10.0, np.zeros(100)], axis=1)  # one road, 10 m apart
+    blocks = spatial_blocks(points, 10)
+    anchors = np.stack([points[b].mean(axis=0) for b in blocks])
+    sources = block_sources(points, blocks, anchors, 30)
+    for members, seen, anchor in zip(blocks, sources, anchors, strict=True):
+        assert len(seen) == 30
+        np.testing.assert_array_equal(np.sort(seen[: len(members)]), np.sort(members))
+        others = seen[len(members) :]
+        farthest = np.abs(points[others, 0] - anchor[0]).max()
+        unseen = np.setdiff1d(np.arange(100), seen)
+        assert np.abs(points[unseen, 0] - anchor[0]).min() >= farthest
+    # with no more agents than the count, every block sees everyone
+    for seen in block_sources(points[:25], spatial_blocks(points[:25], 10), anchors[:3], 30):
+        assert sorted(seen.tolist()) == list(range(25))
+
+
+def test_a_strung_out_block_has_the_lanes_of_both_its_ends() -> None:
+    road = np.stack([np.linspace(0, 1000, 101), np.zeros(101)], axis=1)
+    lanes = LaneGraph.from_lists(["road"], [road])
+    ends = np.array([[0.0, 0.0], [1000.0, 0.0]])
+    start, vec, _, index = lane_vectors(lanes, [ends], 20.0, 192, 5.0)
+    mid = start + 0.5 * vec
+    kept = mid[index[0][index[0] >= 0]]
+    assert (kept[:, 0] < 25).any() and (kept[:, 0] > 975).any()
+    assert not ((kept[:, 0] > 100) & (kept[:, 0] < 900)).any()  # nothing far from both
+
+
+def test_scenes_of_one_block_interact_densely() -> None:
+    scene = synthetic_scene(32, 50, 100)
+    feats = build_features(scene, np.arange(32), FeatureConfig(), with_future=False)
+    np.testing.assert_array_equal(feats.block_members, np.arange(32)[None])
+    np.testing.assert_array_equal(feats.block_agents, np.arange(32)[None])
+    np.testing.assert_array_equal(feats.block_lanes, np.arange(len(feats.lane_start))[None])
+
+
+@pytest.mark.parametrize("agents", [40, 90])
+def test_blocks_whose_sources_cover_the_scene_give_the_dense_outputs(agents: int) -> None:
+    torch.manual_seed(0)
+    net = TrajectoryNetwork(NetworkConfig()).eval()
+    scene = synthetic_scene(agents, 20, 100, seed=agents)
+    # every lane vector within reach of every block, so that only the blocking differs
+    wide = FeatureConfig(lane_radius_m=1e4, max_lane_vectors=100_000)
+    dense = dataclasses.replace(wide, block_size=1000, block_sources=1000)
+    blocked = dataclasses.replace(wide, block_size=16, block_sources=agents)
+    targets = np.arange(agents)
+    with torch.inference_mode():
+        one = net(collate([build_features(scene, targets, dense, with_future=False)]))
+        feats = build_features(scene, targets, blocked, with_future=False)
+        assert len(feats.block_members) > 2
+        many = net(collate([feats]))
+    torch.testing.assert_close(many.loc, one.loc, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(many.logits, one.logits, atol=1e-4, rtol=1e-4)
+
+
+def test_interaction_is_bounded_per_agent_whatever_the_scene() -> None:
+    config = FeatureConfig()
+    scene = synthetic_scene(600, 10, 100)
+    feats = build_features(scene, np.arange(600), config, with_future=False)
+    assert feats.block_members.shape[1] == config.block_size
+    assert feats.block_agents.shape[1] == config.block_sources
+    assert feats.block_lanes.shape[1] <= config.max_lane_vectors
+    batch = collate([feats, build_features(scene, np.arange(5), config, with_future=False)])
+    torch.manual_seed(0)
+    with torch.inference_mode():
+        out = TrajectoryNetwork(NetworkConfig()).eval()(batch)
+    assert torch.isfinite(out.loc[0]).all() and torch.isfinite(out.loc[1, :5]).all()
+    # each agent's block output came back to it: the agents are in order of their slots
+    members = batch.block_members[0]
+    assert (members.flatten()[batch.agent_slot[0]] == torch.arange(600)).all()
+
+
+def test_block_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="block_sources"):
+        FeatureConfig(block_size=64, block_sources=32)
+    with pytest.raises(ValueError, match="block_size"):
+        FeatureConfig(block_size=0)
