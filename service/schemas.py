@@ -8,10 +8,11 @@ checked by the request core so that every transport applies the same ones.
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic_core import PydanticCustomError
 
 from model.scene import LaneType, ObjectType, modelled_types
 
@@ -37,7 +38,9 @@ AGENT_TYPES: dict[str, int] = {type_name(t): int(t) for t in ObjectType} | {
 AgentType = StrEnum("AgentType", [(name, name) for name in AGENT_TYPES])  # type: ignore[misc]
 LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])  # type: ignore[misc]
 
+Time = Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S)]
 Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Heading = Annotated[float, Field(ge=-MAX_HEADING, le=MAX_HEADING)]
 Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
 XY = tuple[Coordinate, Coordinate]
 CacheStatus = Literal["hit", "miss", "off", "unavailable"]
@@ -49,15 +52,54 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+def field_error(field: str, kind: str, message: str, **ctx: Any) -> PydanticCustomError:
+    """A model-level validation error that names one of the model's fields: its path is the
+    model's path + ``.field`` (``service.errors.from_pydantic`` reads ``ctx["field"]``)."""
+    return PydanticCustomError(kind, message, {"field": field, **ctx})
+
+
 class Point(_Strict):
-    t: Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S, description="seconds")]
+    t: Time = Field(description="seconds")
     x: Coordinate
     y: Coordinate
-    heading: Annotated[float, Field(ge=-MAX_HEADING, le=MAX_HEADING)] | None = Field(
+    heading: Heading | None = Field(
         None, description="radians CCW from +x; derived from the motion when absent"
     )
     vx: Speed | None = Field(None, description="m/s, world frame; with vy, or neither")
     vy: Speed | None = None
+
+
+TRACK_COLUMNS = ("t", "x", "y", "heading", "vx", "vy")  # a track's columns, in array order
+
+
+class TrackIn(_Strict):
+    """A history as columns, one value per point in each: the same points as a list of
+    ``Point`` and the same rules (strictly increasing t; vx with vy), without one object per
+    point. Optional columns are absent (or null) when not measured."""
+
+    t: list[Time] = Field(description="seconds, strictly increasing")
+    x: list[Coordinate]
+    y: list[Coordinate]
+    heading: list[Heading] | None = Field(
+        None, description="radians CCW from +x; derived from the motion when absent"
+    )
+    vx: list[Speed] | None = Field(None, description="m/s, world frame; with vy, or neither")
+    vy: list[Speed] | None = None
+
+    @model_validator(mode="after")
+    def _one_value_per_time(self) -> Self:
+        n = len(self.t)
+        for name in TRACK_COLUMNS[1:]:
+            column = getattr(self, name)
+            if column is not None and len(column) != n:
+                raise field_error(
+                    name,
+                    "track_length",
+                    "length {got}, but t has length {n}: every column has one value per time",
+                    got=len(column),
+                    n=n,
+                )
+        return self
 
 
 class AgentIn(_Strict):
@@ -66,9 +108,21 @@ class AgentIn(_Strict):
     history: list[Point] = Field(
         default_factory=list,
         description="strictly increasing t, any sampling rate; may be empty when the "
-        "session's cache holds the agent",
+        "session's cache holds the agent. An agent gives history or track, not both",
+    )
+    track: TrackIn | None = Field(
+        None,
+        description="the history packed as columns (same points, same rules); instead of "
+        "history. Errors name its values as track.<column>[i]",
     )
     predict: bool = True
+
+    @model_validator(mode="before")
+    @classmethod
+    def _history_or_track(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "history" in data and data.get("track") is not None:
+            raise field_error("track", "history_and_track", "give history or track, not both")
+        return data
 
 
 class Lane(_Strict):
@@ -96,6 +150,13 @@ class PredictRequest(_Strict):
     map: MapIn | None = None
     map_id: str | None = Field(None, min_length=1, max_length=128)
     num_modes: int = Field(6, ge=1, le=6)
+    packed_trajectories: bool = Field(
+        False,
+        description='true: every mode\'s trajectory comes as columns {"x": [...], "y": [...]} '
+        "(60 values each) instead of a list of [x, y] pairs",
+        # a dumped request (the viewer's scene documents) says it only when asked for
+        exclude_if=lambda packed: not packed,
+    )
 
 
 # a response point is [x, y]: a list (not a tuple) so that the core can hand over the
@@ -103,9 +164,19 @@ class PredictRequest(_Strict):
 XYOut = Annotated[list[float], Field(min_length=2, max_length=2)]
 
 
+class TrajectoryColumns(BaseModel):
+    """A trajectory as columns (``packed_trajectories: true``): point i is (x[i], y[i])."""
+
+    x: list[float]
+    y: list[float]
+
+
 class Mode(BaseModel):
     probability: float
-    trajectory: list[XYOut]
+    trajectory: list[XYOut] | TrajectoryColumns = Field(
+        description="60 world-frame points at time_step after now: [x, y] pairs, or columns "
+        "when the request asked for packed_trajectories"
+    )
 
 
 def _assumed_type_description() -> str:

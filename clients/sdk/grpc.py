@@ -48,7 +48,9 @@ from clients.sdk.types import (
     Timeout,
     TransportError,
     Unavailable,
+    as_sent,
     error_class,
+    track_columns,
 )
 
 T = TypeVar("T")
@@ -74,7 +76,13 @@ def request_message(request: PredictRequest) -> pb.PredictRequest:
 
 
 def _agent(agent: Agent) -> pb.Agent:
+    """The agent's message: its history packed as a ``Track`` where it can be (as HTTP's
+    :meth:`Agent.to_json`), else as points."""
     message = pb.Agent(id=agent.id, type=agent.type, predict=agent.predict)
+    columns = track_columns(agent.history)
+    if columns is not None:
+        message.track.CopyFrom(pb.Track(**columns))
+        return message
     for p in agent.history:
         point = message.history.add(t=float(p.t), x=float(p.x), y=float(p.y))
         if p.heading is not None:
@@ -290,13 +298,15 @@ class GrpcPredictionClient:
     def close(self) -> None:
         self.channel.close()
 
-    def _call(self, method: Any, message: Any) -> Any:
+    def _call(self, method: Any, message: Any, from_agents: bool = False) -> Any:
+        """``from_agents``: ``message`` holds agents from :func:`request_message`, so that
+        errors name their values as the caller wrote them (:func:`as_sent`)."""
         attempt = 0
         while True:
             try:
                 return method(message, timeout=self.timeout, metadata=self.metadata)
             except grpc.RpcError as e:
-                error = rpc_error(e)
+                error = as_sent(rpc_error(e)) if from_agents else rpc_error(e)
             # only UNAVAILABLE means "nothing ran, try again"; DEADLINE_EXCEEDED may have run
             if error.status != "UNAVAILABLE" or attempt >= self.retry.retries:
                 raise error
@@ -317,7 +327,7 @@ class GrpcPredictionClient:
         num_modes: int | None = None,
     ) -> PredictResult:
         request = PredictRequest(agents, model, session_id, timestamp, lanes, map_id, num_modes)
-        return predict_result(self._call(self.stub.Predict, request_message(request)))
+        return predict_result(self._call(self.stub.Predict, request_message(request), True))
 
     def compare(
         self,
@@ -330,7 +340,7 @@ class GrpcPredictionClient:
         num_modes: int | None = None,
     ) -> CompareResult:
         request = PredictRequest(agents, None, session_id, timestamp, lanes, map_id, num_modes)
-        return compare_result(self._call(self.stub.Compare, request_message(request)))
+        return compare_result(self._call(self.stub.Compare, request_message(request), True))
 
     def models(self) -> ModelsResult:
         return models_result(self._call(self.stub.ListModels, pb.ListModelsRequest()))
@@ -483,13 +493,13 @@ class StreamSession:
         if answer is _CLOSE:
             raise Unavailable("the stream ended", status="UNAVAILABLE")
         if isinstance(answer, grpc.RpcError):
-            raise rpc_error(answer)
+            raise as_sent(rpc_error(answer))
         if answer.sequence != message.sequence:
             raise ServiceError(
                 f"answer {answer.sequence} to frame {message.sequence}", status="INTERNAL"
             )
         if answer.WhichOneof("outcome") == "error":
-            raise frame_error(answer.error)
+            raise as_sent(frame_error(answer.error))
         return FrameResult(
             sequence=answer.sequence,
             result=predict_result(answer.response),

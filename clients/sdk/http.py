@@ -36,6 +36,7 @@ from clients.sdk.types import (
     Timeout,
     TransportError,
     Unavailable,
+    as_sent,
     error_from_json,
 )
 
@@ -105,6 +106,7 @@ class _Call(Generic[T]):
     parse: Callable[[Any], T]  # the decoded JSON body (None when empty) → the result
     body: Any = None
     expect: tuple[int, ...] = (200,)
+    from_agents: bool = False  # the body's agents are Agent.to_json(): errors name history
 
     def content(self) -> bytes | None:
         if self.body is None:
@@ -130,9 +132,10 @@ class _Call(Generic[T]):
             ) from outcome
         data = _decode(outcome)
         if outcome.status_code not in self.expect:
-            raise error_from_json(
+            error = error_from_json(
                 outcome.status_code, data, outcome.text[:200] or outcome.reason_phrase
             )
+            raise as_sent(error) if self.from_agents else error
         if outcome.content and data is _UNDECODABLE:
             raise InternalError(
                 f"{self.method} {self.path}: the answer is not JSON", status=outcome.status_code
@@ -160,7 +163,7 @@ def _map_path(map_id: str) -> str:
 
 
 def _predict(path: str, parse: Callable[[Any], T], request: PredictRequest) -> _Call[T]:
-    return _Call("POST", path, parse, body=request.to_json())
+    return _Call("POST", path, parse, body=request.to_json(), from_agents=True)
 
 
 def _request(

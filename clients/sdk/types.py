@@ -7,11 +7,14 @@ failure is a :class:`ServiceError`. Nothing here imports the service: this modul
 public contract seen from outside (``../shared/DESIGN.md``, ``service/schemas.py``).
 
 Input validation is the service's job (one validation core, which names the offending
-field); these types only shape the data.
+field); these types only shape the data. On the wire an agent's history goes packed, as
+columns (the service's ``track``), and trajectories come back packed; errors still name the
+caller's values (``agents[0].history[1].t``): :func:`as_sent`.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +22,8 @@ from typing import Any
 import numpy as np
 
 XY = tuple[float, float]
+TRACK_COLUMNS = ("t", "x", "y", "heading", "vx", "vy")  # a packed track's columns
+OPTIONAL_COLUMNS = frozenset(TRACK_COLUMNS[3:])
 
 # -- inputs --------------------------------------------------------------------------------
 
@@ -62,12 +67,31 @@ class Agent:
         object.__setattr__(self, "history", tuple(self.history))
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "id": self.id,
-            "type": self.type,
-            "history": [p.to_json() for p in self.history],
-            "predict": self.predict,
-        }
+        """The agent of the HTTP body: its history packed as a ``track`` where it can be."""
+        columns = track_columns(self.history)
+        points: dict[str, Any] = (
+            {"history": [p.to_json() for p in self.history]}
+            if columns is None
+            else {"track": columns}
+        )
+        return {"id": self.id, "type": self.type, **points, "predict": self.predict}
+
+
+def track_columns(history: Sequence[Point]) -> dict[str, list[float]] | None:
+    """``history`` as the service's packed track, ``{"t": [...], "x": [...], ...}`` (an
+    optional field given by no point is left out), or None when some points give a field
+    and others do not, which a column cannot say: that history goes as a list of points."""
+    columns: dict[str, list[float]] = {}
+    for name in TRACK_COLUMNS:
+        values = [getattr(p, name) for p in history]
+        missing = values.count(None)
+        if name in OPTIONAL_COLUMNS and missing == len(values):
+            continue
+        if missing:
+            return None
+        # float(): numpy scalars (np.float32 from a tracker) are not JSON serialisable
+        columns[name] = [float(v) for v in values]
+    return columns
 
 
 def _polyline(points: Iterable[Sequence[float]] | np.ndarray) -> tuple[XY, ...]:
@@ -132,6 +156,7 @@ class PredictRequest:
             object.__setattr__(self, "lanes", tuple(self.lanes))
 
     def to_json(self) -> dict[str, Any]:
+        """The HTTP body: histories packed as tracks, trajectories asked for packed."""
         out: dict[str, Any] = {"agents": [a.to_json() for a in self.agents]}
         if self.model is not None:
             out["model"] = self.model
@@ -145,6 +170,7 @@ class PredictRequest:
             out["map_id"] = self.map_id
         if self.num_modes is not None:
             out["num_modes"] = int(self.num_modes)
+        out["packed_trajectories"] = True  # x and y columns: smaller, read as two arrays
         return out
 
 
@@ -153,6 +179,10 @@ class PredictRequest:
 
 
 def _trajectory(points: Any) -> np.ndarray:
+    """A trajectory as the service sends it: [x, y] pairs, ``{"x": [...], "y": [...]}``
+    columns, or interleaved x, y values (gRPC) → a read-only (n, 2) array."""
+    if isinstance(points, Mapping):
+        points = np.stack([points["x"], points["y"]], axis=-1)
     out = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     out.setflags(write=False)  # part of a frozen value
     return out
@@ -569,6 +599,30 @@ def error_class(status: int | str) -> type[ServiceError]:
     return _BY_GRPC_CODE.get(status, ServiceError)
 
 
+_TRACK_VALUE = re.compile(r"\bagents\[(\d+)\]\.track\.(\w+)\[(\d+)\]")
+_TRACK = re.compile(r"\bagents\[(\d+)\]\.track\b")
+
+
+def _history_path(text: str) -> str:
+    text = _TRACK_VALUE.sub(r"agents[\1].history[\3].\2", text)
+    return _TRACK.sub(r"agents[\1].history", text)
+
+
+def as_sent(error: ServiceError) -> ServiceError:
+    """``error`` of a request built from :class:`Agent` values, whose histories the SDK sent
+    packed, with its paths as the caller wrote them: ``agents[3].track.t[7]`` (the wire's
+    path) becomes ``agents[3].history[7].t``, ``agents[3].track`` ``agents[3].history``."""
+    return type(error)(
+        _history_path(error.message),
+        status=error.status,
+        code=error.code,
+        field=_history_path(error.field),
+        details=[
+            ErrorDetail(_history_path(d.field), _history_path(d.message)) for d in error.details
+        ],
+    )
+
+
 def error_from_json(status: int | str, body: Any, fallback_message: str = "") -> ServiceError:
     """The error for a status and the service's error body
     ``{"error", "message", "field", "details": [{"field", "message"}]}``; a body of another
@@ -619,6 +673,8 @@ __all__ = [
     "Timeout",
     "TransportError",
     "Unavailable",
+    "as_sent",
     "error_class",
     "error_from_json",
+    "track_columns",
 ]

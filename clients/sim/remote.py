@@ -1,7 +1,8 @@
 """The live service as the closed loop's :class:`~clients.sim.protocol.FramePredictor`:
 one ``StreamPredict`` stream per episode (the episode is the session, so the service
 accumulates each vehicle's track from the moment the sensor first sees it), the network's
-lanes registered once per process as a map.
+lanes registered once per process as a map. Each frame's agents go packed (a one-value
+``Track`` each, every field measured: :func:`frame_agents`).
 
 This module is the only bridge between the simulator and the SDK; the rest of
 ``clients/sim`` knows nothing of gRPC.
@@ -59,18 +60,7 @@ class ServicePredictor:
 
     def predict(self, t: float, agents: Sequence[SeenAgent]) -> dict[str, list[PredictedMode]]:
         assert self.session is not None, "open() first"
-        frame = self.session.predict(
-            [
-                Agent(
-                    id=a.id,
-                    type=a.type,
-                    history=(Point(t=t, x=a.x, y=a.y, heading=a.heading, vx=a.vx, vy=a.vy),),
-                    predict=a.predict,
-                )
-                for a in agents
-            ],
-            t,
-        )
+        frame = self.session.predict(frame_agents(t, agents), t)
         self.round_trip_ms.append(frame.round_trip_ms)
         self.server_ms.append(frame.server_ms)
         return {
@@ -84,3 +74,17 @@ class ServicePredictor:
         if self.session is not None:
             self.session.close()
             self.session = None
+
+
+def frame_agents(t: float, agents: Sequence[SeenAgent]) -> list[Agent]:
+    """The agents of one frame at ``t``: one point each, with every field the sensor gives,
+    so that the SDK sends each as a packed track."""
+    return [
+        Agent(
+            id=a.id,
+            type=a.type,
+            history=(Point(t=t, x=a.x, y=a.y, heading=a.heading, vx=a.vx, vy=a.vy),),
+            predict=a.predict,
+        )
+        for a in agents
+    ]

@@ -41,13 +41,16 @@ class Settings:
     redis_cluster: bool = False
     track_ttl_s: float = 30.0
     tenant_header: str | None = None
-    max_agents: int = 256
+    max_agents: int = 1024
     max_points: int = 1000
     max_lanes: int = 5000
     max_lane_points: int = 2000
     max_map_lanes: int = 200_000
     max_maps: int = 16
-    max_body_bytes: int = 8 << 20
+    # max_agents agents of 50 points in the point form, all six fields with 6 decimals, plus
+    # a 100-lane map: 5.6 MiB compact JSON, 6.3 MiB with json.dumps' spaces, 10.8 MiB
+    # indented (the packed form: 4.3 MiB; protobuf: 3.0 MiB); 16 MiB leaves room
+    max_body_bytes: int = 16 << 20
     max_map_bytes: int = 64 << 20
     max_gap_s: float = 0.5
     max_staleness_s: float = 0.2

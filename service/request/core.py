@@ -28,7 +28,7 @@ from service.ops.auth import DEFAULT_TENANT
 from service.ops.metrics import Metrics
 from service.ops.settings import MODEL_NAMES, Settings
 from service.request.ab import OnlineScorer, Router
-from service.request.parse import ParsedRequest
+from service.request.parse import ParsedAgent, ParsedRequest
 from service.request.resample import (
     TIME_TOL_S,
     VX,
@@ -204,18 +204,19 @@ class PredictionCore:
 
     def _history_errors(self, request: ParsedRequest) -> dict[int, list[FieldError]]:
         """Per agent with any, its history's errors in point order (per point: velocity, then
-        time), found in a few passes over every agent's points at once."""
+        time), found in a few passes over every agent's points at once. A track's errors
+        are the same, at its values' paths (``agents[i].track.t[j]``, not ``history[j].t``)."""
         max_points = self.settings.max_points
         out: dict[int, list[FieldError]] = {}
         for i, agent in enumerate(request.agents):
             n = len(agent.points)
             if n > max_points:
                 out[i] = [
-                    FieldError(f"agents[{i}].history", f"at most {max_points} points, got {n}")
+                    FieldError(_points_field(i, agent), f"at most {max_points} points, got {n}")
                 ]
             elif not n and request.session_id is None:
                 message = "needs at least one point without a session_id"
-                out[i] = [FieldError(f"agents[{i}].history", message)]
+                out[i] = [FieldError(_points_field(i, agent), message)]
         points = np.concatenate([a.points for a in request.agents])
         lengths = [len(a.points) for a in request.agents]
         agent_of = np.repeat(np.arange(len(lengths)), lengths)
@@ -231,23 +232,23 @@ class PredictionCore:
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).tolist()
         for g, kind in sorted(found):  # global index order is agent, then point order
             i = int(agent_of[g])
-            if i in out and out[i][0].field == f"agents[{i}].history":
+            agent = request.agents[i]
+            if i in out and out[i][0].field == _points_field(i, agent):
                 continue  # a history refused whole reports only that
             j = g - starts[i]
-            where = f"agents[{i}].history[{j}]"
             if kind == 0:
-                error = FieldError(
-                    f"{where}.{'vy' if no_vy[g] else 'vx'}", "give vx and vy together"
-                )
+                column = "vy" if no_vy[g] else "vx"
+                error = FieldError(_value_field(i, agent, j, column), "give vx and vy together")
             elif kind == 1:
                 error = FieldError(
-                    f"{where}.t",
+                    _value_field(i, agent, j, "t"),
                     f"{float(t[g])} is not after the previous point's t {float(t[g - 1])} "
                     f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)",
                 )
             else:
                 error = FieldError(
-                    f"{where}.t", f"{float(t[g])} is after timestamp {request.timestamp}"
+                    _value_field(i, agent, j, "t"),
+                    f"{float(t[g])} is after timestamp {request.timestamp}",
                 )
             out.setdefault(i, []).append(error)
         return out
@@ -466,6 +467,19 @@ class PredictionCore:
             f"absent now: its newest point is {age:.3f} s before now "
             f"(at most {self.settings.max_staleness_s:g} s is bridged)"
         )
+
+
+def _points_field(i: int, agent: ParsedAgent) -> str:
+    """The path of an agent's points as sent: ``agents[i].history`` or ``agents[i].track``."""
+    return f"agents[{i}].{'track' if agent.packed else 'history'}"
+
+
+def _value_field(i: int, agent: ParsedAgent, j: int, column: str) -> str:
+    """The path of one value of point ``j``: ``agents[i].history[j].t`` in a list of points,
+    ``agents[i].track.t[j]`` in a track."""
+    if agent.packed:
+        return f"agents[{i}].track.{column}[{j}]"
+    return f"agents[{i}].history[{j}].{column}"
 
 
 def _now_hint(request: ParsedRequest) -> float | None:

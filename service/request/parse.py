@@ -10,6 +10,11 @@ result is the one the schema gives. Anything else goes to ``PredictRequest.model
 which either accepts it (lax forms such as ``"1.5"``) or names the bad field. So a client's
 error messages come from one place, and the usual request never builds ~1,600 point objects
 (docs/performance.md: that parse was 4–6 ms of a standard request; this one takes ~1 ms).
+
+An agent's points come as a list of points (``history``) or as columns (``track``:
+``{"t": [...], "x": [...], ...}``); both end in the same (n, 6) array, the columns as
+columns (no object per point on either reader), and :class:`ParsedAgent` remembers the form
+so that the core's errors name the value as it was sent.
 """
 
 from __future__ import annotations
@@ -34,17 +39,22 @@ from service.schemas import (
     MAX_HEADING,
     MAX_SPEED_MPS,
     MAX_TIME_S,
+    TRACK_COLUMNS,
     AgentIn,
     MapIn,
     Point,
     PredictRequest,
+    TrackIn,
 )
 
 REQUEST_KEYS = frozenset(PredictRequest.model_fields)
 AGENT_KEYS = frozenset(AgentIn.model_fields)
 POINT_KEYS = frozenset(Point.model_fields)
-ALL_COLUMNS = itemgetter("t", "x", "y", "heading", "vx", "vy")
+TRACK_KEYS = frozenset(TrackIn.model_fields)
+REQUIRED_COLUMNS = frozenset(name for name, f in TrackIn.model_fields.items() if f.is_required())
+ALL_COLUMNS = itemgetter(*TRACK_COLUMNS)
 NUMBER_TYPES = (int, float)
+NUMBER_TYPE_SET = frozenset(NUMBER_TYPES)  # bool is not among them
 PLAIN_VALUE_TYPES = {int, float, type(None)}  # bool is not among them
 # per column of a track (t, x, y, heading, vx, vy): the schema's bound on |value|
 COLUMN_BOUNDS = np.array([MAX_TIME_S, MAX_COORD_M, MAX_COORD_M, MAX_HEADING] + [MAX_SPEED_MPS] * 2)
@@ -57,6 +67,7 @@ class ParsedAgent:
     object_type: int  # model.scene.ObjectType
     predict: bool
     points: np.ndarray  # (n, 6) t, x, y, heading, vx, vy as sent; NaN where not given
+    packed: bool = False  # sent as track columns: errors name agents[i].track.<column>[j]
 
 
 @dataclass
@@ -68,6 +79,7 @@ class ParsedRequest:
     map: MapIn | None = None
     map_id: str | None = None
     num_modes: int = DEFAULT_NUM_MODES
+    packed_trajectories: bool = False  # answer each mode's trajectory as x and y columns
 
 
 def parse_json(body: bytes) -> ParsedRequest:
@@ -104,7 +116,8 @@ def from_schema(request: PredictRequest) -> ParsedRequest:
                 id=a.id,
                 object_type=AGENT_TYPES[a.type],
                 predict=a.predict,
-                points=_points(a.history),
+                points=_points(a.history) if a.track is None else _track_points(a.track),
+                packed=a.track is not None,
             )
             for a in request.agents
         ],
@@ -114,6 +127,7 @@ def from_schema(request: PredictRequest) -> ParsedRequest:
         map=request.map,
         map_id=request.map_id,
         num_modes=request.num_modes,
+        packed_trajectories=request.packed_trajectories,
     )
 
 
@@ -126,7 +140,7 @@ def parse_plain(body: Any, rows: list[list[tuple]] | None = None) -> ParsedReque
 
     ``rows``: each agent's points as ``(t, x, y, heading, vx, vy)`` tuples, None where not
     given, from a transport that holds points in its own form (gRPC); the agents of ``body``
-    then carry no history."""
+    then carry no history (an agent with a ``track`` has no rows)."""
     try:
         return _plain(body, rows)
     # whatever the plain reader trips on, the schema judges (and words the error)
@@ -148,6 +162,9 @@ def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
     num_modes = body.get("num_modes", DEFAULT_NUM_MODES)
     if type(num_modes) is not int or not 1 <= num_modes <= 6:
         raise _NotPlain
+    packed_trajectories = body.get("packed_trajectories", False)
+    if type(packed_trajectories) is not bool:
+        raise _NotPlain
     raw_map = body.get("map")
     map_in = None
     if raw_map is not None:
@@ -159,15 +176,25 @@ def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
     if type(agents) is not list or not agents:
         raise _NotPlain
     heads = [_agent(a) for a in agents]
+    tracks = [a.get("track") for a in agents]  # None: the points are a list (or none)
     if rows is None:
-        rows = [_rows(a.get("history", [])) for a in agents]
+        rows = [
+            _rows(a.get("history", [])) if t is None else []
+            for a, t in zip(agents, tracks, strict=True)
+        ]
     elif len(rows) != len(agents) or any("history" in a for a in agents):
         raise _NotPlain
+    for a, r, t in zip(agents, rows, tracks, strict=True):
+        if t is not None and ("history" in a or r):
+            raise _NotPlain  # history and track: the schema words the error
     points = np.split(_check(rows), np.cumsum([len(r) for r in rows[:-1]]))
+    packed = [i for i, t in enumerate(tracks) if t is not None]
+    for i, columns in zip(packed, _columns([tracks[i] for i in packed]), strict=True):
+        points[i] = columns
     return ParsedRequest(
         agents=[
-            ParsedAgent(agent_id, object_type, predict, p)
-            for (agent_id, object_type, predict), p in zip(heads, points, strict=True)
+            ParsedAgent(agent_id, object_type, predict, p, t is not None)
+            for (agent_id, object_type, predict), p, t in zip(heads, points, tracks, strict=True)
         ],
         model=model,
         session_id=session_id,
@@ -175,6 +202,7 @@ def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
         map=map_in,
         map_id=map_id,
         num_modes=num_modes,
+        packed_trajectories=packed_trajectories,
     )
 
 
@@ -219,6 +247,39 @@ def _check(rows: list[list[tuple]]) -> np.ndarray:
     return points
 
 
+def _columns(tracks: list[Any]) -> list[np.ndarray]:
+    """Tracks (``{"t": [...], "x": [...], ...}``) as (n, 6) arrays, checked as the schema
+    checks them, one column kind of every track at a time: for each, one type check and one
+    array over all the values (nothing per value runs in Python bytecode)."""
+    if not tracks:
+        return []
+    if not all(type(track) is dict and track.keys() <= TRACK_KEYS for track in tracks):
+        raise _NotPlain
+    times = [track["t"] for track in tracks]
+    if not all(type(column) is list for column in times):
+        raise _NotPlain
+    lengths = list(map(len, times))
+    points = np.full((sum(lengths), NUM_COLUMNS), np.nan)
+    for c, name in enumerate(TRACK_COLUMNS):
+        columns = [track.get(name) for track in tracks]
+        given = [column is not None for column in columns]
+        if name in REQUIRED_COLUMNS and not all(given):
+            raise _NotPlain
+        sent = [column for column in columns if column is not None]
+        if not all(type(column) is list for column in sent):
+            raise _NotPlain
+        if list(map(len, sent)) != [n for n, g in zip(lengths, given, strict=True) if g]:
+            raise _NotPlain  # a column of another length than t
+        flat = list(chain.from_iterable(sent))
+        if not set(map(type, flat)) <= NUMBER_TYPE_SET:
+            raise _NotPlain
+        values = np.array(flat, np.float64)
+        if not (np.abs(values) <= COLUMN_BOUNDS[c]).all():
+            raise _NotPlain  # out of bounds, infinite or NaN
+        points[np.repeat(given, lengths), c] = values
+    return np.split(points, np.cumsum(lengths[:-1]))
+
+
 def _optional_str(value: Any, max_length: int) -> str | None:
     if value is None:
         return None
@@ -253,3 +314,13 @@ def _points(history: list[Point]) -> np.ndarray:
         ],
         np.float64,
     ).reshape(-1, NUM_COLUMNS)
+
+
+def _track_points(track: TrackIn) -> np.ndarray:
+    """A schema track → an (n, 6) array, NaN in the columns not given."""
+    points = np.full((len(track.t), NUM_COLUMNS), np.nan)
+    for c, name in enumerate(TRACK_COLUMNS):
+        column = getattr(track, name)
+        if column is not None:
+            points[:, c] = column
+    return points

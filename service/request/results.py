@@ -5,8 +5,10 @@ The public schema of an answer is :class:`service.schemas.PredictResponse` (and
 rendered answer against it. The core does not build it: a standard answer holds 192 modes
 of 60 points, and building (then serialising) that many pydantic objects cost more than the
 network's forward pass (docs/performance.md). The core keeps the model's arrays
-(:class:`AgentModes`); HTTP renders them with orjson (:meth:`PredictResult.json`) and gRPC
-packs them straight into its repeated fields (``service/rpc/convert.py``).
+(:class:`AgentModes`); HTTP renders them with orjson (:meth:`PredictResult.json`: each
+trajectory as [x, y] pairs, or as x and y columns for a request with
+``packed_trajectories``) and gRPC packs them straight into its repeated fields
+(``service/rpc/convert.py``).
 """
 
 from __future__ import annotations
@@ -50,16 +52,24 @@ class AgentModes:
     def none(cls) -> AgentModes:
         return cls([], [], [], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)))
 
-    def json_value(self) -> list[dict[str, Any]]:
-        """The ``predictions`` list of the schema, trajectories left as arrays for orjson."""
+    def json_value(self, packed: bool = False) -> list[dict[str, Any]]:
+        """The ``predictions`` list of the schema, trajectories left as arrays for orjson:
+        (60, 2) pairs, or ``packed``, ``{"x": (60,), "y": (60,)}`` columns."""
         probabilities = self.probabilities.tolist()
+        trajectories: Any = self.trajectories  # [k][m]: agent k's mode m
+        if packed:  # x and y columns, each C-contiguous (as orjson serialises numpy arrays)
+            xs, ys = (np.ascontiguousarray(self.trajectories[..., c]) for c in (0, 1))
+            trajectories = [
+                [{"x": x, "y": y} for x, y in zip(xk, yk, strict=True)]
+                for xk, yk in zip(xs, ys, strict=True)
+            ]
         return [
             {
                 "agent_id": agent_id,
                 "history_steps": steps,
                 "assumed_type": assumed,
                 "modes": [
-                    {"probability": p, "trajectory": self.trajectories[k, m]}
+                    {"probability": p, "trajectory": trajectories[k][m]}
                     for m, p in enumerate(probabilities[k])
                 ],
             }
@@ -82,7 +92,8 @@ class PredictResult:
     skipped: list[Skipped]
     cache: CacheStatus
 
-    def json(self) -> bytes:
+    def json(self, packed: bool = False) -> bytes:
+        """The JSON answer; ``packed``: trajectories as x and y columns."""
         return orjson.dumps(
             {
                 "model": self.model,
@@ -90,7 +101,7 @@ class PredictResult:
                 "session_id": self.session_id,
                 "timestamp": self.timestamp,
                 "time_step": self.time_step,
-                "predictions": self.predictions.json_value(),
+                "predictions": self.predictions.json_value(packed),
                 "skipped": [s.model_dump() for s in self.skipped],
                 "cache": self.cache,
             },
@@ -117,7 +128,8 @@ class CompareResult:
     skipped: list[Skipped]
     cache: CacheStatus
 
-    def json(self) -> bytes:
+    def json(self, packed: bool = False) -> bytes:
+        """The JSON answer; ``packed``: trajectories as x and y columns."""
         return orjson.dumps(
             {
                 "session_id": self.session_id,
@@ -127,7 +139,7 @@ class CompareResult:
                     name: {
                         "model": r.model,
                         "model_version": r.model_version,
-                        "predictions": r.predictions.json_value(),
+                        "predictions": r.predictions.json_value(packed),
                     }
                     for name, r in self.results.items()
                 },

@@ -2,8 +2,10 @@
 
 Messages become the plain values of the HTTP bodies and are read by the same parser
 (:mod:`service.request.parse`: the schemas of :mod:`service.schemas` judge), so both
-transports accept, reject and answer alike. Answers are packed from the core's arrays
-(:mod:`service.request.results`) without per-point objects.
+transports accept, reject and answer alike. A packed ``Track`` goes to that parser as its
+columns, and ``repeated Point`` histories as tuples. Answers are packed from the core's
+arrays (:mod:`service.request.results`) without per-point objects; they are the same with
+``packed_trajectories`` (``Mode.trajectory`` is packed already: see the .proto).
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ from pydantic import ValidationError
 
 from service.errors import FieldError, NotFound, RequestError, ServiceError, from_pydantic
 from service.ops.settings import ROUTES
-from service.request.parse import ParsedRequest, parse_body, parse_plain
+from service.request.parse import REQUIRED_COLUMNS, ParsedRequest, parse_body, parse_plain
 from service.request.results import AgentModes, CompareResult, PredictResult
 from service.rpc.status import status_code
-from service.schemas import ABReport, MapIn, MapInfo, ModelsResponse, Skipped
+from service.schemas import TRACK_COLUMNS, ABReport, MapIn, MapInfo, ModelsResponse, Skipped
+
+REQUEST_FIELDS = ("model", "session_id", "timestamp", "num_modes", "packed_trajectories")
 
 # -- messages → schemas ------------------------------------------------------------------
 
@@ -32,7 +36,7 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
         raise NotFound.at(f"{prefix}model", f"unknown model {message.model!r}: use one of {ROUTES}")
     errors: list[FieldError] = []
     body: dict[str, Any] = {"agents": [_agent(a) for a in message.agents]}
-    for name in ("model", "session_id", "timestamp", "num_modes"):
+    for name in REQUEST_FIELDS:
         if message.HasField(name):
             body[name] = getattr(message, name)
     source = message.WhichOneof("map_source")
@@ -42,12 +46,13 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
         body["map_id"] = message.map_id
     if errors:
         raise RequestError(errors)
-    # the points go to the columnar reader as tuples, never as one dict each
+    # points go to the columnar reader as tuples, tracks as columns: never one dict a point
     parsed = parse_plain(body, [_rows(a.history) for a in message.agents])
     if parsed is not None:
         return parsed
     for agent, a in zip(body["agents"], message.agents, strict=True):
-        agent["history"] = [_point(p) for p in a.history]  # for the schema to judge
+        if a.history or "track" not in agent:  # for the schema to judge
+            agent["history"] = [_point(p) for p in a.history]
     try:
         return parse_body(body)
     except RequestError as e:
@@ -69,7 +74,16 @@ def _agent(a: pb.Agent) -> dict[str, Any]:
     agent: dict[str, Any] = {"id": a.id, "type": a.type}
     if a.HasField("predict"):
         agent["predict"] = a.predict
+    if a.HasField("track"):
+        agent["track"] = _track(a.track)
     return agent
+
+
+def _track(track: pb.Track) -> dict[str, list[float]]:
+    """A ``Track`` as the JSON track: its columns as lists (one copy each, in C); an empty
+    optional column is one not measured (repeated fields have no presence)."""
+    columns = {name: list(getattr(track, name)) for name in TRACK_COLUMNS}
+    return {k: v for k, v in columns.items() if v or k in REQUIRED_COLUMNS}
 
 
 def _rows(history: Sequence[pb.Point]) -> list[tuple]:

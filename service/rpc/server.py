@@ -25,15 +25,17 @@ class GrpcServer:
         self.registry = service.registry
         self.servicer = PredictionServicer(service.core, service.tenants, service.metrics, settings)
         self.health = health.aio.HealthServicer()
+        max_message = max(settings.max_map_bytes, settings.max_body_bytes)
         self.server = grpc.aio.server(
             # API keys and per-tenant limits: the same ones as HTTP's (service/assembly.py)
             interceptors=[GrpcTenantGate(service.tenants, service.limits, service.metrics)],
             # past this many open calls (streams included) new ones get RESOURCE_EXHAUSTED
             maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
             options=[
-                # a registered city map is the largest message; Predict checks its own limit
-                ("grpc.max_receive_message_length", settings.max_map_bytes),
-                ("grpc.max_send_message_length", settings.max_map_bytes),
+                # the largest message either limit allows (a registered city map, usually);
+                # Predict, Compare and stream frames check POP_MAX_BODY_BYTES themselves
+                ("grpc.max_receive_message_length", max_message),
+                ("grpc.max_send_message_length", max_message),
                 ("grpc.so_reuseport", 0),
             ],
         )

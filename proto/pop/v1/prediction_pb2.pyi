@@ -23,17 +23,35 @@ class Point(_message.Message):
     vy: float
     def __init__(self, t: _Optional[float] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., heading: _Optional[float] = ..., vx: _Optional[float] = ..., vy: _Optional[float] = ...) -> None: ...
 
+class Track(_message.Message):
+    __slots__ = ("t", "x", "y", "heading", "vx", "vy")
+    T_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    HEADING_FIELD_NUMBER: _ClassVar[int]
+    VX_FIELD_NUMBER: _ClassVar[int]
+    VY_FIELD_NUMBER: _ClassVar[int]
+    t: _containers.RepeatedScalarFieldContainer[float]
+    x: _containers.RepeatedScalarFieldContainer[float]
+    y: _containers.RepeatedScalarFieldContainer[float]
+    heading: _containers.RepeatedScalarFieldContainer[float]
+    vx: _containers.RepeatedScalarFieldContainer[float]
+    vy: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, t: _Optional[_Iterable[float]] = ..., x: _Optional[_Iterable[float]] = ..., y: _Optional[_Iterable[float]] = ..., heading: _Optional[_Iterable[float]] = ..., vx: _Optional[_Iterable[float]] = ..., vy: _Optional[_Iterable[float]] = ...) -> None: ...
+
 class Agent(_message.Message):
-    __slots__ = ("id", "type", "history", "predict")
+    __slots__ = ("id", "type", "history", "predict", "track")
     ID_FIELD_NUMBER: _ClassVar[int]
     TYPE_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     PREDICT_FIELD_NUMBER: _ClassVar[int]
+    TRACK_FIELD_NUMBER: _ClassVar[int]
     id: str
     type: str
     history: _containers.RepeatedCompositeFieldContainer[Point]
     predict: bool
-    def __init__(self, id: _Optional[str] = ..., type: _Optional[str] = ..., history: _Optional[_Iterable[_Union[Point, _Mapping]]] = ..., predict: _Optional[bool] = ...) -> None: ...
+    track: Track
+    def __init__(self, id: _Optional[str] = ..., type: _Optional[str] = ..., history: _Optional[_Iterable[_Union[Point, _Mapping]]] = ..., predict: _Optional[bool] = ..., track: _Optional[_Union[Track, _Mapping]] = ...) -> None: ...
 
 class Lane(_message.Message):
     __slots__ = ("id", "centerline", "left_boundary", "right_boundary", "type", "is_intersection", "successors", "predecessors")
@@ -62,7 +80,7 @@ class Map(_message.Message):
     def __init__(self, lanes: _Optional[_Iterable[_Union[Lane, _Mapping]]] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("model", "session_id", "timestamp", "agents", "map", "map_id", "num_modes")
+    __slots__ = ("model", "session_id", "timestamp", "agents", "map", "map_id", "num_modes", "packed_trajectories")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
@@ -70,6 +88,7 @@ class PredictRequest(_message.Message):
     MAP_FIELD_NUMBER: _ClassVar[int]
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     NUM_MODES_FIELD_NUMBER: _ClassVar[int]
+    PACKED_TRAJECTORIES_FIELD_NUMBER: _ClassVar[int]
     model: str
     session_id: str
     timestamp: float
@@ -77,7 +96,8 @@ class PredictRequest(_message.Message):
     map: Map
     map_id: str
     num_modes: int
-    def __init__(self, model: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., map: _Optional[_Union[Map, _Mapping]] = ..., map_id: _Optional[str] = ..., num_modes: _Optional[int] = ...) -> None: ...
+    packed_trajectories: bool
+    def __init__(self, model: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., map: _Optional[_Union[Map, _Mapping]] = ..., map_id: _Optional[str] = ..., num_modes: _Optional[int] = ..., packed_trajectories: _Optional[bool] = ...) -> None: ...
 
 class Mode(_message.Message):
     __slots__ = ("probability", "trajectory")

@@ -23,9 +23,10 @@ router = APIRouter()
 )
 async def predict(request: Request, core: CoreDep, tenant: TenantDep) -> Response:
     """Multimodal trajectories for the agents with ``predict: true``."""
-    result = await core.predict(parse_json(await request.body()), tenant)
+    parsed = parse_json(await request.body())
+    result = await core.predict(parsed, tenant)
     request.state.model = result.model  # the model label of the request metrics
-    return Response(result.json(), media_type="application/json")
+    return Response(result.json(parsed.packed_trajectories), media_type="application/json")
 
 
 @router.post(
@@ -38,5 +39,6 @@ async def compare(request: Request, core: CoreDep, tenant: TenantDep) -> Respons
     """Both models on the same input, and per agent the distance between their most
     likely trajectories (``model`` is ignored)."""
     request.state.model = "compare"
-    result = await core.compare(parse_json(await request.body()), tenant)
-    return Response(result.json(), media_type="application/json")
+    parsed = parse_json(await request.body())
+    result = await core.compare(parsed, tenant)
+    return Response(result.json(parsed.packed_trajectories), media_type="application/json")

@@ -13,12 +13,13 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from pop.v1 import prediction_pb2 as pb
 
 from clients.scenes import load_scene, scene_agents, scene_lanes, step_time
 from clients.sdk import Agent, InvalidRequest, NotFound, Point, PredictionClient, Unavailable
-from clients.sdk.grpc import GrpcPredictionClient
+from clients.sdk.grpc import GrpcPredictionClient, request_message
 from clients.sdk.http import RetryPolicy
-from clients.sdk.types import TransportError
+from clients.sdk.types import PredictRequest, TransportError
 from tests.helpers.paths import REPO
 from tests.helpers.processes import LiveServer, free_port, serve, wait_until
 from tests.helpers.scenes import AV2_SCENE
@@ -84,6 +85,25 @@ def test_an_invalid_request_names_the_field(client) -> None:
         client.predict(bad)
     assert caught.value.field == "agents[0].history[1].t"
     assert caught.value.status == "INVALID_ARGUMENT"
+    assert caught.value.message.startswith("agents[0].history[1].t: 0.5 is not after")
+
+
+def test_histories_go_as_tracks(client) -> None:
+    """A history goes as a ``Track``; one whose points give an optional field only in part
+    goes as points (a column cannot say that); the answers are the same."""
+    seen = [Point(0.0, 1.0, 2.0, heading=0.0), Point(0.1, 1.5, 2.0, heading=0.0)]
+    mixed = [Point(0.0, 1.0, 2.0, heading=0.0), Point(0.1, 1.5, 2.0)]
+    message = request_message(PredictRequest([Agent("a", history=seen), Agent("b", history=mixed)]))
+    a, b = message.agents
+    assert a.HasField("track") and not a.history and list(a.track.x) == [1.0, 1.5]
+    assert list(a.track.heading) == [0.0, 0.0] and not a.track.vx
+    assert not b.HasField("track") and len(b.history) == 2
+    as_points = pb.Agent(
+        id="a", type="vehicle", history=[pb.Point(t=p.t, x=p.x, y=p.y, heading=0.0) for p in seen]
+    )
+    packed = client.stub.Predict(pb.PredictRequest(agents=[a]))
+    assert packed == client.stub.Predict(pb.PredictRequest(agents=[as_points]))
+    assert packed.predictions[0].history_steps == 2
 
 
 def test_a_streaming_session_grows_each_agents_history(client, scene) -> None:

@@ -30,6 +30,7 @@ from clients.sdk import (
     NotFound,
     Point,
     PredictionClient,
+    PredictRequest,
     PredictResult,
     RetryPolicy,
     ServiceError,
@@ -212,6 +213,42 @@ def test_an_invalid_request_raises_with_the_field_path(client) -> None:
     with pytest.raises(NotFound) as unknown_map:
         client.predict([Agent("a", history=[Point(0.0, 0.0, 0.0)])], map_id="atlantis")
     assert unknown_map.value.field == "map_id"
+
+
+def test_histories_go_packed_and_answers_come_packed(client, av2_scene) -> None:
+    """The body the client sends: tracks (a history whose points give an optional field
+    only in part goes as points), packed trajectories asked for; the typed result is the one
+    of the point form's answer, and an error of a packed history names the caller's point."""
+    seen = [Point(0.0, 1.0, 2.0, vx=1.0, vy=0.0), Point(0.1, 1.1, 2.0, vx=1.0, vy=0.0)]
+    mixed = [Point(0.0, 1.0, 2.0, heading=0.5), Point(0.1, 1.1, 2.0)]
+    body = PredictRequest([Agent("a", history=seen), Agent("b", history=mixed)]).to_json()
+    assert body["agents"][0]["track"] == {
+        "t": [0.0, 0.1], "x": [1.0, 1.1], "y": [2.0, 2.0], "vx": [1.0, 1.0], "vy": [0.0, 0.0]
+    }  # fmt: skip
+    assert "track" not in body["agents"][1] and len(body["agents"][1]["history"]) == 2
+    assert body["packed_trajectories"] is True
+
+    agents = agents_of(av2_scene, range(30, 50), {focal_id(av2_scene)})
+    result = client.predict(agents, map_id="av2", num_modes=3)
+    points = [
+        {
+            "id": a.id,
+            "type": a.type,
+            "history": [p.to_json() for p in a.history],
+            "predict": a.predict,
+        }
+        for a in agents
+    ]
+    raw = client.predict_json({"agents": points, "map_id": "av2", "num_modes": 3})
+    [p] = result.predictions
+    expected = np.array([m["trajectory"] for m in raw["predictions"][0]["modes"]])
+    np.testing.assert_array_equal(p.trajectories, expected)
+    assert p.probabilities.tolist() == [m["probability"] for m in raw["predictions"][0]["modes"]]
+
+    with pytest.raises(InvalidRequest) as late:
+        client.predict([Agent("a", history=seen)], timestamp=0.05)
+    assert late.value.field == "agents[0].history[1].t"
+    assert late.value.message == "agents[0].history[1].t: 0.1 is after timestamp 0.05"
 
 
 def gated_registry(loaded, gate: threading.Event):

@@ -36,3 +36,22 @@ def test_a_short_closed_loop_through_the_service_reports_all_five_metrics(
     assert streams == 2 and ready == 200
     table = (out / "table.md").read_text()
     assert "| pop | 1 |" in table and "| pop | 3 |" in table
+
+
+def test_the_service_predictor_sends_each_frame_packed() -> None:
+    from clients.sdk.grpc import request_message
+    from clients.sdk.types import PredictRequest
+    from clients.sim.protocol import SeenAgent
+    from clients.sim.remote import frame_agents
+
+    seen = [
+        SeenAgent("v1", "vehicle", 1.0, 2.0, 0.1, 8.0, 0.5),
+        SeenAgent("ego", "vehicle", 0, 0, 0, 9, 0, False),
+    ]
+    message = request_message(
+        PredictRequest(frame_agents(12.3, seen), session_id="s", timestamp=12.3)
+    )
+    for agent, a in zip(message.agents, seen, strict=True):
+        assert agent.HasField("track") and not agent.history and agent.predict == a.predict
+        values = [list(getattr(agent.track, c)) for c in ("t", "x", "y", "heading", "vx", "vy")]
+        assert values == [[12.3], [a.x], [a.y], [a.heading], [a.vx], [a.vy]]

@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
+from tests.helpers.messages import packed
 from tests.helpers.processes import LiveServer, serve, wait_until
 from tests.helpers.scenes import av2_agents, av2_map
 
@@ -199,6 +200,16 @@ def _set(**fields: object) -> Callable[[dict], None]:
     return lambda body: body.update(fields)
 
 
+def _track_b(**track: object) -> Callable[[dict], None]:
+    """Agent "b" sends ``track`` (columns) instead of its history."""
+
+    def edit(body: dict) -> None:
+        del body["agents"][1]["history"]
+        body["agents"][1]["track"] = track
+
+    return edit
+
+
 def _many_agents(body: dict) -> None:
     body["agents"] += [_agent(f"x{k}", [P]) for k in range(64)]
 
@@ -256,6 +267,36 @@ BAD = {
         _set(map={"lanes": [{**LANE, "centerline": [[0.0, float("nan")]]}]}),
         422,
         "map.lanes[0].centerline[0][1]",
+    ),
+    # the same mistakes in a packed history: the paths name the column and the value
+    "track_nan": (_track_b(t=[0.3], x=[float("nan")], y=[0.0]), 422, "agents[1].track.x[0]"),
+    "track_t_not_increasing": (
+        _track_b(t=[0.3, 0.3], x=[3.0, 3.0], y=[0.0, 0.0]),
+        422,
+        "agents[1].track.t[1]",
+    ),
+    "track_string_y": (_track_b(t=[0.3], x=[3.0], y=["north"]), 422, "agents[1].track.y[0]"),
+    "track_vx_without_vy": (
+        _track_b(t=[0.3], x=[3.0], y=[0.0], vx=[1.0]),
+        422,
+        "agents[1].track.vy[0]",
+    ),
+    "track_lengths": (_track_b(t=[0.3, 0.4], x=[3.0], y=[0.0, 0.0]), 422, "agents[1].track.x"),
+    "track_missing_y": (_track_b(t=[0.3], x=[3.0]), 422, "agents[1].track.y"),
+    "track_unknown_column": (
+        _track_b(t=[0.3], x=[3.0], y=[0.0], z=[1.0]),
+        422,
+        "agents[1].track.z",
+    ),
+    "track_and_history": (
+        _with_b(track={"t": [0.3], "x": [3.0], "y": [0.0]}),
+        422,
+        "agents[1].track",
+    ),
+    "track_too_long": (
+        _track_b(t=[0.01 * k for k in range(201)], x=[0.0] * 201, y=[0.0] * 201),
+        422,
+        "agents[1].track",
     ),
 }
 
@@ -320,6 +361,86 @@ def test_unpredictable_agents_are_skipped_with_a_reason(memory) -> None:
     assert [p["agent_id"] for p in response["predictions"]] == ["now"]
     [skipped] = response["skipped"]
     assert skipped["agent_id"] == "stale" and "1.000 s before now" in skipped["reason"]
+
+
+# -- packed histories and answers ------------------------------------------------------------
+
+
+def test_packed_histories_give_the_point_forms_answers(memory, av2_scene) -> None:
+    """The AV2 scene with every history as track columns: the same predictions (predict and
+    compare, stateless and through a session), and the packed answer holds the same numbers
+    as the default one."""
+    scene = av2_scene
+    body = {"map_id": "av2", "agents": av2_agents(scene, range(50), set(scene.agents.ids))}
+    points = memory.predict(body)
+    track = memory.predict(packed(body))
+    assert track == points and len(points["predictions"]) > 1
+
+    columns = memory.predict({**packed(body), "packed_trajectories": True})
+    assert {k: v for k, v in columns.items() if k != "predictions"} == {
+        k: v for k, v in points.items() if k != "predictions"
+    }
+    for c, p in zip(columns["predictions"], points["predictions"], strict=True):
+        assert (c["agent_id"], c["history_steps"]) == (p["agent_id"], p["history_steps"])
+        assert [m["probability"] for m in c["modes"]] == [m["probability"] for m in p["modes"]]
+        got = [np.stack([m["trajectory"]["x"], m["trajectory"]["y"]], -1) for m in c["modes"]]
+        np.testing.assert_array_equal(np.array(got), trajectories(p))
+
+    compared = memory.http.post("/v1/compare", json=packed(body)).json()
+    assert compared == memory.http.post("/v1/compare", json=body).json()
+    packed_compare = memory.http.post("/v1/compare", json={**body, "packed_trajectories": True})
+    hivt = packed_compare.json()["results"]["hivt"]["predictions"][0]["modes"][0]["trajectory"]
+    assert set(hivt) == {"x", "y"} and len(hivt["x"]) == 60
+
+    # a session fed packed frames gets what one fed points gets
+    focal = focal_id(scene)
+    answers = []
+    for form in (lambda b: b, packed):
+        sid = session()
+        for step in range(40, 50):
+            frame = {"session_id": sid, "map_id": "av2"}
+            frame["agents"] = av2_agents(scene, range(step, step + 1), {focal})
+            last = memory.predict(form(frame))
+        answers.append({k: v for k, v in last.items() if k != "session_id"})
+    assert answers[0] == answers[1] and only(answers[0])["history_steps"] == 10
+
+
+def test_the_openapi_document_describes_tracks_and_packed_trajectories(memory) -> None:
+    schemas = memory.http.get("/openapi.json").json()["components"]["schemas"]
+    track = schemas["AgentIn"]["properties"]["track"]
+    assert {"$ref": "#/components/schemas/TrackIn"} in track["anyOf"] and track["description"]
+    assert schemas["TrackIn"]["required"] == ["t", "x", "y"]
+    assert set(schemas["TrackIn"]["properties"]) == {"t", "x", "y", "heading", "vx", "vy"}
+    assert schemas["PredictRequest"]["properties"]["packed_trajectories"]["default"] is False
+    trajectory = schemas["Mode"]["properties"]["trajectory"]["anyOf"]
+    assert {"$ref": "#/components/schemas/TrajectoryColumns"} in trajectory
+
+
+def _crowd(n: int, predicted: int) -> list[dict]:
+    """``n`` agents 40 m apart, two points each; the first ``predicted`` are predicted."""
+    return [
+        _agent(
+            f"c{k}",
+            [{"t": 0.0, "x": 40.0 * k, "y": 0.0}, {"t": 0.1, "x": 40.0 * k + 1.0, "y": 0.0}],
+            predict=k < predicted,
+        )
+        for k in range(n)
+    ]
+
+
+def test_the_default_limit_answers_1024_agents_and_refuses_1025(registry) -> None:
+    from service.ops.settings import Settings
+
+    assert Settings().max_agents == 1024
+    with serve(registry) as server:  # the default limits
+        body = {"agents": _crowd(1024, 8)}
+        answer = server.predict(body)
+        assert [p["agent_id"] for p in answer["predictions"]] == [f"c{k}" for k in range(8)]
+        assert server.predict(packed(body)) == answer
+        over = server.http.post("/v1/predict", json=packed({"agents": _crowd(1025, 8)}))
+        assert over.status_code == 422
+        assert over.json()["field"] == "agents"
+        assert over.json()["message"] == "agents: at most 1024 agents, got 1025"
 
 
 # -- maps, compare, models, health, metrics, docs --------------------------------------------

@@ -35,6 +35,7 @@ from service.request.resample import (  # noqa: E402
 )
 from service.request.results import AgentModes, PredictResult  # noqa: E402
 from service.schemas import PredictRequest, PredictResponse, Skipped  # noqa: E402
+from tests.helpers.messages import packed, track_path  # noqa: E402
 
 
 def small_body() -> dict[str, Any]:
@@ -281,3 +282,188 @@ def test_history_errors_in_order_and_never_across_agents() -> None:
         ("agents[2].id", "duplicate id 'a' (agents[0])"),
         ("agents[3].history", "at most 4 points, got 5"),
     ]
+
+
+# -- packed histories (track columns) ------------------------------------------------------
+
+
+def _random_body(rng: random.Random) -> dict[str, Any]:
+    """A body whose agents give each optional field at all of their points or at none (what
+    a track can say), with the history errors the core finds now and then: t not
+    increasing, vx without vy, points after the timestamp, empty histories."""
+    agents = []
+    for i in range(rng.randint(1, 5)):
+        n = rng.choice([0, 1, 2, 3, 6])
+        t, history = 10.0, []
+        heading, velocity = rng.random() < 0.5, rng.choice(["both", "both", "none", "vx"])
+        for _ in range(n):
+            t = round(t + rng.choice([0.1, 0.1, 0.05, 0.0, -0.2]), 6)
+            point = {"t": t, "x": rng.uniform(-50, 50), "y": rng.choice([0, 1, -2.5])}
+            if heading:
+                point["heading"] = rng.uniform(-3, 3)
+            if velocity != "none":
+                point["vx"] = rng.uniform(-9, 9)
+            if velocity == "both":
+                point["vy"] = rng.uniform(-9, 9)
+            history.append(point)
+        agents.append({"id": f"a{i}", "type": "vehicle", "history": history})
+    body: dict[str, Any] = {"agents": agents}
+    if rng.random() < 0.5:
+        body["session_id"] = "s"
+    if rng.random() < 0.3:
+        body["timestamp"] = 10.2
+    return body
+
+
+def _outcome(core, body: Any) -> ParsedRequest | list[tuple[str, str]]:
+    """The parsed request, or the errors of parsing and then of the core's validation."""
+    parsed = ours(body)
+    if isinstance(parsed, list):
+        return parsed
+    try:
+        core.validate(parsed)
+    except ServiceError as e:
+        return _errors(e)
+    return parsed
+
+
+def _same_forms(points: Any, packed: Any) -> None:
+    """The point form's outcome and the packed form's: the same arrays, or the same errors
+    with the packed form's paths (the packed form's errors come column by column, the point
+    form's point by point: the same set)."""
+    if isinstance(points, list) or isinstance(packed, list):
+        assert isinstance(points, list) and isinstance(packed, list), (points, packed)
+        assert sorted((track_path(f), m) for f, m in points) == sorted(packed)
+        return
+    assert same(points, packed)
+    assert not any(a.packed for a in points.agents) and all(a.packed for a in packed.agents)
+
+
+def test_packed_and_point_forms_read_and_fail_alike() -> None:
+    """Random bodies and value mutations of them, each sent both ways: the same arrays (on
+    both readers), else the same errors at the packed paths (``agents[i].track.t[j]``)."""
+    from service.assembly import assemble
+    from service.ops.settings import Settings
+
+    core = assemble(Settings(max_points=5)).core
+    rng = random.Random(7)
+    fast = errors = 0
+    for trial in range(1500):
+        body = _random_body(rng)
+        track = packed(body)
+        if trial % 2:  # a value mutated in both forms: history[j][c] and track[c][j]
+            i = rng.randrange(len(body["agents"]))
+            columns = list(track["agents"][i]["track"])
+            if not body["agents"][i]["history"]:
+                continue
+            j = rng.randrange(len(body["agents"][i]["history"]))
+            column = rng.choice(columns)
+            # a null is "not measured" in a point, and no value in a column: not compared
+            value = rng.choice([v for v in ODD_VALUES if v is not None])
+            body["agents"][i]["history"][j][column] = value
+            track["agents"][i]["track"][column][j] = value
+        expected = _outcome(core, body)
+        _same_forms(expected, _outcome(core, track))
+        # the packed form through the JSON bytes, as HTTP receives it (NaN: pydantic's parser)
+        raw = json.dumps(track).encode()
+        assert same(ours(track), _judged_json(raw))
+        fast += parse_plain(track) is not None
+        errors += isinstance(expected, list)
+    assert fast > 300 and errors > 300  # both readers, both outcomes were compared
+
+
+def _judged_json(raw: bytes) -> ParsedRequest | list[tuple[str, str]]:
+    try:
+        return parse_json(raw)
+    except ServiceError as e:
+        return _errors(e)
+
+
+def _packed_small_body() -> dict[str, Any]:
+    body = small_body()
+    for p in body["agents"][0]["history"]:
+        p.update(heading=0.5, vx=1.0, vy=0.0)
+    return packed(body)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_every_mutation_of_a_track_is_parsed_or_refused_as_the_schema_does(seed: int) -> None:
+    """The columnar reader of tracks accepts only what the schema accepts (columns of other
+    lengths, unknown or missing columns, a history beside the track, odd values anywhere)."""
+    rng = random.Random(seed)
+    fast = 0
+    for _ in range(400):
+        body = _packed_small_body()
+        if rng.random() < 0.1:
+            body["agents"][0]["history"] = []
+        body = _mutate(body, rng)
+        if rng.random() < 0.3:
+            body = _mutate(body, rng)
+        expected = reference(body)
+        got = ours(body)
+        assert same(got, expected), (body, got, expected)
+        fast += parse_plain(body) is not None
+    assert fast > 20
+
+
+def test_track_errors_name_the_column_and_the_value() -> None:
+    def agent(**track: Any) -> dict:
+        return {"id": "a", "type": "vehicle", "track": track}
+
+    cases = {
+        "agents[0].track.x": agent(t=[0.0, 0.1], x=[0.0], y=[0.0, 0.0]),
+        "agents[0].track.vy": agent(t=[0.0], x=[0.0], y=[0.0], vx=[1.0], vy=[1.0, 2.0]),
+        "agents[0].track.y": agent(t=[0.0], x=[0.0]),
+        "agents[0].track.z": agent(t=[0.0], x=[0.0], y=[0.0], z=[1.0]),
+        "agents[0].track.t[1]": agent(t=[0.0, float("inf")], x=[0.0, 0.0], y=[0.0, 0.0]),
+        "agents[0].track.heading[0]": agent(t=[0.0], x=[0.0], y=[0.0], heading=[1e3]),
+        "agents[0].track": {**agent(t=[0.0], x=[0.0], y=[0.0]), "history": []},
+    }
+    for field, a in cases.items():
+        with pytest.raises(ServiceError) as e:
+            parse_body({"agents": [a]})
+        assert e.value.errors[0].field == field, (field, e.value.errors)
+    with pytest.raises(ServiceError) as e:
+        parse_body({"agents": [cases["agents[0].track.x"]]})
+    assert str(e.value) == (
+        "agents[0].track.x: length 1, but t has length 2: every column has one value per time"
+    )
+    # null optional columns are absent ones; an empty track is an empty history
+    parsed = parse_body({"agents": [agent(t=[0.0], x=[1.0], y=[2.0], heading=None, vx=None)]})
+    np.testing.assert_array_equal(parsed.agents[0].points, [[0.0, 1.0, 2.0] + [np.nan] * 3])
+    empty = parse_body({"session_id": "s", "agents": [agent(t=[], x=[], y=[])]})
+    assert empty.agents[0].points.shape == (0, 6) and empty.agents[0].packed
+
+
+def test_the_standard_request_packed_takes_the_columnar_reader() -> None:
+    body = json.loads(json.dumps(standard_request()))
+    track = packed(body)
+    assert parse_plain(track) is not None
+    assert same(parse_plain(track), parse_plain(body))
+    assert same(parse_json(orjson.dumps(track)), reference(body))
+
+
+def test_the_packed_json_answer_is_the_documented_schema_and_the_same_numbers() -> None:
+    rng = np.random.default_rng(0)
+    traj, prob = rng.normal(0, 50, (3, 6, 60, 2)), rng.dirichlet(np.ones(6), 3)
+    result = PredictResult(
+        model="pop",
+        model_version="v",
+        session_id=None,
+        timestamp=12.5,
+        time_step=0.1,
+        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], [None, None, None], traj, prob),
+        skipped=[],
+        cache="off",
+    )
+    pairs, columns = orjson.loads(result.json()), orjson.loads(result.json(packed=True))
+    PredictResponse.model_validate(columns)
+    for p, c in zip(pairs["predictions"], columns["predictions"], strict=True):
+        assert {k: v for k, v in p.items() if k != "modes"} == {
+            k: v for k, v in c.items() if k != "modes"
+        }
+        for mp, mc in zip(p["modes"], c["modes"], strict=True):
+            assert mp["probability"] == mc["probability"] and set(mc["trajectory"]) == {"x", "y"}
+            got = np.stack([mc["trajectory"]["x"], mc["trajectory"]["y"]], axis=-1)
+            np.testing.assert_array_equal(got, mp["trajectory"])
+    assert len(result.json(packed=True)) < 0.95 * len(result.json())  # no brackets a point

@@ -23,7 +23,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
-from tests.helpers.messages import request_message
+from tests.helpers.messages import packed, request_message, track_path
 from tests.helpers.paths import REPO
 from tests.helpers.processes import LiveServer, ServeProcess, serve, wait_until
 from tests.helpers.scenes import av2_agents, av2_map
@@ -69,9 +69,11 @@ def focal_id(scene) -> str:
     return scene.agents.ids[scene.focal_index]
 
 
-def frames(scene, sid: str, steps: range, focal: str) -> Iterator[pb.StreamFrame]:
+def frames(
+    scene, sid: str, steps: range, focal: str, packed_tracks: bool = False
+) -> Iterator[pb.StreamFrame]:
     """The scene replayed as a sensor stream: each frame carries the one point per agent
-    seen at that step."""
+    seen at that step (``packed_tracks``: as a one-value ``Track``)."""
     for step in steps:
         body = {
             "model": "pop",
@@ -80,6 +82,8 @@ def frames(scene, sid: str, steps: range, focal: str) -> Iterator[pb.StreamFrame
             "map_id": "av2",
             "agents": av2_agents(scene, range(step, step + 1), {focal}),
         }
+        if packed_tracks:
+            body = packed(body)
         yield pb.StreamFrame(sequence=step, request=request_message(body))
 
 
@@ -243,6 +247,50 @@ BAD = {
 }
 
 
+def _track(**columns: list[float]) -> dict:
+    return {"agents": [{"id": "a", "type": "vehicle", "track": columns}]}
+
+
+BAD |= {
+    # the same mistakes in a packed Track: the paths name the column and the value
+    "track nan": (
+        _track(t=[0.0], x=[float("nan")], y=[0.0]),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].track.x[0]",
+    ),
+    "track time going back": (
+        _track(t=[1.0, 0.5], x=[0.0, 1.0], y=[0.0, 0.0]),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].track.t[1]",
+    ),
+    "track lengths": (
+        _track(t=[0.0, 0.1], x=[0.0, 1.0], y=[0.0]),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].track.y",
+    ),
+    "track vx without vy": (
+        _track(t=[0.0, 0.1], x=[0.0, 1.0], y=[0.0, 0.0], vx=[1.0, 1.0]),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].track.vy[0]",
+    ),
+    "track and history": (
+        {
+            "agents": [
+                {
+                    "id": "a",
+                    "type": "vehicle",
+                    "history": [{"t": 0, "x": 0, "y": 0}],
+                    "track": {"t": [0.0], "x": [0.0], "y": [0.0]},
+                }
+            ]
+        },
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "agents[0].track",
+    ),
+    "empty track": (_track(t=[], x=[], y=[]), grpc.StatusCode.INVALID_ARGUMENT, "agents[0].track"),
+}
+
+
 @pytest.mark.parametrize("case", BAD)
 def test_bad_requests_get_a_status_naming_the_field(stub, case) -> None:
     body, code, field = BAD[case]
@@ -269,6 +317,131 @@ def test_odd_coordinates_and_oversized_messages(stub) -> None:
         ]
     )
     assert rpc_error(stub.Predict, big).code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+# -- packed histories and the answer option ---------------------------------------------------
+
+
+def test_packed_tracks_give_the_point_forms_answers(live, stub, av2_scene) -> None:
+    """Every history as a ``Track``: the same answer message as points; the HTTP answer with
+    ``packed_trajectories`` holds the same numbers; on gRPC the option changes nothing."""
+    scene = av2_scene
+    body = {
+        "model": "hivt",
+        "num_modes": 3,
+        "map_id": "av2",
+        "agents": av2_agents(scene, range(20, 50), set(scene.agents.ids)),
+    }
+    points = stub.Predict(request_message(body))
+    track = stub.Predict(request_message(packed(body)))
+    assert track == points and len(points.predictions) > 1
+    assert request_message(packed(body)).agents[0].HasField("track")
+    assert stub.Predict(request_message({**packed(body), "packed_trajectories": True})) == points
+    assert stub.Compare(request_message(packed(body))) == stub.Compare(request_message(body))
+
+    columns = live.predict({**packed(body), "packed_trajectories": True})
+    for g, h in zip(points.predictions, columns["predictions"], strict=True):
+        assert g.agent_id == h["agent_id"]
+        xy = [np.stack([m["trajectory"]["x"], m["trajectory"]["y"]], -1) for m in h["modes"]]
+        np.testing.assert_allclose(mode_arrays(g)[0], np.array(xy), atol=1e-6)
+
+
+def test_packed_and_point_messages_convert_and_fail_alike() -> None:
+    """Random messages sent both ways (points, and the same values as a ``Track``), with odd
+    numbers put in both: the same arrays, or the same errors at the packed paths."""
+    from service.assembly import assemble
+    from service.errors import ServiceError
+    from service.ops.settings import Settings
+    from service.rpc.convert import predict_request
+
+    core = assemble(Settings(max_points=5)).core
+
+    def outcome(body: dict) -> tuple[list, list[tuple[str, str]]]:
+        """(the agents' arrays, []) or ([], the errors, sorted)."""
+        try:
+            parsed = predict_request(request_message(body))
+            core.validate(parsed)
+        except ServiceError as e:
+            return [], sorted((f.field, f.message) for f in e.errors)
+        return [a.points for a in parsed.agents], []
+
+    rng = np.random.default_rng(3)
+    odd = [float("nan"), float("inf"), 1e13, 101.0, -1e4, 7.0, 0.0]
+    refused = 0
+    for _ in range(300):
+        agents = []
+        for i in range(int(rng.integers(1, 4))):
+            n = int(rng.choice([0, 1, 3]))
+            t = np.round(10 + np.cumsum(rng.choice([0.1, 0.1, 0.0, -0.2], n)), 6)
+            history = [{"t": float(v), "x": float(rng.normal()), "y": 0.0} for v in t]
+            for p in history:
+                p |= {"heading": 0.5, "vx": 1.0} if i % 2 else {}
+            if history and rng.random() < 0.5:
+                rng.choice(history)[str(rng.choice(["t", "x", "y"]))] = float(rng.choice(odd))
+            agents.append({"id": f"a{i}", "type": "vehicle", "history": history})
+        body: dict = {"agents": agents, "session_id": "s"}  # empty histories are fine
+        if rng.random() < 0.3:
+            body["timestamp"] = 10.2
+        (arrays, errors), (packed_arrays, packed_errors) = outcome(body), outcome(packed(body))
+        assert sorted((track_path(f), m) for f, m in errors) == packed_errors
+        assert len(arrays) == len(packed_arrays)
+        for a, b in zip(arrays, packed_arrays, strict=True):
+            np.testing.assert_array_equal(a, b)
+        refused += bool(errors)
+    assert 50 < refused < 250  # both outcomes were compared
+
+
+def test_a_stream_of_packed_frames_answers_as_one_of_points(stub, av2_scene) -> None:
+    scene = av2_scene
+    focal = focal_id(scene)
+    points = list(stub.StreamPredict(frames(scene, session(), range(20), focal)))
+    tracks = list(stub.StreamPredict(frames(scene, session(), range(20), focal, True)))
+    assert [r.response.predictions[0].history_steps for r in tracks] == list(range(1, 21))
+    for p, t in zip(points, tracks, strict=True):
+        assert t.response.predictions == p.response.predictions
+    # a refused packed frame names the value inside the frame
+    bad = next(frames(scene, session(), range(1), focal, True))
+    bad.request.agents[0].track.x[0] = float("inf")
+    [refused] = list(stub.StreamPredict(iter([bad])))
+    assert refused.error.field == "request.agents[0].track.x[0]"
+
+
+def _crowd(n: int, predicted: int) -> pb.PredictRequest:
+    """``n`` agents 40 m apart, two points each as a ``Track``; the first ``predicted`` are
+    predicted."""
+    return pb.PredictRequest(
+        agents=[
+            pb.Agent(
+                id=f"c{k}",
+                type="vehicle",
+                predict=k < predicted,
+                track=pb.Track(t=[0.0, 0.1], x=[40.0 * k, 40.0 * k + 1.0], y=[0.0, 0.0]),
+            )
+            for k in range(n)
+        ]
+    )
+
+
+def test_the_default_limit_answers_1024_agents_and_refuses_1025(stub) -> None:
+    answer = stub.Predict(_crowd(1024, 8))  # the live server keeps the default POP_MAX_AGENTS
+    assert [p.agent_id for p in answer.predictions] == [f"c{k}" for k in range(8)]
+    error = rpc_error(stub.Predict, _crowd(1025, 8))
+    assert error.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert error.details() == "agents: at most 1024 agents, got 1025"
+    assert dict(error.trailing_metadata())["pop-error-field"] == "agents"
+
+
+def test_the_transport_takes_any_message_the_body_limit_allows(registry) -> None:
+    """gRPC's message limit is the larger of POP_MAX_BODY_BYTES and POP_MAX_MAP_BYTES: a
+    request under the body limit is not cut by the transport for being over the map's."""
+    crowd = _crowd(1024, 1)
+    assert 16 << 10 < crowd.ByteSize() < 512 << 10
+    with (
+        serve(registry, max_map_bytes=16 << 10, max_body_bytes=512 << 10) as server,
+        grpc.insecure_channel(server.grpc_target) as channel,
+    ):
+        answer = pb_grpc.PredictionServiceStub(channel).Predict(crowd)
+    assert [p.agent_id for p in answer.predictions] == ["c0"]
 
 
 # -- streaming ---------------------------------------------------------------------------------
