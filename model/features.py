@@ -27,7 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from model.data.polyline import resample_polyline
 from model.scene import NUM_FUTURE, NUM_HISTORY, LaneGraph, ObjectType, Scene, modelled_types
 
 HISTORY_FEATURES = 10  # see _history_features
@@ -273,35 +272,27 @@ def lane_vectors(
     seg_start, seg_end, seg_lane = lanes.segment_arrays()
     seg_lo = np.minimum(seg_start, seg_end) - radius
     seg_hi = np.maximum(seg_start, seg_end) + radius
-    # every lane any block touches, cut once: rows first[lane] … first[lane] + count - 1
-    pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    first: dict[int, int] = {}
-    count: dict[int, int] = {}
-    rows_so_far = 0
-    chosen: list[np.ndarray] = []
-    for pts in points:
-        # lanes with a segment whose box, padded by the radius, meets the points' box
-        touch = np.all((seg_lo <= pts.max(axis=0)) & (seg_hi >= pts.min(axis=0)), axis=1)
-        candidates = []
-        for lane in np.unique(seg_lane[touch]).tolist():
-            if lane not in first:
-                first[lane] = rows_so_far
-                pieces.append(_lane_pieces(lanes, lane, length))
-                count[lane] = len(pieces[-1][0])
-                rows_so_far += count[lane]
-            candidates.append(np.arange(first[lane], first[lane] + count[lane]))
-        chosen.append(np.concatenate(candidates) if candidates else np.zeros(0, np.int64))
-    if not rows_so_far:
+    # per block, the lanes with a segment whose box, padded by the radius, meets its points'
+    touched = [
+        np.unique(seg_lane[np.all((seg_lo <= pts.max(axis=0)) & (seg_hi >= pts.min(axis=0)), 1)])
+        for pts in points
+    ]
+    union = np.unique(np.concatenate(touched)) if touched else np.zeros(0, np.int64)
+    start, vec, flag, lane_of = cut_lanes(lanes, union, length)
+    if not len(start):
         empty = np.zeros((0, 2))
         return empty, empty, np.zeros(0, np.int64), np.full((len(points), 0), -1, np.int64)
-    start = np.concatenate([p[0] for p in pieces])
-    vec = np.concatenate([p[1] for p in pieces])
-    flag = np.concatenate([p[2] for p in pieces])
     mid = start + 0.5 * vec
-    for i, (pts, rows) in enumerate(zip(points, chosen, strict=True)):
-        dist = np.linalg.norm(mid[rows, None] - pts[None], axis=-1).min(axis=1, initial=np.inf)
-        order = np.argsort(dist, kind="stable")
-        chosen[i] = rows[order[dist[order] <= radius][:max_vectors]]
+    chosen = []
+    for pts, near in zip(points, touched, strict=True):
+        # the vectors of its lanes whose midpoint is in the points' box padded by the radius
+        lo, hi = pts.min(axis=0) - radius, pts.max(axis=0) + radius
+        inside = np.isin(lane_of, near) & np.all((mid >= lo) & (mid <= hi), axis=1)
+        rows = np.flatnonzero(inside)
+        gap = mid[rows, None] - pts[None]
+        squared = np.einsum("vpk,vpk->vp", gap, gap).min(axis=1, initial=np.inf)
+        order = np.argsort(squared, kind="stable")
+        chosen.append(rows[order[squared[order] <= radius * radius][:max_vectors]])
     flat = np.concatenate(chosen)
     _, first_seen = np.unique(flat, return_index=True)
     kept = flat[np.sort(first_seen)]
@@ -310,18 +301,59 @@ def lane_vectors(
     return start[kept], vec[kept], flag[kept], padded_rows([where[c] for c in chosen])
 
 
-def _lane_pieces(
-    lanes: LaneGraph, lane: int, length: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One centreline cut into vectors of about ``length`` m: starts, vectors, flags (none
-    for a lane of one point or of no length)."""
-    line = lanes.centerline(lane).astype(np.float64)
-    total = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) if len(line) > 1 else 0.0
-    if total < 1e-3:
-        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64)
-    pts = resample_polyline(line, max(2, int(np.ceil(total / length)) + 1))
-    flag = int(lanes.lane_type[lane]) * 2 + int(lanes.is_intersection[lane])
-    return pts[:-1], np.diff(pts, axis=0), np.full(len(pts) - 1, flag, np.int64)
+def cut_lanes(
+    lanes: LaneGraph, ids: np.ndarray, length: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The centrelines ``ids`` (sorted) cut into vectors of about ``length`` metres, all at
+    once, as ``resample_polyline`` cuts one: ceil(its length / length) pieces of equal arc
+    length, repeated vertices ignored, no piece for a lane of one point or of no length.
+    Returns starts, vectors, flags (lane_type * 2 + is_intersection) and each one's lane."""
+    if not len(ids):
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    begin, counts = lanes.offsets[ids], np.diff(lanes.offsets)[ids]
+    pts = lanes.points[np.repeat(begin, counts) + _ranks(counts)].astype(np.float64)
+    lane = np.repeat(np.arange(len(ids)), counts)
+    step = np.zeros(len(pts))
+    new_lane = np.ones(len(pts), bool)
+    if len(pts) > 1:
+        new_lane[1:] = lane[1:] != lane[:-1]
+        step[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    step[new_lane] = 0.0
+    keep = new_lane | (step > 1e-9)
+    pts, lane, step = pts[keep], lane[keep], step[keep]
+    kept = np.bincount(lane, minlength=len(ids))
+    first = np.cumsum(kept) - kept
+    arc = np.cumsum(step)
+    if len(arc):
+        arc -= arc[np.minimum(first, len(arc) - 1)][lane]  # each lane's own arc from 0
+    total = np.zeros(len(ids))
+    total[kept > 0] = arc[(first + kept - 1)[kept > 0]]
+    pieces = np.where(total >= 1e-3, np.maximum(1, np.ceil(total / length)), 0).astype(np.int64)
+    # one interpolation over all lanes: each lane's arc is shifted past the lanes before it
+    shift = np.concatenate([[0.0], np.cumsum(total + 1.0)[:-1]])
+    samples = pieces + (pieces > 0)
+    which = np.repeat(np.arange(len(ids)), samples)
+    rank = _ranks(samples)
+    along = rank * (total / np.maximum(pieces, 1))[which]
+    end = rank == pieces[which]
+    along[end] = total[which[end]]  # the end exactly, as linspace has it
+    target, xp = along + shift[which], arc + shift[lane]
+    sampled = np.stack([np.interp(target, xp, pts[:, 0]), np.interp(target, xp, pts[:, 1])], -1)
+    starts = np.flatnonzero(~end)  # every sample but a lane's last begins a vector
+    vector_lane = ids[which[starts]]
+    flags = lanes.lane_type[vector_lane].astype(np.int64) * 2 + lanes.is_intersection[
+        vector_lane
+    ].astype(np.int64)
+    return sampled[starts], sampled[starts + 1] - sampled[starts], flags, vector_lane
+
+
+def _ranks(counts: np.ndarray) -> np.ndarray:
+    """0, 1, …, c-1 for each c of ``counts``, end to end."""
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    ends = np.cumsum(counts)
+    return np.arange(total) - np.repeat(ends - counts, counts)
 
 
 NUM_AGENT_TYPES = len(ObjectType)

@@ -19,7 +19,9 @@ patch that is partly visible carries per-step validity flags, never zeros posing
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -83,6 +85,25 @@ EDGE_FEATURES = 7  # rel x, rel y, distance, cos dθ, sin dθ, neighbour vx, vy 
 LANE_EDGE_FEATURES = 5  # rel x, rel y, distance, lane vector x, y (agent frame)
 
 
+class PairGeometry(NamedTuple):
+    """The edge features of every (target i, source j) pair, kept factored:
+
+        e_ij = [R_i (u_j0 - o_i), d_ij, R_i u_j1, R_i u_j2, ...]
+
+    R_i rotates the world into target i's frame (its heading), u_jk are source j's vectors
+    (its position first), o_i is target i's position and d_ij their distance, all in the
+    units of the features. Positions are taken from a reference point near the pairs, so
+    that the factored products stay small numbers."""
+
+    rotation: torch.Tensor  # (..., N, 2) cos, sin of each target's heading
+    origin: torch.Tensor  # (..., N, 2)
+    vectors: torch.Tensor  # (..., M, P, 2)
+    distance: torch.Tensor  # (..., N, M)
+    # (..., M) False for a source whose edge features are all zero (the "no lane" source);
+    # None: every source has them
+    has_edges: torch.Tensor | None = None
+
+
 class RelativeAttention(nn.Module):
     """Multi-head attention from targets to sources with additive edge terms:
     score_ij = q_i·(k_j + W_k e_ij), message_i = Σ_j α_ij (v_j + W_v e_ij), gated into the
@@ -90,9 +111,11 @@ class RelativeAttention(nn.Module):
 
     The edge terms are linear in the few edge features, so they are applied after the
     pairwise reduction: q_i·W_k e_ij = (W_kᵀ q_i)·e_ij and Σ_j α_ij W_v e_ij = W_v Σ_j α_ij e_ij.
-    No (N, M, D) tensor is ever built, which makes pairwise attention cost O(N·M·E), not
-    O(N·M·D). (A key bias would add the same constant to every score of a row, which
-    softmax ignores, so the edge keys have none.)
+    And the edge features are rotations of per-source vectors (:class:`PairGeometry`), so
+    (W_kᵀ q_i)·R_i u_j = (R_iᵀ W_kᵀ q_i)·u_j and Σ_j α_ij R_i u_j = R_i Σ_j α_ij u_j: both are
+    products of per-target and per-source matrices. Only the distance is a per-pair number;
+    no (N, M, E) tensor is built, nor any (N, M, D) one. (A key bias would add the same
+    constant to every score of a row, which softmax ignores, so the edge keys have none.)
     """
 
     def __init__(self, hidden: int, heads: int, edge_features: int, dropout: float):
@@ -115,31 +138,66 @@ class RelativeAttention(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(
-        self, target: torch.Tensor, source: torch.Tensor, edges: torch.Tensor, mask: torch.Tensor
+        self,
+        target: torch.Tensor,
+        source: torch.Tensor,
+        pairs: PairGeometry,
+        mask: torch.Tensor,
+        select: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """target (..., N, D), source (..., M, D), edges (..., N, M, E), mask (..., N, M) bool
-        (True = attend). Rows with no True entry get no message."""
+        """target (..., N, D), source (..., M, D), their geometry, mask (..., N, M) bool
+        (True = attend). Rows with no True entry get no message. With ``select``, ``source``
+        is a table of rows and ``select`` lays its keys and values out as (..., M, 2D): each
+        row is projected once, however many targets attend to it."""
         *lead, n, d = target.shape
-        m = source.shape[-2]
         h, c = self.heads, self.dim
-        e = edges.shape[-1]
+        m = pairs.vectors.shape[-3]
+        p = pairs.vectors.shape[-2]
         x = self.norm_q(target)
         q = self.q(x).view(*lead, n, h, c) * (1.0 / math.sqrt(c))
-        k, v = self.kv(self.norm_kv(source)).view(*lead, m, 2, h, c).unbind(-3)
-        # scores are laid out (..., N, H, M), so that both edge terms are batched matmuls
-        # over the targets with no transposed copy of the pairs
-        q_edge = torch.einsum("...nhc,ehc->...nhe", q, self.edge_k)
-        scores = torch.einsum("...nhc,...mhc->...nhm", q, k)
-        scores = scores + q_edge @ edges.transpose(-1, -2)
-        allowed = mask.unsqueeze(-2)  # broadcast over heads
+        kv = self.kv(self.norm_kv(source))
+        if select is not None:
+            kv = select(kv)
+        k, v = kv.view(*lead, m, 2, h, c).unbind(-3)
+        # Per head, the query is [q, rotated edge query, its value at the target's own
+        # position] and the key [k, source vectors, 1]: one matmul gives q·k plus the edge
+        # score but the distance's; the value [v, source vectors, 1] gives the message, the
+        # weighted source vectors and the weight on sources with edges at once.
+        q_edge = torch.einsum("...nhc,ehc->...nhe", q, self.edge_k)  # (..., N, H, E)
+        cos = pairs.rotation[..., 0].unsqueeze(-1).unsqueeze(-1)  # (..., N, 1, 1)
+        sin = pairs.rotation[..., 1].unsqueeze(-1).unsqueeze(-1)
+        frame = torch.cat([q_edge[..., :2], q_edge[..., 3:]], dim=-1).unflatten(-1, (p, 2))
+        qx, qy = frame[..., 0], frame[..., 1]  # (..., N, H, P) in each target's frame
+        world = torch.stack([cos * qx - sin * qy, sin * qx + cos * qy], dim=-1)
+        at_origin = (world[..., 0, :] * pairs.origin.unsqueeze(-2)).sum(-1, keepdim=True)
+        query = torch.cat([q, world.flatten(-2), -at_origin], dim=-1).transpose(-2, -3)
+        has_edges = pairs.has_edges
+        ones = (pairs.vectors.new_ones(*pairs.vectors.shape[:-2], 1) if has_edges is None
+                else has_edges.unsqueeze(-1).to(pairs.vectors.dtype))  # fmt: skip
+        geometry = torch.cat([pairs.vectors.flatten(-2), ones], dim=-1).unsqueeze(-3)
+        geometry = geometry.expand(*lead, h, m, 2 * p + 1)  # (..., H, M, 2P + 1)
+        key = torch.cat([k.transpose(-2, -3), geometry], dim=-1)
+        value = torch.cat([v.transpose(-2, -3), geometry], dim=-1)
+        scores = query @ key.transpose(-1, -2)  # (..., H, N, M)
+        distance = pairs.distance.unsqueeze(-3)  # (..., 1, N, M)
+        scores = torch.addcmul(scores, q_edge[..., 2].transpose(-1, -2).unsqueeze(-1), distance)
+        allowed = mask.unsqueeze(-3)  # broadcast over heads
         # a finite "minus infinity": a row with no source stays finite, and is zeroed below
         scores = scores + torch.where(allowed, 0.0, -1e30)
         alpha = torch.softmax(scores, dim=-1) * allowed
-        msg = torch.einsum("...nhm,...mhc->...nhc", alpha, v)
-        edge_sum = alpha @ edges  # (..., N, H, E)
-        w = self.edge_v.weight.view(h, c, e)
+        out = (alpha @ value).transpose(-2, -3)  # (..., N, H, C + 2P + 1)
+        msg = out[..., :c]
+        summed = out[..., c : c + 2 * p].unflatten(-1, (p, 2))  # Σ_j α_ij u_j (world frame)
+        position = summed[..., 0, :] - out[..., -1:] * pairs.origin.unsqueeze(-2)
+        summed = torch.cat([position.unsqueeze(-2), summed[..., 1:, :]], dim=-2)
+        sx, sy = summed[..., 0], summed[..., 1]  # (..., N, H, P)
+        local = torch.stack([cos * sx + sin * sy, cos * sy - sin * sx], dim=-1)
+        weighted = (alpha * distance).sum(-1).transpose(-1, -2).unsqueeze(-1)  # (..., N, H, 1)
+        edge_sum = torch.cat([local[..., 0, :], weighted, local[..., 1:, :].flatten(-2)], dim=-1)
+        w = self.edge_v.weight.view(h, c, 2 * p + 1)
         msg = msg + torch.einsum("...nhe,hce->...nhc", edge_sum, w)
-        msg = msg + self.edge_v.bias.view(h, c) * alpha.sum(-1, keepdim=True)
+        alpha_sum = alpha.sum(-1).transpose(-1, -2).unsqueeze(-1)  # (..., N, H, 1)
+        msg = msg + self.edge_v.bias.view(h, c) * alpha_sum
         msg = msg.reshape(*lead, n, d)
         gate = torch.sigmoid(self.gate(torch.cat([msg, x], dim=-1)))
         update = msg + gate * (self.self_proj(x) - msg)
@@ -147,31 +205,25 @@ class RelativeAttention(nn.Module):
         return y + self.drop(self.ff(self.norm_ff(y)))
 
 
-def pair_geometry(
+def agent_pairs(
     pos: torch.Tensor,
     head: torch.Tensor,
     source_pos: torch.Tensor,
     source_head: torch.Tensor,
     source_vel: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Edge features of every (centre i, neighbour j) pair in i's frame, and distances.
-
-    pos (..., N, 2), head (..., N) of the centres; source_pos (..., M, 2), source_head (..., M),
-    source_vel (..., M, 2) of the neighbours → (..., N, M, 7), (..., N, M)."""
+    reference: torch.Tensor,
+) -> tuple[PairGeometry, torch.Tensor]:
+    """The agent–agent edge features (rel x, rel y, distance in units of 10 m, cos and sin of
+    the heading difference, the neighbour's velocity in units of 10 m/s; all in the centre's
+    frame) of centres pos (..., N, 2), head (..., N) and neighbours (..., M, ...), measured
+    from ``reference`` (..., 2); and the distances in metres (..., N, M)."""
+    ref = reference.unsqueeze(-2)
     rel = source_pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [i, j] = p_j - p_i
-    c, s = torch.cos(head).unsqueeze(-1), torch.sin(head).unsqueeze(-1)  # per centre i
-    cj, sj = torch.cos(source_head).unsqueeze(-2), torch.sin(source_head).unsqueeze(-2)
-    rx = c * rel[..., 0] + s * rel[..., 1]
-    ry = c * rel[..., 1] - s * rel[..., 0]
-    vx = source_vel[..., 0].unsqueeze(-2)
-    vy = source_vel[..., 1].unsqueeze(-2)
-    dist = torch.sqrt(rx * rx + ry * ry + 1e-6)
-    # cos and sin of θj - θi from the agents' own, not one transcendental per pair
-    feats = torch.stack(
-        [rx, ry, dist, (cj * c + sj * s) * 10.0, (sj * c - cj * s) * 10.0,
-         c * vx + s * vy, c * vy - s * vx], dim=-1,
-    ) * 0.1  # fmt: skip
-    return feats, dist
+    metres = torch.sqrt((rel * rel).sum(-1) + 1e-6)
+    heading = torch.stack([torch.cos(source_head), torch.sin(source_head)], dim=-1)
+    vectors = torch.stack([(source_pos - ref) * 0.1, heading, source_vel * 0.1], dim=-2)
+    rotation = torch.stack([torch.cos(head), torch.sin(head)], dim=-1)
+    return PairGeometry(rotation, (pos - ref) * 0.1, vectors, metres * 0.1), metres
 
 
 def gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -181,6 +233,12 @@ def gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     flat = index.clamp(min=0).reshape(b, -1) + torch.arange(b, device=x.device).unsqueeze(1) * r
     rows = x.reshape(b * r, *x.shape[2:]).index_select(0, flat.reshape(-1))
     return rows.view(*index.shape, *x.shape[2:])
+
+
+def block_reference(batch: Batch) -> torch.Tensor:
+    """(B, N, 2): each block's first member's current position, the point its pair
+    geometry is measured from."""
+    return gather(batch.position[:, :, -1], batch.block_members[..., 0])
 
 
 def scatter_blocks(x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
@@ -376,9 +434,10 @@ class TrajectoryNetwork(nn.Module):
         head = batch.heading[:, :, last]
         seen = valid[:, :, last]  # (B, A, n)
         # relative geometry is measured in each centre agent's own frame at that instant
-        edges, dist = pair_geometry(
+        pairs, dist = agent_pairs(
             at_patches(pos, members), at_patches(head, members), at_patches(pos, sources),
             at_patches(head, sources), at_patches(batch.velocity[:, :, last], sources),
+            block_reference(batch).unsqueeze(2),
         )  # fmt: skip
         seen_t = at_patches(seen, members) & (members >= 0).unsqueeze(2)
         seen_s = at_patches(seen, sources) & (sources >= 0).unsqueeze(2)
@@ -386,7 +445,7 @@ class TrajectoryNetwork(nn.Module):
         near = dist <= self.config.local_radius_m
         pair_ok = seen_t.unsqueeze(-1) & seen_s.unsqueeze(-2) & near & other
         x = self.agent_agent(
-            at_patches(tokens, members), at_patches(tokens, sources), edges, pair_ok
+            at_patches(tokens, members), tokens, pairs, pair_ok, lambda kv: at_patches(kv, sources)
         )  # (B, N, n, S, D)
         x = scatter_blocks(x.transpose(2, 3), batch.agent_slot)  # (B, A, n, D)
         tokens = torch.where(patch_valid.unsqueeze(-1), x, tokens)
@@ -405,26 +464,31 @@ class TrajectoryNetwork(nn.Module):
         members, lane_index = batch.block_members, batch.block_lanes  # (B, N, S), (B, N, K)
         pos_now = gather(batch.position[:, :, -1], members)  # (B, N, S, 2)
         head_now = gather(batch.heading[:, :, -1], members)
-        c, s = torch.cos(head_now).unsqueeze(-1), torch.sin(head_now).unsqueeze(-1)
         start = gather(batch.lane_start, lane_index)  # (B, N, K, 2)
         rel = start.unsqueeze(2) - pos_now.unsqueeze(3)  # (B, N, S, K, 2)
-        rx = c * rel[..., 0] + s * rel[..., 1]
-        ry = -s * rel[..., 0] + c * rel[..., 1]
-        lv = gather(batch.lane_vector, lane_index).unsqueeze(2)
-        lx = c * lv[..., 0] + s * lv[..., 1]
-        ly = -s * lv[..., 0] + c * lv[..., 1]
-        dist = torch.sqrt(rx * rx + ry * ry + 1e-6)
-        edges = torch.stack([rx / 10.0, ry / 10.0, dist / 10.0, lx / 5.0, ly / 5.0], dim=-1)
+        metres = torch.sqrt((rel * rel).sum(-1) + 1e-6)
         lane_ok = gather(batch.lane_mask, lane_index) & (lane_index >= 0)
-        mask = lane_ok.unsqueeze(2) & (dist <= self.config.local_radius_m)
-        lanes = gather(self.lane_embed(batch.lane_flags), lane_index)  # (B, N, K, D)
-        # a learned "no lane" source keeps agents without lanes nearby well defined
-        b, n, _, d = lanes.shape
-        lanes = torch.cat([self.null_lane.expand(b, n, 1, d), lanes], dim=2)
-        edges = torch.cat([edges.new_zeros(*edges.shape[:3], 1, edges.shape[-1]), edges], dim=3)
+        mask = lane_ok.unsqueeze(2) & (metres <= self.config.local_radius_m)
+        # a lane's token is its flags' embedding, so the sources are a table of one row per
+        # flag, after a learned "no lane" row (row 0) that keeps agents without lanes nearby
+        # well defined; its edge features are all zero
+        b, n = lane_index.shape[:2]
+        table = torch.cat([self.null_lane.unsqueeze(0), self.lane_embed.weight], dim=0)
+        rows = gather(batch.lane_flags.unsqueeze(-1) + 1, lane_index).squeeze(-1)  # (B, N, K)
+        rows = torch.cat([rows.new_zeros(b, n, 1), rows], dim=2)
         mask = torch.cat([mask.new_ones(*mask.shape[:3], 1), mask], dim=3)
+        ref = block_reference(batch).unsqueeze(-2)  # (B, N, 1, 2)
+        # edge features: rel x, rel y, distance in units of 10 m, the lane vector in 5 m
+        vectors = torch.stack([(start - ref) * 0.1, gather(batch.lane_vector, lane_index) * 0.2],
+                              dim=-2)  # fmt: skip
+        vectors = torch.cat([vectors.new_zeros(b, n, 1, 2, 2), vectors], dim=2)
+        metres = torch.cat([metres.new_zeros(*metres.shape[:3], 1), metres], dim=3)
+        has_edges = torch.cat([lane_ok.new_zeros(b, n, 1), lane_ok.new_ones(lane_ok.shape)], 2)
+        rotation = torch.stack([torch.cos(head_now), torch.sin(head_now)], dim=-1)
+        pairs = PairGeometry(rotation, (pos_now - ref) * 0.1, vectors, metres * 0.1, has_edges)
         h = gather(h_a, members)
-        return scatter_blocks(self.agent_lane(h, lanes, edges, mask) - h, batch.agent_slot)
+        out = self.agent_lane(h, table, pairs, mask, lambda kv: kv[rows])
+        return scatter_blocks(out - h, batch.agent_slot)
 
     def interact(self, batch: Batch, local: torch.Tensor) -> torch.Tensor:
         """Global interaction among the agents present now (no radius: each block's members
@@ -432,16 +496,17 @@ class TrajectoryNetwork(nn.Module):
         members, sources = batch.block_members, batch.block_agents
         present = batch.history_valid[:, :, -1] & batch.agent_mask
         pos, head = batch.position[:, :, -1], batch.heading[:, :, -1]
-        edges, _ = pair_geometry(
+        pairs, _ = agent_pairs(
             gather(pos, members), gather(head, members), gather(pos, sources),
             gather(head, sources), gather(batch.velocity[:, :, -1], sources),
+            block_reference(batch),
         )  # fmt: skip
         target_ok = gather(present, members) & (members >= 0)
         source_ok = gather(present, sources) & (sources >= 0)
         mask = target_ok.unsqueeze(-1) & source_ok.unsqueeze(-2)  # includes self: never empty
         x = local
         for layer in self.global_layers:
-            out = layer(gather(x, members), gather(x, sources), edges, mask)
+            out = layer(gather(x, members), x, pairs, mask, lambda kv: gather(kv, sources))
             x = scatter_blocks(out, batch.agent_slot)
         return self.global_norm(x)
 

@@ -10,10 +10,14 @@ as eager PyTorch, with the Python dispatch of ~1,000 small operators per forward
 (docs/performance.md: 6.8 → 4.9 ms for the standard scene on one thread). The trace is made
 once, from a synthetic batch whose sizes are all distinct and above one, so that no size is
 baked in; tests check it against the eager network on other batch, agent and lane counts.
+Creating a predictor also tunes the process's allocator for the network's big temporaries
+(:func:`tune_allocator`).
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import warnings
 from pathlib import Path
 
@@ -43,6 +47,34 @@ BATCH_FIELDS = (
 )  # fmt: skip
 
 
+# glibc's mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+KEEP_BLOCKS_BELOW = 64 << 20  # bytes: freed blocks smaller than this stay in the process
+TRIM_ABOVE = 256 << 20  # bytes of free memory at the heap's top before it goes back
+
+
+@functools.cache
+def tune_allocator() -> bool:
+    """Keep freed tensor memory in the process (glibc only; True when applied).
+
+    A forward pass over a few hundred agents makes hundreds of temporaries of 0.1–10 MB.
+    glibc serves each from a fresh ``mmap`` and unmaps it when freed, so every one costs its
+    page faults again: measured on the 256-agent scene, 43 ms of network instead of 59 (1,024
+    agents: 180 against 240; docs/performance.md). Blocks up to 64 MiB are reused instead,
+    and the heap gives memory back once more than 256 MiB of it is free.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, KEEP_BLOCKS_BELOW)) and bool(
+        mallopt(M_TRIM_THRESHOLD, TRIM_ABOVE)
+    )
+
+
 class NeuralPredictor:
     def __init__(
         self,
@@ -57,6 +89,7 @@ class NeuralPredictor:
         self.batch_size = batch_size
         if threads is not None:
             torch.set_num_threads(threads)
+        tune_allocator()
         self.traced = trace_network(self.network) if jit else None
 
     @classmethod
@@ -93,26 +126,26 @@ class NeuralPredictor:
             for s, a in zip(scenes, agents, strict=True)
         ]
         loc, logits = self.forward(collate(feats))
-        local_traj = loc.numpy().astype(np.float64)  # (B, A, K, 60, 2)
+        local_traj = loc.numpy()  # (B, A, K, 60, 2)
         prob = torch.softmax(logits, dim=-1).numpy()
         results = []
         for i, (f, wanted) in enumerate(zip(feats, agents, strict=True)):
             n = len(wanted)  # targets come first in the feature's agent order
-            heading = f.heading[:n, -1].astype(np.float64)
-            c, s = np.cos(heading), np.sin(heading)
-            local = local_traj[i, :n]
-            x = c[:, None, None] * local[..., 0] - s[:, None, None] * local[..., 1]
-            y = s[:, None, None] * local[..., 0] + c[:, None, None] * local[..., 1]
-            world = np.stack([x, y], axis=-1) + (f.position[:n, -1] + f.origin)[:, None, None]
             p = prob[i, :n]
-            order = np.argsort(-p, axis=1, kind="stable")
+            order = np.argsort(-p, axis=1, kind="stable")  # modes by probability
+            rows = np.arange(n)[:, None]
+            local = local_traj[i, rows, order].astype(np.float64)  # (n, K, 60, 2)
+            heading = f.heading[:n, -1].astype(np.float64)
+            c, s = np.cos(heading)[:, None, None], np.sin(heading)[:, None, None]
+            world = np.empty(local.shape, np.float32)
+            at = f.position[:n, -1] + f.origin  # (n, 2) float64
+            world[..., 0] = c * local[..., 0] - s * local[..., 1] + at[:, None, None, 0]
+            world[..., 1] = s * local[..., 0] + c * local[..., 1] + at[:, None, None, 1]
             results.append(
                 Prediction(
                     agent_indices=np.asarray(wanted, np.int64),
-                    trajectories=np.take_along_axis(world, order[..., None, None], 1).astype(
-                        np.float32
-                    ),
-                    probabilities=np.take_along_axis(p, order, 1).astype(np.float32),
+                    trajectories=world,
+                    probabilities=p[rows, order].astype(np.float32),
                 )
             )
         return results

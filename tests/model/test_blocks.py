@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 import torch
 
+from model.data.polyline import resample_polyline
 from model.features import (
     FeatureConfig,
     block_sources,
     build_features,
     collate,
+    cut_lanes,
     lane_vectors,
     spatial_blocks,
 )
@@ -120,3 +122,34 @@ def test_block_settings_are_checked() -> None:
         FeatureConfig(block_size=64, block_sources=32)
     with pytest.raises(ValueError, match="block_size"):
         FeatureConfig(block_size=0)
+
+
+def test_all_lanes_cut_at_once_as_one_is_resampled() -> None:
+    rng = np.random.default_rng(0)
+    lines = []
+    for i in range(200):
+        pts = np.cumsum(rng.normal(0, 3, (int(rng.integers(1, 12)), 2)), 0) + rng.uniform(
+            -1e3, 1e3, 2
+        )
+        if len(pts) > 3 and i % 7 == 0:
+            pts[2] = pts[1]  # a repeated vertex
+        if i % 13 == 0:
+            pts = np.repeat(pts[:1], 3, axis=0)  # no length
+        lines.append(pts)
+    lanes = LaneGraph.from_lists([f"l{i}" for i in range(len(lines))], lines)
+    ids = np.arange(0, len(lines), 2)  # every other lane
+    starts, vectors, _, owner = cut_lanes(lanes, ids, 5.0)
+    expected_starts, expected_vectors, expected_owner = [], [], []
+    for i in ids:
+        line = lanes.centerline(int(i)).astype(np.float64)
+        total = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) if len(line) > 1 else 0
+        if total < 1e-3:
+            continue
+        pts = resample_polyline(line, max(2, int(np.ceil(total / 5.0)) + 1))
+        expected_starts.append(pts[:-1])
+        expected_vectors.append(np.diff(pts, axis=0))
+        expected_owner.append(np.full(len(pts) - 1, i))
+    np.testing.assert_allclose(starts, np.concatenate(expected_starts), atol=1e-9)
+    np.testing.assert_allclose(vectors, np.concatenate(expected_vectors), atol=1e-9)
+    np.testing.assert_array_equal(owner, np.concatenate(expected_owner))
+    assert [len(x) for x in cut_lanes(lanes, np.zeros(0, np.int64), 5.0)] == [0, 0, 0, 0]
