@@ -6,18 +6,14 @@ that agent's own frame at the current step (translated to its position, rotated 
 heading). Pairwise geometry (agent–agent, agent–lane) is computed inside the network from
 scene-centred coordinates, so one scene's features are O(A·T + L), not O(A²).
 
-Interaction is blocked so that its cost grows linearly in agents: the agents are cut into
-spatially compact blocks of at most ``block_size`` (median splits of their current positions),
-and the agents of one block attend to ``block_sources`` agents (the block itself and the
-agents nearest its centre) and to the ``max_lane_vectors`` lane vectors nearest its centre.
-A scene of up to ``block_size`` agents is one block around the scene's anchor, and a scene of
-up to ``block_sources`` agents lets every agent see every other: the dense interaction of the
-design, which is what every training scene (at most ``max_agents`` = 32 agents) is.
-
-A missing history step carries zeros *and* a cleared validity flag; the network replaces
-fully missing patches by learned padding tokens and masks them, so zeros never pose as data.
-Features are built from the scene as given: apply the observation mask first
-(``model.observation``), and hidden steps cannot reach the model.
+Interaction is blocked so that its cost grows linearly in agents: a scene of more than
+``block_sources`` agents is cut into spatially compact blocks of at most ``block_size``
+(median splits of their current positions), and the agents of one block attend to
+``block_sources`` agents (the block itself and the agents nearest its centre) and to the
+``max_lane_vectors`` lane vectors nearest its members. A scene of up to ``block_sources``
+agents is one block around the scene's anchor, every agent seeing every other: the dense
+interaction of the design, which is what every training scene (at most ``max_agents`` = 32
+agents) had. Either way no agent attends to more than ``block_sources`` others.
 """
 
 from __future__ import annotations
@@ -39,7 +35,7 @@ class FeatureConfig:
     lane_radius_m: float = 60.0  # lane vectors farther than this from the anchor are dropped
     max_lane_vectors: int = 192  # nearest first
     lane_vector_length_m: float = 5.0  # centrelines are cut into vectors about this long
-    block_size: int = 32  # agents per interaction block
+    block_size: int = 32  # agents per interaction block, in scenes of more than block_sources
     block_sources: int = 64  # agents a block attends to: itself, then the nearest to its centre
 
     def __post_init__(self) -> None:
@@ -124,7 +120,10 @@ def build_features(
     pos_now, head_now = position[:, -1], heading[:, -1]
     history = _history_features(position, heading, velocity, valid, pos_now, head_now)
 
-    members = spatial_blocks(position[:, -1], config.block_size)
+    members = (
+        spatial_blocks(position[:, -1], config.block_size)
+        if len(rows) > config.block_sources else [np.arange(len(rows))]
+    )  # fmt: skip
     anchors = (
         np.zeros((1, 2)) if len(members) == 1  # one block: the scene's anchor, i.e. origin
         else np.stack([position[m, -1].mean(axis=0) for m in members]).astype(np.float64)

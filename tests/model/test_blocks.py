@@ -19,6 +19,7 @@ from model.features import (
     collate,
     cut_lanes,
     lane_vectors,
+    padded_rows,
     spatial_blocks,
 )
 from model.network import NetworkConfig, TrajectoryNetwork
@@ -73,12 +74,15 @@ def test_a_strung_out_block_has_the_lanes_of_both_its_ends() -> None:
     assert not ((kept[:, 0] > 100) & (kept[:, 0] < 900)).any()  # nothing far from both
 
 
-def test_scenes_of_one_block_interact_densely() -> None:
-    scene = synthetic_scene(32, 50, 100)
-    feats = build_features(scene, np.arange(32), FeatureConfig(), with_future=False)
-    np.testing.assert_array_equal(feats.block_members, np.arange(32)[None])
-    np.testing.assert_array_equal(feats.block_agents, np.arange(32)[None])
+@pytest.mark.parametrize("agents", [32, 64])
+def test_scenes_of_up_to_block_sources_agents_are_one_dense_block(agents: int) -> None:
+    scene = synthetic_scene(agents, 50, 100)
+    feats = build_features(scene, np.arange(agents), FeatureConfig(), with_future=False)
+    np.testing.assert_array_equal(feats.block_members, np.arange(agents)[None])
+    np.testing.assert_array_equal(feats.block_agents, np.arange(agents)[None])
     np.testing.assert_array_equal(feats.block_lanes, np.arange(len(feats.lane_start))[None])
+    more = build_features(synthetic_scene(65, 50, 100), np.arange(65), FeatureConfig(), False)
+    assert len(more.block_members) == 3
 
 
 @pytest.mark.parametrize("agents", [40, 90])
@@ -86,16 +90,23 @@ def test_blocks_whose_sources_cover_the_scene_give_the_dense_outputs(agents: int
     torch.manual_seed(0)
     net = TrajectoryNetwork(NetworkConfig()).eval()
     scene = synthetic_scene(agents, 20, 100, seed=agents)
-    # every lane vector within reach of every block, so that only the blocking differs
-    wide = FeatureConfig(lane_radius_m=1e4, max_lane_vectors=100_000)
-    dense = dataclasses.replace(wide, block_size=1000, block_sources=1000)
-    blocked = dataclasses.replace(wide, block_size=16, block_sources=agents)
-    targets = np.arange(agents)
+    feats = build_features(scene, np.arange(agents), FeatureConfig(block_sources=1000), False)
+    dense = collate([feats])
+    # the same scene cut into blocks of 16 that each attend to every agent and lane vector
+    now = feats.position[:, -1].astype(np.float64)
+    members = spatial_blocks(now, 16)
+    anchors = np.stack([now[m].mean(axis=0) for m in members])
+    lanes = np.arange(len(feats.lane_start))
+    blocked_feats = dataclasses.replace(
+        feats,
+        block_members=padded_rows(members),
+        block_agents=padded_rows(block_sources(now, members, anchors, agents)),
+        block_lanes=padded_rows([np.roll(lanes, i) for i in range(len(members))]),
+    )
+    assert len(members) > 2
     with torch.inference_mode():
-        one = net(collate([build_features(scene, targets, dense, with_future=False)]))
-        feats = build_features(scene, targets, blocked, with_future=False)
-        assert len(feats.block_members) > 2
-        many = net(collate([feats]))
+        one = net(dense)
+        many = net(collate([blocked_feats]))
     torch.testing.assert_close(many.loc, one.loc, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(many.logits, one.logits, atol=1e-4, rtol=1e-4)
 
