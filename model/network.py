@@ -455,8 +455,11 @@ class TrajectoryNetwork(nn.Module):
             [~patch_valid, torch.zeros(b, a, 1, dtype=torch.bool, device=valid.device)], dim=2
         )
         # padded agents have no visible patch; let their rows attend to the CLS token only
-        out = self.temporal(seq.view(b * a, n + 1, -1), src_key_padding_mask=pad.view(b * a, -1))
-        return self.temporal_norm(out[:, -1].view(b, a, -1))
+        x, pad = seq.view(b * a, n + 1, -1), pad.view(b * a, -1)
+        *early, last = self.temporal.layers
+        for layer in early:
+            x = layer(x, src_key_padding_mask=pad)
+        return self.temporal_norm(cls_output(last, x, pad).view(b, a, -1))
 
     def encode_map(self, batch: Batch, h_a: torch.Tensor) -> torch.Tensor:
         """Each agent attends to its block's lane vectors within range, in its frame →
@@ -509,6 +512,20 @@ class TrajectoryNetwork(nn.Module):
             out = layer(gather(x, members), x, pairs, mask, lambda kv: gather(kv, sources))
             x = scatter_blocks(out, batch.agent_slot)
         return self.global_norm(x)
+
+
+def cls_output(layer: nn.Module, x: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    """What a pre-norm ``nn.TransformerEncoderLayer`` gives at the last (CLS) token of x
+    (S, T, D), computed for that token alone: the only output the encoder reads, so the
+    last layer's attention queries and feed-forward run on 1 token of 11."""
+    assert isinstance(layer, nn.TransformerEncoderLayer) and layer.norm_first
+    keys = layer.norm1(x)
+    attended, _ = layer.self_attn(
+        keys[:, -1:], keys, keys, key_padding_mask=pad, need_weights=False
+    )
+    y = x[:, -1] + layer.dropout1(attended[:, 0])
+    hidden = layer.dropout(layer.activation(layer.linear1(layer.norm2(y))))
+    return y + layer.dropout2(layer.linear2(hidden))
 
 
 def current_velocity(batch: Batch) -> torch.Tensor:

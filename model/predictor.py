@@ -207,6 +207,9 @@ def trace_network(network: TrajectoryNetwork) -> torch.jit.ScriptModule:
     with torch.inference_mode(), warnings.catch_warnings():
         # torch 2.13 marks TorchScript deprecated; it still wins here (docs/performance.md)
         warnings.simplefilter("ignore", DeprecationWarning)
+        # multi-head attention's own shape assertions (functional.py), read as Python bools;
+        # the sizes vary freely (tests/model/test_predictor_fast.py checks other sizes)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
         traced = torch.jit.trace(
             _Outputs(network).eval(),
             tuple(getattr(example, name) for name in BATCH_FIELDS),
