@@ -43,6 +43,7 @@ def test_fast_predictions_match_plain_ones(pair, av2_scene) -> None:
         synthetic_scene(32, 50, 100),
         synthetic_scene(8, 1, 0, seed=1),
         synthetic_scene(64, 10, 30, seed=2),
+        synthetic_scene(150, 20, 100, seed=3),  # cut into blocks
     ]
     targets = [np.flatnonzero(s.agents.valid[:, CURRENT_STEP]) for s in scenes]
     batched = fast.predict(scenes, targets)
