@@ -126,6 +126,17 @@ def request(
     return body
 
 
+def packed(body: dict) -> dict:
+    """``body`` with every agent's history as columns (``track``) and the answer asked for
+    as columns too (``packed_trajectories``)."""
+    agents = []
+    for agent in body["agents"]:
+        points = agent["history"]
+        track = {k: [p[k] for p in points] for k in ("t", "x", "y", "heading", "vx", "vy")}
+        agents.append({**{k: v for k, v in agent.items() if k != "history"}, "track": track})
+    return {**body, "agents": agents, "packed_trajectories": True}
+
+
 def targets(s: Scene) -> np.ndarray:
     """Every agent present now."""
     return np.flatnonzero(s.agents.valid[:, CURRENT_STEP])

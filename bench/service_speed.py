@@ -62,7 +62,9 @@ class Clients:
     def __init__(self, server: ServerProcess) -> None:
         self.server = server
         self.local = threading.local()
-        self.channel = grpc.insecure_channel(server.grpc_target)
+        # answers for a thousand agents are ~6 MB, past gRPC's default 4 MB
+        limit = ("grpc.max_receive_message_length", 64 << 20)
+        self.channel = grpc.insecure_channel(server.grpc_target, options=[limit])
         self.stub = pb_grpc.PredictionServiceStub(self.channel)
 
     def http(self, content: bytes) -> None:
