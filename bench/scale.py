@@ -4,6 +4,10 @@ with the bare model on the same scenes in the same run (interleaved), and where 
 a request goes.
 
     .venv/bin/python bench/scale.py [--agents 8 32 ... 1024] [--budget-s 20] [--plot P]
+        [--forms points packed]
+
+``--forms points`` measures a server that predates the packed forms (an earlier commit's
+checkout, with this file copied in and ``PYTHONPATH`` at that checkout), for a before/after.
 
 One ``python -m service.cli`` subprocess on loopback (bench/servers.py), one inference thread.
 Packed means ``track`` columns in JSON and ``Agent.track`` in protobuf, and on HTTP the answer
@@ -63,37 +67,44 @@ def bare_split(bare: NeuralPredictor, agents: int, repeats: int = 5) -> tuple[fl
     return statistics.median(feats) * 1000, statistics.median(net) * 1000
 
 
-def calls_for(n: int, bare: NeuralPredictor, clients: Clients) -> tuple[dict, dict]:
+def calls_for(
+    n: int, bare: NeuralPredictor, clients: Clients, forms: list[str]
+) -> tuple[dict, dict]:
     """The five paths' calls for the standard layout with ``n`` agents, and the sizes (KiB)
     of its requests."""
     body = request(n, 50, 100)
     content = json.dumps(body).encode()
-    pbody = packed(body)
-    pcontent = json.dumps(pbody).encode()
-    msg, pmsg = message(body), packed_message(pbody)
+    msg = message(body)
     s = scene(n, 50, 100)
     t = targets(s)
     calls = {
         "bare model": lambda: bare.predict([s], [t]),
         "HTTP points": lambda: clients.http(content),
-        "HTTP packed": lambda: clients.http(pcontent),
         "gRPC points": lambda: clients.grpc(msg),
-        "gRPC packed": lambda: clients.grpc(pmsg),
     }
-    sizes = {
-        "json_kib": len(content) / 1024, "packed_json_kib": len(pcontent) / 1024,
-        "protobuf_kib": msg.ByteSize() / 1024, "packed_protobuf_kib": pmsg.ByteSize() / 1024,
-    }  # fmt: skip
+    sizes = {"json_kib": len(content) / 1024, "protobuf_kib": msg.ByteSize() / 1024}
+    if "packed" in forms:
+        pbody = packed(body)
+        pcontent = json.dumps(pbody).encode()
+        pmsg = packed_message(pbody)
+        calls["HTTP packed"] = lambda: clients.http(pcontent)
+        calls["gRPC packed"] = lambda: clients.grpc(pmsg)
+        sizes["packed_json_kib"] = len(pcontent) / 1024
+        sizes["packed_protobuf_kib"] = pmsg.ByteSize() / 1024
+    if "points" not in forms:
+        del calls["HTTP points"], calls["gRPC points"]
+    calls = {name: calls[name] for name in PATHS if name in calls}  # the table's order
     return calls, sizes
 
 
-def run(agent_counts: list[int], budget_s: float) -> dict:
+def run(agent_counts: list[int], budget_s: float, forms: list[str]) -> dict:
     bare = NeuralPredictor.from_checkpoint("pop", threads=1)
-    results: dict = {"agents": agent_counts, "paths": {p: [] for p in PATHS}, "split": []}
+    paths = [p for p in PATHS if p == "bare model" or p.split()[1] in forms]
+    results: dict = {"agents": agent_counts, "paths": {p: [] for p in paths}, "split": []}
     with ServerProcess(pop_max_agents=max(agent_counts)) as server:
         clients = Clients(server)
         for n in agent_counts:
-            calls, sizes = calls_for(n, bare, clients)
+            calls, sizes = calls_for(n, bare, clients, forms)
             started = time.perf_counter()
             for call in calls.values():  # warm-up, and the time of one round
                 call()
@@ -107,7 +118,7 @@ def run(agent_counts: list[int], budget_s: float) -> dict:
                     call()
                     times[name].append(time.perf_counter() - started)
             after = server.metrics()
-            for name in PATHS:
+            for name in paths:
                 results["paths"][name].append(
                     {"p50": pct(times[name], 50), "p99": pct(times[name], 99), "calls": rounds}
                 )
@@ -119,7 +130,7 @@ def run(agent_counts: list[int], budget_s: float) -> dict:
             })  # fmt: skip
             row = results["paths"]
             print(f"{n:5d} agents, {rounds} calls per path: " + ", ".join(
-                f"{p} {row[p][-1]['p50']:.1f}" for p in PATHS) + " ms p50", flush=True)  # fmt: skip
+                f"{p} {row[p][-1]['p50']:.1f}" for p in paths) + " ms p50", flush=True)  # fmt: skip
     return results
 
 
@@ -141,35 +152,37 @@ def _server_ms(before: str, after: str) -> float:
 def report(results: dict) -> str:
     counts = results["agents"]
     paths = results["paths"]
+    names = list(paths)
     rows = []
     for i, n in enumerate(counts):
-        rows.append([n] + [f"{paths[p][i]['p50']:.1f} / {paths[p][i]['p99']:.1f}" for p in PATHS])
+        rows.append([n] + [f"{paths[p][i]['p50']:.1f} / {paths[p][i]['p99']:.1f}" for p in names])
     out = ["p50 / p99 (ms) end to end, every agent predicted (6 modes, 60 steps):", ""]
-    out.append(table(["agents", *PATHS], rows))
+    out.append(table(["agents", *names], rows))
     if 256 in counts and 1024 in counts:
         i, j = counts.index(256), counts.index(1024)
-        ratios = ", ".join(f"{p} {paths[p][j]['p50'] / paths[p][i]['p50']:.2f}×" for p in PATHS)
+        ratios = ", ".join(f"{p} {paths[p][j]['p50'] / paths[p][i]['p50']:.2f}×" for p in names)
         out += ["", f"1,024 agents / 256 agents, p50: {ratios}"]
     if 32 in counts:
         i = counts.index(32)
         bare = paths["bare model"][i]["p50"]
-        gaps = ", ".join(f"{p} +{paths[p][i]['p50'] - bare:.2f} ms" for p in PATHS[1:])
+        gaps = ", ".join(f"{p} +{paths[p][i]['p50'] - bare:.2f} ms" for p in names[1:])
         out += ["", f"standard scene (32 agents), p50 over the bare model's: {gaps}"]
     rows = []
+    http_path = "HTTP packed" if "HTTP packed" in paths else "HTTP points"
     for i, split in enumerate(results["split"]):
-        http = paths["HTTP packed"][i]["p50"]
+        http = paths[http_path][i]["p50"]
         rows.append([
             split["agents"], f"{split['features_ms']:.1f}", f"{split['network_ms']:.1f}",
             f"{split['server_ms']:.1f}", f"{http:.1f}", f"{http - split['server_ms']:.1f}",
-            f"{split['json_kib']:.0f} / {split['packed_json_kib']:.0f}",
-            f"{split['protobuf_kib']:.0f} / {split['packed_protobuf_kib']:.0f}",
+            f"{split['json_kib']:.0f} / {split.get('packed_json_kib', 0):.0f}",
+            f"{split['protobuf_kib']:.0f} / {split.get('packed_protobuf_kib', 0):.0f}",
         ])  # fmt: skip
     out += ["", "Where the time goes (ms; features and network: the bare model in this process, "
             "median of 5; server: queue + compute per request from the server's metrics, all "
-            "paths; the rest of HTTP packed p50 is transport, parsing, checks, scene and "
+            f"paths; the rest of {http_path} p50 is transport, parsing, checks, scene and "
             "answer):", ""]  # fmt: skip
-    out.append(table(["agents", "features", "network", "server", "HTTP packed p50",
-                      "HTTP packed − server", "JSON KiB points / packed",
+    out.append(table(["agents", "features", "network", "server", f"{http_path} p50",
+                      f"{http_path} − server", "JSON KiB points / packed",
                       "protobuf KiB points / packed"], rows))  # fmt: skip
     return "\n".join(out)
 
@@ -181,7 +194,7 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name in PATHS:
+    for name in results["paths"]:
         p50 = [r["p50"] for r in results["paths"][name]]
         ax.plot(results["agents"], p50, marker="o", label=name)
     ax.axhline(100, color="grey", ls=":", lw=1)
@@ -205,9 +218,11 @@ def main() -> None:
     parser.add_argument("--budget-s", type=float, default=20.0)
     parser.add_argument("--plot", type=Path, default=Path("docs/performance/scale.png"))
     parser.add_argument("--json", type=Path, default=Path("docs/performance/scale.json"))
+    parser.add_argument("--forms", nargs="+", choices=["points", "packed"],
+                        default=["points", "packed"])  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(1)
-    results = run(args.agents, args.budget_s)
+    results = run(args.agents, args.budget_s, args.forms)
     text = report(results)
     print("\n" + text)
     plot(results, args.plot)
