@@ -269,35 +269,67 @@ def lane_vectors(
     first kept, and per block its vectors as (N, K) indices into them (-1 padded).
     """
     seg_start, seg_end, seg_lane = lanes.segment_arrays()
-    seg_lo = np.minimum(seg_start, seg_end) - radius
-    seg_hi = np.maximum(seg_start, seg_end) + radius
-    # per block, the lanes with a segment whose box, padded by the radius, meets its points'
-    touched = [
-        np.unique(seg_lane[np.all((seg_lo <= pts.max(axis=0)) & (seg_hi >= pts.min(axis=0)), 1)])
-        for pts in points
-    ]
-    union = np.unique(np.concatenate(touched)) if touched else np.zeros(0, np.int64)
-    start, vec, flag, lane_of = cut_lanes(lanes, union, length)
+    # the lanes with a segment whose box, padded by the radius, meets the points' box
+    every = np.concatenate(points)
+    lo, hi = every.min(axis=0) - radius, every.max(axis=0) + radius
+    touch = np.all(
+        (np.minimum(seg_start, seg_end) <= hi) & (np.maximum(seg_start, seg_end) >= lo), 1
+    )
+    start, vec, flag, _ = cut_lanes(lanes, np.unique(seg_lane[touch]), length)
     if not len(start):
         empty = np.zeros((0, 2))
         return empty, empty, np.zeros(0, np.int64), np.full((len(points), 0), -1, np.int64)
-    mid = start + 0.5 * vec
-    chosen = []
-    for pts, near in zip(points, touched, strict=True):
-        # the vectors of its lanes whose midpoint is in the points' box padded by the radius
-        lo, hi = pts.min(axis=0) - radius, pts.max(axis=0) + radius
-        inside = np.isin(lane_of, near) & np.all((mid >= lo) & (mid <= hi), axis=1)
-        rows = np.flatnonzero(inside)
-        gap = mid[rows, None] - pts[None]
-        squared = np.einsum("vpk,vpk->vp", gap, gap).min(axis=1, initial=np.inf)
-        order = np.argsort(squared, kind="stable")
-        chosen.append(rows[order[squared[order] <= radius * radius][:max_vectors]])
+    chosen = _nearest_rows(start + 0.5 * vec, points, radius, max_vectors)
     flat = np.concatenate(chosen)
     _, first_seen = np.unique(flat, return_index=True)
     kept = flat[np.sort(first_seen)]
     where = np.full(len(start), -1, np.int64)
     where[kept] = np.arange(len(kept))
     return start[kept], vec[kept], flag[kept], padded_rows([where[c] for c in chosen])
+
+
+def _nearest_rows(
+    mid: np.ndarray, points: list[np.ndarray], radius: float, count: int
+) -> list[np.ndarray]:
+    """Per block, the (at most ``count``) rows of ``mid`` within ``radius`` of one of its
+    points, nearest first (ties by row). Candidates come from a grid of ``radius`` cells:
+    each point meets the rows in its cell and the eight around it, all blocks at once."""
+    every = np.concatenate(points)
+    block = np.repeat(np.arange(len(points)), [len(p) for p in points])
+    cell = np.floor(mid / radius).astype(np.int64)
+    base = cell.min(axis=0) - 1
+    width = int(cell[:, 1].max() - base[1]) + 2
+    key = (cell[:, 0] - base[0]) * width + (cell[:, 1] - base[1])
+    order = np.argsort(key, kind="stable")
+    sorted_keys = key[order]
+    around = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+    cells = np.floor(every / radius).astype(np.int64)[:, None] + around - base  # (P, 9, 2)
+    # cells off the grid's columns may alias others: extra candidates only, measured below
+    keys = (cells[..., 0] * width + cells[..., 1]).ravel()
+    begin = np.searchsorted(sorted_keys, keys, "left")
+    hits = np.searchsorted(sorted_keys, keys, "right") - begin
+    point = np.repeat(np.repeat(np.arange(len(every)), len(around)), hits)
+    row = order[np.repeat(begin, hits) + _ranks(hits)]
+    gap = mid[row] - every[point]
+    squared = np.einsum("pk,pk->p", gap, gap)
+    near = squared <= radius * radius
+    owner, row, squared = block[point[near]], row[near], squared[near]
+    # a row once per block, at its nearest point: group by (block, row), take the minimum
+    pair = owner * len(mid) + row
+    by_pair = np.argsort(pair, kind="stable")
+    pair, squared = pair[by_pair], squared[by_pair]
+    starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]]) if len(pair) else pair
+    pair, squared = pair[starts], np.minimum.reduceat(squared, starts) if len(starts) else squared
+    owner, row = pair // len(mid), pair % len(mid)
+    # each block's rows by distance, ties by row (the pairs are in (block, row) order and the
+    # sort is stable); squared distances are at most radius², so blocks stay apart
+    ranked = np.argsort(owner * (radius * radius + 1.0) + squared, kind="stable")
+    owner, row = owner[ranked], row[ranked]
+    place = _ranks(np.bincount(owner, minlength=len(points)))
+    keep = place < count
+    owner, row = owner[keep], row[keep]
+    bounds = np.searchsorted(owner, np.arange(len(points) + 1))
+    return [row[bounds[i] : bounds[i + 1]] for i in range(len(points))]
 
 
 def cut_lanes(
