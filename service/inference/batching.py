@@ -55,6 +55,8 @@ class Job(Generic[R]):
     finish: Callable[[Prediction | None], R]
     queued_at: float = field(default_factory=time.perf_counter)
     future: asyncio.Future = field(init=False, repr=False)  # set when submitted
+    queue_s: float = field(default=0.0, init=False)  # waited for the worker
+    compute_s: float = field(default=0.0, init=False)  # its batch's forward pass
 
 
 @dataclass
@@ -150,7 +152,8 @@ class MicroBatcher:
         else:
             jobs = [job for job in items if isinstance(job, Job)]  # _take: all jobs then
             for job in jobs:
-                self.metrics.queue_time.labels(job.model).observe(now - job.queued_at)
+                job.queue_s = now - job.queued_at
+                self.metrics.queue_time.labels(job.model).observe(job.queue_s)
             work = loop.run_in_executor(self.executor, _run_batch, jobs, self.metrics)
         work.add_done_callback(lambda done: self._done(loop, items, done, now))
 
@@ -234,7 +237,8 @@ def _run_batch(jobs: Sequence[Job], metrics: Metrics) -> list[tuple[bool, Any]]:
         seconds = time.perf_counter() - started
         metrics.compute_time.labels(model).observe(seconds)
         metrics.batch_size.labels(model).observe(len(inputs))
-        for _ in inputs:
+        for i, _, _ in inputs:
+            jobs[i].compute_s = seconds
             metrics.inference.labels(model).observe(seconds)
     for i, job in enumerate(jobs):
         if outcomes[i] is not None:

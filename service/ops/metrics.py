@@ -6,11 +6,17 @@ histograms); ``route`` is the route template, never the raw path, to bound cardi
 
 from __future__ import annotations
 
+import time
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 LATENCY_BUCKETS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 QUEUE_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+STAGE_BUCKETS = (0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+# one predict request's stages, in order (StageTimes); "model" is the forward pass of the
+# request's batch (features, network, world frame: model.predictor.NeuralPredictor.predict)
+STAGES = ("parse", "validate", "cache", "scene", "queue", "model", "respond", "render")
 ERROR_BUCKETS_M = (0.1, 0.25, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 50.0)
 
 
@@ -48,6 +54,14 @@ class Metrics:
             "forward time of one batch (features, network, world frame)",
             ["model"],
             buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.stage_time = Histogram(
+            "pop_stage_duration_seconds",
+            "one predict request's time per stage (parse, validate, cache, scene, queue, model, "
+            "respond, render) and transport (http, grpc, grpc_stream)",
+            ["stage", "transport"],
+            buckets=STAGE_BUCKETS,
             registry=r,
         )
         self.batch_size = Histogram(
@@ -134,3 +148,33 @@ class Metrics:
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+class StageTimes:
+    """One predict request's seconds per stage (:data:`STAGES`), observed into
+    ``pop_stage_duration_seconds`` once the answer is rendered. Stages are timed by
+    ``perf_counter`` pairs: nothing per agent."""
+
+    __slots__ = ("transport", "seconds", "_mark")
+
+    def __init__(self, transport: str) -> None:
+        self.transport = transport
+        self.seconds: dict[str, float] = {}
+        self._mark = time.perf_counter()
+
+    def start(self) -> None:
+        """Begin timing the next stage (:meth:`lap` ends it)."""
+        self._mark = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        """The time since :meth:`start` (or the previous lap) goes to ``stage``."""
+        now = time.perf_counter()
+        self.add(stage, now - self._mark)
+        self._mark = now
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
+
+    def observe(self, metrics: Metrics) -> None:
+        for stage, seconds in self.seconds.items():
+            metrics.stage_time.labels(stage, self.transport).observe(seconds)

@@ -25,7 +25,7 @@ from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
 from service.inference.batching import Job, MicroBatcher
 from service.inference.registry import ModelEntry, ModelRegistry
 from service.ops.auth import DEFAULT_TENANT
-from service.ops.metrics import Metrics
+from service.ops.metrics import Metrics, StageTimes
 from service.ops.settings import MODEL_NAMES, Settings
 from service.request.ab import OnlineScorer, Router
 from service.request.parse import ParsedAgent, ParsedRequest
@@ -102,18 +102,27 @@ class PredictionCore:
 
     # -- endpoints -------------------------------------------------------------------------
 
-    async def predict(self, request: ParsedRequest, tenant: str) -> PredictResult:
+    async def predict(
+        self, request: ParsedRequest, tenant: str, stages: StageTimes
+    ) -> PredictResult:
+        """``stages`` gets the time of validate, cache, scene, queue, model and respond."""
         started = time.perf_counter()
+        stages.start()
         updates = self.validate(request, tenant)
         name = request.model or self.settings.default_model
         if name == "ab":
             name = self.router.choose(tenant, request.session_id)
             self.metrics.ab_routed.labels(name).inc()
         entry = self.registry.get(name)
+        stages.lap("validate")
         tracks, cache = await self._merge(request, tenant, updates)
-        job = self._predict_job(request, tenant, entry, tracks, cache)
+        stages.lap("cache")
+        job = self._predict_job(request, tenant, entry, tracks, cache, stages)
         response = await self.batcher.submit(job)
+        stages.add("queue", job.queue_s)
+        stages.add("model", job.compute_s)
         self.scorer.record_request(name, time.perf_counter() - started, tenant)
+        stages.start()
         return response
 
     async def compare(self, request: ParsedRequest, tenant: str) -> CompareResult:
@@ -286,21 +295,30 @@ class PredictionCore:
         entry: ModelEntry,
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
+        stages: StageTimes,
     ) -> Job[PredictResult]:
         """The request's model work as a batchable job: scene building, the forward pass
-        (shared with the requests queued beside it) and the response, all in the worker."""
+        (shared with the requests queued beside it) and the response, all in the worker.
+        (Scene and response on the event loop instead, the worker running forward passes
+        only, was measured no faster at 16 clients, with smaller batches: one GIL runs
+        both threads' Python either way, and this keeps the event loop free for I/O.)"""
         assert entry.predictor is not None  # registry.get() hands out ready entries only
         built: list[_Scene] = []
 
         def prepare() -> tuple[Scene, np.ndarray] | None:
+            started = time.perf_counter()
             built.append(self._build_scene(request, tenant, tracks, cache))
+            stages.add("scene", time.perf_counter() - started)
             if not built[0].targets:
                 return None
             return built[0].scene, np.asarray(built[0].targets)
 
         def finish(prediction: Prediction | None) -> PredictResult:
+            started = time.perf_counter()
             served = None if prediction is None else _served_modes(prediction, request.num_modes)
-            return self._respond(request, tenant, entry, built[0], served, cache)
+            result = self._respond(request, tenant, entry, built[0], served, cache)
+            stages.add("respond", time.perf_counter() - started)
+            return result
 
         return Job(entry.name, entry.predictor, prepare, finish)
 
@@ -408,7 +426,12 @@ class PredictionCore:
         agents.ids = list(ids)
         completed: dict[str, np.ndarray] = {}
         if now is not None:
-            until_now = [tracks[a].points[tracks[a].points[:, T] <= now + TIME_TOL_S] for a in ids]
+            limit = now + TIME_TOL_S
+            held = [tracks[a].points for a in ids]
+            # sorted by t: a track whose newest point is not after now is kept whole
+            until_now = [
+                p if not len(p) or p[-1, T] <= limit else p[p[:, T] <= limit] for p in held
+            ]
             done = complete_tracks(until_now, s.max_gap_s)
             completed = dict(zip(ids, done, strict=True))
             grid = resample_tracks(done, history_times(now), s.max_gap_s, s.max_staleness_s)

@@ -55,9 +55,12 @@ REQUIRED_COLUMNS = frozenset(name for name, f in TrackIn.model_fields.items() if
 ALL_COLUMNS = itemgetter(*TRACK_COLUMNS)
 NUMBER_TYPES = (int, float)
 NUMBER_TYPE_SET = frozenset(NUMBER_TYPES)  # bool is not among them
+COLUMN_TYPES = frozenset({list, np.ndarray})  # a track column: JSON's list, gRPC's doubles
 PLAIN_VALUE_TYPES = {int, float, type(None)}  # bool is not among them
 # per column of a track (t, x, y, heading, vx, vy): the schema's bound on |value|
 COLUMN_BOUNDS = np.array([MAX_TIME_S, MAX_COORD_M, MAX_COORD_M, MAX_HEADING] + [MAX_SPEED_MPS] * 2)
+# an agent's points from a transport: tuples (None where not given), or an (n, 6) array
+Rows = list[tuple] | np.ndarray
 DEFAULT_NUM_MODES = PredictRequest.model_fields["num_modes"].default
 
 
@@ -135,12 +138,13 @@ class _NotPlain(Exception):
     """The body is not of the plain shape: the schema decides."""
 
 
-def parse_plain(body: Any, rows: list[list[tuple]] | None = None) -> ParsedRequest | None:
+def parse_plain(body: Any, rows: list[Rows] | None = None) -> ParsedRequest | None:
     """The columnar reader: the parsed request when ``body`` has the plain shape, else None.
 
     ``rows``: each agent's points as ``(t, x, y, heading, vx, vy)`` tuples, None where not
-    given, from a transport that holds points in its own form (gRPC); the agents of ``body``
-    then carry no history (an agent with a ``track`` has no rows)."""
+    given, or as an (n, 6) float64 array of points that give every field, from a transport
+    that holds points in its own form (gRPC); the agents of ``body`` then carry no history
+    (an agent with a ``track`` has no rows)."""
     try:
         return _plain(body, rows)
     # whatever the plain reader trips on, the schema judges (and words the error)
@@ -148,7 +152,7 @@ def parse_plain(body: Any, rows: list[list[tuple]] | None = None) -> ParsedReque
         return None
 
 
-def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
+def _plain(body: Any, rows: list[Rows] | None) -> ParsedRequest:
     if type(body) is not dict or not body.keys() <= REQUEST_KEYS:
         raise _NotPlain
     model = body.get("model")
@@ -187,7 +191,7 @@ def _plain(body: Any, rows: list[list[tuple]] | None) -> ParsedRequest:
     for a, r, t in zip(agents, rows, tracks, strict=True):
         if t is not None and ("history" in a or r):
             raise _NotPlain  # history and track: the schema words the error
-    points = np.split(_check(rows), np.cumsum([len(r) for r in rows[:-1]]))
+    points = _agent_points(rows)
     packed = [i for i, t in enumerate(tracks) if t is not None]
     for i, columns in zip(packed, _columns([tracks[i] for i in packed]), strict=True):
         points[i] = columns
@@ -232,15 +236,32 @@ def _rows(history: Any) -> list[tuple]:
         ]
 
 
+def _agent_points(rows: list[Rows]) -> list[np.ndarray]:
+    """Each agent's points as an (n, 6) array: rows as tuples through :func:`_check`, rows
+    given as arrays (every field given) checked as numbers within the schema's bounds."""
+    lists = {i: r for i, r in enumerate(rows) if not isinstance(r, np.ndarray)}
+    arrays = {i: r for i, r in enumerate(rows) if isinstance(r, np.ndarray)}
+    out = dict(arrays)
+    if lists:
+        sizes = [len(r) for r in lists.values()]
+        checked = np.split(_check(list(lists.values())), np.cumsum(sizes[:-1]))
+        out.update(zip(lists, checked, strict=True))
+    if arrays and not (np.abs(np.concatenate(list(arrays.values()))) <= COLUMN_BOUNDS).all():
+        raise _NotPlain  # out of bounds, infinite or NaN (no value is missing here)
+    return [out[i] for i in range(len(rows))]
+
+
 def _check(rows: list[list[tuple]]) -> np.ndarray:
     """Every agent's rows as one (n, 6) array, checked as the schema checks each point, in
     a few passes over all points at once (per point, nothing runs in Python bytecode)."""
     flat = list(chain.from_iterable(chain.from_iterable(rows)))
-    if not set(map(type, flat)) <= PLAIN_VALUE_TYPES:
+    types = set(map(type, flat))
+    if not types <= PLAIN_VALUE_TYPES:
         raise _NotPlain
     points = np.array(flat, np.float64).reshape(-1, NUM_COLUMNS)  # None → NaN
     missing = np.isnan(points)
-    if missing[:, :3].any() or int(missing.sum()) != flat.count(None):
+    nones = flat.count(None) if type(None) in types else 0  # no None: every NaN is real
+    if missing[:, :3].any() or int(missing.sum()) != nones:
         raise _NotPlain  # t, x or y missing, or a real NaN (the schema forbids NaN)
     if (np.abs(np.where(missing, 0.0, points)) > COLUMN_BOUNDS).any():
         raise _NotPlain  # out of bounds, or infinite
@@ -250,13 +271,14 @@ def _check(rows: list[list[tuple]]) -> np.ndarray:
 def _columns(tracks: list[Any]) -> list[np.ndarray]:
     """Tracks (``{"t": [...], "x": [...], ...}``) as (n, 6) arrays, checked as the schema
     checks them, one column kind of every track at a time: for each, one type check and one
-    array over all the values (nothing per value runs in Python bytecode)."""
+    array over all the values (nothing per value runs in Python bytecode). A transport that
+    holds a column as numbers already (gRPC's doubles) may give it as a float64 array."""
     if not tracks:
         return []
     if not all(type(track) is dict and track.keys() <= TRACK_KEYS for track in tracks):
         raise _NotPlain
     times = [track["t"] for track in tracks]
-    if not all(type(column) is list for column in times):
+    if not all(type(column) in COLUMN_TYPES for column in times):
         raise _NotPlain
     lengths = list(map(len, times))
     points = np.full((sum(lengths), NUM_COLUMNS), np.nan)
@@ -266,17 +288,24 @@ def _columns(tracks: list[Any]) -> list[np.ndarray]:
         if name in REQUIRED_COLUMNS and not all(given):
             raise _NotPlain
         sent = [column for column in columns if column is not None]
-        if not all(type(column) is list for column in sent):
+        kinds = set(map(type, sent))
+        if not kinds <= COLUMN_TYPES:
             raise _NotPlain
         if list(map(len, sent)) != [n for n, g in zip(lengths, given, strict=True) if g]:
             raise _NotPlain  # a column of another length than t
-        flat = list(chain.from_iterable(sent))
-        if not set(map(type, flat)) <= NUMBER_TYPE_SET:
-            raise _NotPlain
-        values = np.array(flat, np.float64)
+        if kinds == {np.ndarray}:  # float64 already
+            values = np.concatenate(sent) if sent else np.zeros(0)
+        else:
+            if not set(map(type, chain.from_iterable(sent))) <= NUMBER_TYPE_SET:
+                raise _NotPlain
+            count = sum(n for n, g in zip(lengths, given, strict=True) if g)
+            values = np.fromiter(chain.from_iterable(sent), np.float64, count)
         if not (np.abs(values) <= COLUMN_BOUNDS[c]).all():
             raise _NotPlain  # out of bounds, infinite or NaN
-        points[np.repeat(given, lengths), c] = values
+        if all(given):
+            points[:, c] = values
+        else:
+            points[np.repeat(given, lengths), c] = values
     return np.split(points, np.cumsum(lengths[:-1]))
 
 

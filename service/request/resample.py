@@ -63,7 +63,9 @@ def keep_window(track: np.ndarray, max_gap_s: float, max_points: int) -> np.ndar
     """The points a model can still use: the window before the newest point, capped."""
     if len(track) == 0:
         return track
-    track = track[track[:, T] >= track[-1, T] - (HISTORY_S + max_gap_s)]
+    oldest = track[-1, T] - (HISTORY_S + max_gap_s)
+    if track[0, T] < oldest:  # sorted: else every point is in the window already
+        track = track[track[:, T] >= oldest]
     return track[-max_points:]
 
 

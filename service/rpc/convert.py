@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from google.protobuf import struct_pb2
 from pop.v1 import prediction_pb2 as pb
 from pydantic import ValidationError
@@ -24,6 +25,8 @@ from service.request.results import AgentModes, CompareResult, PredictResult
 from service.rpc.status import status_code
 from service.schemas import TRACK_COLUMNS, ABReport, MapIn, MapInfo, ModelsResponse, Skipped
 
+PREDICTIONS_FIELD = pb.PredictResponse.DESCRIPTOR.fields_by_name["predictions"].number
+MODEL_PREDICTIONS_FIELD = pb.ModelPredictions.DESCRIPTOR.fields_by_name["predictions"].number
 REQUEST_FIELDS = ("model", "session_id", "timestamp", "num_modes", "packed_trajectories")
 
 # -- messages → schemas ------------------------------------------------------------------
@@ -46,13 +49,16 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
         body["map_id"] = message.map_id
     if errors:
         raise RequestError(errors)
-    # points go to the columnar reader as tuples, tracks as columns: never one dict a point
-    parsed = parse_plain(body, [_rows(a.history) for a in message.agents])
+    # points go to the columnar reader as arrays or tuples, tracks as columns: never one
+    # dict a point
+    parsed = parse_plain(body, [_history(a) for a in message.agents])
     if parsed is not None:
         return parsed
     for agent, a in zip(body["agents"], message.agents, strict=True):
         if a.history or "track" not in agent:  # for the schema to judge
             agent["history"] = [_point(p) for p in a.history]
+        if "track" in agent:
+            agent["track"] = _track(a.track)
     try:
         return parse_body(body)
     except RequestError as e:
@@ -75,7 +81,7 @@ def _agent(a: pb.Agent) -> dict[str, Any]:
     if a.HasField("predict"):
         agent["predict"] = a.predict
     if a.HasField("track"):
-        agent["track"] = _track(a.track)
+        agent["track"] = _track_arrays(a.track)
     return agent
 
 
@@ -84,6 +90,82 @@ def _track(track: pb.Track) -> dict[str, list[float]]:
     optional column is one not measured (repeated fields have no presence)."""
     columns = {name: list(getattr(track, name)) for name in TRACK_COLUMNS}
     return {k: v for k, v in columns.items() if v or k in REQUIRED_COLUMNS}
+
+
+def _track_arrays(track: pb.Track) -> dict[str, Any]:
+    """A ``Track`` as :func:`_track` gives it, its columns as float64 arrays read straight
+    from its wire form (each a packed run of little-endian doubles: no float object per
+    value); as :func:`_track` where the wire holds anything else (unknown fields)."""
+    data = track.SerializeToString()
+    columns: dict[str, Any] = {}
+    pos = 0
+    while pos < len(data):
+        name = _TRACK_KEYS.get(data[pos])
+        if name is None or name in columns:
+            return _track(track)
+        length, pos = _read_varint(data, pos + 1)
+        columns[name] = np.frombuffer(data, "<f8", length // 8, pos)
+        pos += length
+    for name in REQUIRED_COLUMNS:
+        columns.setdefault(name, _NO_VALUES)
+    return columns
+
+
+# the key byte of each column of a Track on the wire (field number, length-delimited)
+_TRACK_KEYS = {
+    pb.Track.DESCRIPTOR.fields_by_name[name].number << 3 | 2: name for name in TRACK_COLUMNS
+}
+_NO_VALUES = np.zeros(0)
+
+
+def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
+    """The varint at ``pos`` and the position after it."""
+    value = shift = 0
+    while True:
+        byte = data[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+
+
+def _history(a: pb.Agent) -> np.ndarray | list[tuple]:
+    """An agent's history as an (n, 6) array read straight from its wire form where every
+    point carries all six fields (each point then is the same 56 bytes: its key, its length
+    and six keyed doubles); else as :func:`_rows`."""
+    n = len(a.history)
+    if not n:
+        return []
+    data = a.SerializeToString()
+    pos = 0
+    for key in _BEFORE_HISTORY:  # id and type (absent when empty), in field order
+        if pos < len(data) and data[pos] == key:
+            length, pos = _read_varint(data, pos + 1)
+            pos += length
+    size = n * len(_FULL_POINT)
+    if len(data) - pos < size:
+        return _rows(a.history)
+    records = np.frombuffer(data, np.uint8, size, pos).reshape(n, len(_FULL_POINT))
+    if not (records[:, _POINT_KEYS] == _FULL_POINT[_POINT_KEYS]).all():
+        return _rows(a.history)
+    return records[:, _POINT_VALUES].copy().view("<f8")
+
+
+def _full_point() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``Point`` with every field set, as an ``Agent.history`` element on the wire: its
+    bytes, and the positions of its keys and of its values' bytes."""
+    one = np.float64(1.0).tobytes()
+    point = pb.Point(t=1.0, x=1.0, y=1.0, heading=1.0, vx=1.0, vy=1.0).SerializeToString()
+    assert point == b"".join(bytes([(c + 1) << 3 | 1]) + one for c in range(6))  # fields 1-6
+    key = pb.Agent.DESCRIPTOR.fields_by_name["history"].number << 3 | 2
+    record = np.frombuffer(bytes([key, len(point)]) + point, np.uint8)
+    values = np.concatenate([2 + 9 * c + 1 + np.arange(8) for c in range(6)])
+    return record, np.setdiff1d(np.arange(len(record)), values), values
+
+
+_FULL_POINT, _POINT_KEYS, _POINT_VALUES = _full_point()
+_BEFORE_HISTORY = [pb.Agent.DESCRIPTOR.fields_by_name[f].number << 3 | 2 for f in ("id", "type")]
 
 
 def _rows(history: Sequence[pb.Point]) -> list[tuple]:
@@ -151,24 +233,56 @@ def _present(**fields: Any) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if v is not None}
 
 
-def _predictions(modes: AgentModes) -> list[pb.AgentPrediction]:
-    # packed x0, y0, x1, y1, … per mode, straight from the array (no per-point objects)
-    trajectories = modes.trajectories.reshape(*modes.trajectories.shape[:2], -1).tolist()
-    probabilities = modes.probabilities.tolist()
-    return [
-        pb.AgentPrediction(
-            agent_id=agent_id,
-            history_steps=steps,
-            modes=[
-                pb.Mode(probability=p, trajectory=t)
-                for p, t in zip(probabilities[k], trajectories[k], strict=True)
-            ],
-            **_present(assumed_type=assumed),
-        )
-        for k, (agent_id, steps, assumed) in enumerate(
-            zip(modes.agent_ids, modes.history_steps, modes.assumed_types, strict=True)
-        )
-    ]
+def _predictions(modes: AgentModes, field_number: int) -> bytes:
+    """The repeated ``AgentPrediction`` field ``field_number`` of the answer, encoded: every
+    ``Mode`` of every agent laid out in one array (probability, then the packed trajectory
+    x0, y0, x1, y1, ... as little-endian doubles, the protobuf wire format), each agent's
+    other fields encoded by protobuf. Parsed into the answer by ``MergeFromString`` (in C):
+    the same message as built mode by mode, without one Python object per mode."""
+    n, k = modes.probabilities.shape
+    if n == 0:
+        return b""
+    trajectories = np.ascontiguousarray(modes.trajectories, "<f8").reshape(n, k, -1)
+    points = trajectories.shape[2] * 8
+    # Mode: 1 probability (fixed64), 2 trajectory (packed, length-delimited)
+    head = bytes([_TAG_PROBABILITY])
+    middle = bytes([_TAG_TRAJECTORY]) + _varint(points)
+    body = len(head) + 8 + len(middle) + points
+    prefix = bytes([_TAG_MODES]) + _varint(body)  # AgentPrediction.modes = 3
+    layout = [len(prefix) + len(head), 8, len(middle), points]
+    block = np.empty((n, k, sum(layout)), np.uint8)
+    ends = np.cumsum(layout)
+    block[:, :, : ends[0]] = np.frombuffer(prefix + head, np.uint8)
+    block[:, :, ends[0] : ends[1]] = (
+        np.ascontiguousarray(modes.probabilities, "<f8").reshape(n, k, 1).view(np.uint8)
+    )
+    block[:, :, ends[1] : ends[2]] = np.frombuffer(middle, np.uint8)
+    block[:, :, ends[2] :] = trajectories.view(np.uint8)
+    tag = bytes([field_number << 3 | 2])
+    out = []
+    for i, (agent_id, steps, assumed) in enumerate(
+        zip(modes.agent_ids, modes.history_steps, modes.assumed_types, strict=True)
+    ):
+        agent = pb.AgentPrediction(
+            agent_id=agent_id, history_steps=steps, **_present(assumed_type=assumed)
+        ).SerializeToString()
+        encoded = agent + block[i].tobytes()
+        out += [tag, _varint(len(encoded)), encoded]
+    return b"".join(out)
+
+
+_TAG_PROBABILITY = 1 << 3 | 1  # Mode.probability = 1, fixed64
+_TAG_TRAJECTORY = 2 << 3 | 2  # Mode.trajectory = 2, packed
+_TAG_MODES = 3 << 3 | 2  # AgentPrediction.modes = 3, length-delimited
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
 
 
 def _skipped(skipped: list[Skipped]) -> list[pb.Skipped]:
@@ -176,26 +290,23 @@ def _skipped(skipped: list[Skipped]) -> list[pb.Skipped]:
 
 
 def predict_response(r: PredictResult) -> pb.PredictResponse:
-    return pb.PredictResponse(
+    response = pb.PredictResponse(
         model=r.model,
         model_version=r.model_version,
         time_step=r.time_step,
-        predictions=_predictions(r.predictions),
         skipped=_skipped(r.skipped),
         cache=r.cache,
         **_present(session_id=r.session_id, timestamp=r.timestamp),
     )
+    response.MergeFromString(_predictions(r.predictions, PREDICTIONS_FIELD))
+    return response
 
 
 def compare_response(r: CompareResult) -> pb.CompareResponse:
     return pb.CompareResponse(
         time_step=r.time_step,
         results={
-            name: pb.ModelPredictions(
-                model=m.model,
-                model_version=m.model_version,
-                predictions=_predictions(m.predictions),
-            )
+            name: _model_predictions(m.model, m.model_version, m.predictions)
             for name, m in r.results.items()
         },
         distances=[
@@ -210,6 +321,12 @@ def compare_response(r: CompareResult) -> pb.CompareResponse:
         cache=r.cache,
         **_present(session_id=r.session_id, timestamp=r.timestamp),
     )
+
+
+def _model_predictions(model: str, version: str, modes: AgentModes) -> pb.ModelPredictions:
+    message = pb.ModelPredictions(model=model, model_version=version)
+    message.MergeFromString(_predictions(modes, MODEL_PREDICTIONS_FIELD))
+    return message
 
 
 def models_response(r: ModelsResponse) -> pb.ListModelsResponse:

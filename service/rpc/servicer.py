@@ -21,7 +21,7 @@ from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.errors import NotFound, Overloaded, RequestError, ServiceError, TooLarge
 from service.ops.auth import Tenants
-from service.ops.metrics import Metrics
+from service.ops.metrics import Metrics, StageTimes
 from service.ops.settings import Settings
 from service.request.core import PredictionCore
 from service.request.results import PredictResult
@@ -114,8 +114,14 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
     @_rpc
     async def Predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
         self._check_size(request)
-        response = await self.core.predict(predict_request(request), self._tenant(context))
-        return predict_response(response)
+        stages = StageTimes("grpc")
+        parsed = predict_request(request)
+        stages.lap("parse")
+        response = await self.core.predict(parsed, self._tenant(context), stages)
+        answer = predict_response(response)
+        stages.lap("render")
+        stages.observe(self.metrics)
+        return answer
 
     @_rpc
     async def Compare(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
@@ -194,8 +200,11 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 received = time.perf_counter()
                 result = pb.StreamResult(sequence=frame.sequence)
                 try:
-                    response = await self._frame(frame, tenant, stream)
+                    stages = StageTimes("grpc_stream")
+                    response = await self._frame(frame, tenant, stream, stages)
                     result.response.CopyFrom(predict_response(response))
+                    stages.lap("render")
+                    stages.observe(self.metrics)
                     outcome = "ok"
                 except (RequestError, NotFound, TooLarge, Overloaded) as e:
                     # this frame is refused and the stream goes on (a full queue too: its
@@ -209,10 +218,12 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
             drained.cancel()
 
     async def _frame(
-        self, frame: pb.StreamFrame, tenant: str, stream: _StreamState
+        self, frame: pb.StreamFrame, tenant: str, stream: _StreamState, stages: StageTimes
     ) -> PredictResult:
         self._check_size(frame.request, "request")
+        stages.start()
         request = predict_request(frame.request, prefix="request.")
+        stages.lap("parse")
         if request.session_id is None:
             raise RequestError.at("request.session_id", "every frame of a stream names its session")
         if request.timestamp is None:
@@ -228,7 +239,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 f"{request.timestamp} is not after the previous frame's {stream.timestamp}",
             )
         try:
-            response = await self.core.predict(request, tenant)
+            response = await self.core.predict(request, tenant, stages)
         except (RequestError, NotFound) as e:  # paths inside the frame, as above
             raise with_prefix(e, "request.") from e
         stream.session_id, stream.timestamp = request.session_id, request.timestamp

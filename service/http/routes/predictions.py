@@ -9,6 +9,7 @@ from fastapi.responses import Response
 
 from service.http.deps import CoreDep, TenantDep
 from service.http.openapi import ERRORS, json_body
+from service.ops.metrics import StageTimes
 from service.request.parse import parse_json
 from service.schemas import CompareResponse, PredictResponse
 
@@ -23,10 +24,16 @@ router = APIRouter()
 )
 async def predict(request: Request, core: CoreDep, tenant: TenantDep) -> Response:
     """Multimodal trajectories for the agents with ``predict: true``."""
-    parsed = parse_json(await request.body())
-    result = await core.predict(parsed, tenant)
+    body = await request.body()
+    stages = StageTimes("http")
+    parsed = parse_json(body)
+    stages.lap("parse")
+    result = await core.predict(parsed, tenant, stages)
     request.state.model = result.model  # the model label of the request metrics
-    return Response(result.json(parsed.packed_trajectories), media_type="application/json")
+    content = result.json(parsed.packed_trajectories)
+    stages.lap("render")
+    stages.observe(core.metrics)
+    return Response(content, media_type="application/json")
 
 
 @router.post(

@@ -193,3 +193,37 @@ def test_an_idle_worker_dispatches_at_once_and_a_busy_one_coalesces() -> None:
         worker.shutdown()
 
     asyncio.run(main())
+
+
+def test_every_predict_request_is_timed_per_stage_on_both_transports(unbatched, av2_scene):
+    """``pop_stage_duration_seconds{stage,transport}``: one observation per stage and
+    answered request, HTTP and gRPC alike; time held behind a busy worker is "queue"."""
+    stages = ("parse", "validate", "cache", "scene", "queue", "model", "respond", "render")
+
+    def counts(transport: str) -> dict[str, float]:
+        return {
+            s: unbatched.metric("pop_stage_duration_seconds_count", stage=s, transport=transport)
+            for s in stages
+        }
+
+    def queued(transport: str) -> float:
+        return unbatched.metric(
+            "pop_stage_duration_seconds_sum", stage="queue", transport=transport
+        )
+
+    [body] = bodies(av2_scene, 1)
+    before = {t: counts(t) for t in ("http", "grpc")}
+    queue_before = queued("http")
+    with ThreadPoolExecutor(1) as pool:
+        with worker_held(unbatched):
+            answered = pool.submit(unbatched.predict, body)
+            wait_queued(unbatched, 1)
+            time.sleep(0.05)
+        answered.result(30)
+    with grpc.insecure_channel(unbatched.grpc_target) as channel:
+        pb_grpc.PredictionServiceStub(channel).Predict(request_message(body), timeout=30)
+    for transport in ("http", "grpc"):
+        after = counts(transport)
+        assert {s: after[s] - before[transport][s] for s in stages} == dict.fromkeys(stages, 1)
+    assert queued("http") - queue_before >= 0.05
+    assert unbatched.metric("pop_stage_duration_seconds_sum", stage="model", transport="grpc") > 0

@@ -1,0 +1,129 @@
+"""The gRPC conversions that read and write the wire form directly give what the message
+by message conversions give: histories with every field and tracks read as arrays, answers
+packed mode by mode from one array (service/rpc/convert.py)."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+from pop.v1 import prediction_pb2 as pb
+
+from service.errors import ServiceError
+from service.request.results import AgentModes, CompareResult, ModelResult, PredictResult
+from service.rpc import convert
+
+VALUES = [0.0, -0.0, 1.5, -3.25, 7.0, 123.456, 1e9, float("nan"), float("inf")]
+
+
+def _outcome(message: pb.PredictRequest) -> tuple:
+    try:
+        r = convert.predict_request(message)
+    except ServiceError as e:
+        return ("error", type(e).__name__, [(f.field, f.message) for f in e.errors])
+    agents = [(a.id, a.object_type, a.predict, a.packed, a.points.tobytes()) for a in r.agents]
+    return ("ok", agents, r.timestamp, r.session_id)
+
+
+def _by_messages(message: pb.PredictRequest, monkeypatch: pytest.MonkeyPatch) -> tuple:
+    """The outcome with histories as tuples and tracks as lists (the reference reader)."""
+    with monkeypatch.context() as m:
+        m.setattr(convert, "_history", lambda a: convert._rows(a.history))
+        m.setattr(convert, "_track_arrays", convert._track)
+        return _outcome(message)
+
+
+def _value(rng: random.Random, usual: float) -> float:
+    return rng.choice(VALUES) if rng.random() < 0.05 else usual
+
+
+def _message(rng: random.Random) -> pb.PredictRequest:
+    agents = []
+    for k in range(rng.randint(1, 4)):
+        n = rng.randint(0, 4)
+        if rng.random() < 0.5:
+            points = []
+            for j in range(n):
+                fields = {"t": _value(rng, 0.1 * j), "x": _value(rng, rng.uniform(-50, 50))}
+                fields["y"] = _value(rng, rng.uniform(-50, 50))
+                for name in ("heading", "vx", "vy"):
+                    if rng.random() < 0.9:
+                        fields[name] = _value(rng, rng.uniform(-3, 3))
+                points.append(pb.Point(**fields))
+            agent = pb.Agent(id=f"a{k}", type="vehicle", history=points)
+        else:
+            columns = {"t": [_value(rng, 0.1 * j) for j in range(n)]}
+            for name in ("x", "y", "heading", "vx", "vy"):
+                if name in "xy" or rng.random() < 0.7:
+                    columns[name] = [_value(rng, rng.uniform(-9, 9)) for _ in range(n)]
+                    if rng.random() < 0.05:
+                        columns[name].append(1.0)  # a column of another length
+            agent = pb.Agent(id=f"a{k}", type="vehicle", track=pb.Track(**columns))
+        if rng.random() < 0.05:
+            agent.id = ""
+        agents.append(agent)
+    return pb.PredictRequest(agents=agents)
+
+
+def test_histories_and_tracks_read_from_the_wire_parse_as_message_by_message(monkeypatch):
+    rng = random.Random(7)
+    outcomes = set()
+    for _ in range(1500):
+        message = _message(rng)
+        expected = _by_messages(message, monkeypatch)
+        assert _outcome(message) == expected, message
+        outcomes.add(expected[0])
+    assert outcomes == {"ok", "error"}
+
+
+def test_a_track_with_unknown_fields_is_read_message_by_message() -> None:
+    track = pb.Track(t=[0.0, 0.1], x=[1.0, 2.0], y=[3.0, 4.0])
+    track.MergeFromString(bytes([7 << 3 | 1]) + np.float64(5.0).tobytes())  # field 7
+    assert convert._track_arrays(track) == convert._track(track)
+
+
+def _modes(rng: np.random.Generator, n: int, k: int) -> AgentModes:
+    traj = rng.normal(0, 100, (n, k, 60, 2))
+    prob = rng.random((n, k))
+    if n and k:
+        traj[0, 0, 0, 0], prob[0, 0] = -0.0, 0.0
+    assumed = [None if i % 2 else "vehicle" for i in range(n)]
+    return AgentModes.of([f"a{i}" for i in range(n)], list(range(n)), assumed, traj, prob)
+
+
+def _mode_by_mode(modes: AgentModes) -> list[pb.AgentPrediction]:
+    n, k = modes.probabilities.shape
+    return [
+        pb.AgentPrediction(
+            agent_id=modes.agent_ids[i],
+            history_steps=modes.history_steps[i],
+            modes=[
+                pb.Mode(
+                    probability=modes.probabilities[i, m],
+                    trajectory=modes.trajectories[i, m].ravel().tolist(),
+                )
+                for m in range(k)
+            ],
+            **({} if modes.assumed_types[i] is None else {"assumed_type": modes.assumed_types[i]}),
+        )
+        for i in range(n)
+    ]
+
+
+@pytest.mark.parametrize("n, k", [(0, 0), (1, 1), (3, 6), (40, 3)])
+def test_answers_packed_from_one_array_are_the_mode_by_mode_messages(n: int, k: int) -> None:
+    modes = _modes(np.random.default_rng(n + k), n, k)
+    result = PredictResult("pop", "v1", "s", 1.0, 0.1, modes, [], "hit")
+    expected = pb.PredictResponse(
+        model="pop", model_version="v1", session_id="s", timestamp=1.0, time_step=0.1,
+        predictions=_mode_by_mode(modes), cache="hit",
+    )  # fmt: skip
+    got = convert.predict_response(result)
+    assert got == expected
+    assert got.SerializeToString(deterministic=True) == expected.SerializeToString(
+        deterministic=True
+    )
+    compare = CompareResult(None, 1.0, 0.1, {"pop": ModelResult("pop", "v1", modes)}, [], [], "off")
+    [(name, predictions)] = convert.compare_response(compare).results.items()
+    assert name == "pop" and list(predictions.predictions) == _mode_by_mode(modes)
