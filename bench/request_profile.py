@@ -5,7 +5,7 @@ before and after each block of requests) next to the client's end-to-end time.
     .venv/bin/python bench/request_profile.py [--agents 32 256] [--requests 30]
 
 One ``python -m service.cli`` subprocess on loopback (bench/servers.py), requests one at a
-time (so queue is ~0 and "model" is the request's own forward pass), the two transports
+time (so queue is ~0 and features, network, world are the request's own), the two transports
 interleaved. The scenes are bench/scenes.py's (every agent predicted, 50-step histories, 100
 lanes); packed means ``track`` columns and ``packed_trajectories`` on HTTP, ``Agent.track``
 on gRPC. "rest" is the client's mean minus the stages' sum: transport (uvicorn / grpc.aio,

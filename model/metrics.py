@@ -145,7 +145,10 @@ def top_k_modes(
     prob = np.clip(np.asarray(probabilities, np.float64), 0.0, None)
     order = _top_k_order(prob, k)
     prob = np.take_along_axis(prob, order, axis=-1)
-    traj = np.take_along_axis(traj, order[..., None, None], axis=-3)
+    # whole (T, 2) rows by fancy index: take_along_axis would broadcast the index to every value
+    rows = order.reshape(-1, order.shape[-1])
+    picked = traj.reshape(-1, *traj.shape[-3:])[np.arange(len(rows))[:, None], rows]
+    traj = picked.reshape(*order.shape, *traj.shape[-2:])
     total = prob.sum(axis=-1, keepdims=True)
     # all-zero probabilities carry no ranking information: treat the kept modes as equal
     uniform = np.full_like(prob, 1.0 / prob.shape[-1])

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import time
 import warnings
 from pathlib import Path
 
@@ -112,20 +113,37 @@ class NeuralPredictor:
     def version(self) -> str:
         return self.loaded.manifest["sha256"][:12]
 
-    def predict(self, scenes: list[Scene], agents: list[np.ndarray]) -> list[Prediction]:
+    def predict(
+        self,
+        scenes: list[Scene],
+        agents: list[np.ndarray],
+        timings: dict[str, float] | None = None,
+    ) -> list[Prediction]:
+        """Per scene the prediction of its ``agents`` rows. ``timings`` gets the seconds of
+        the three steps added under "features" (building and padding the inputs), "network"
+        (the forward pass) and "world" (back to the world frame, modes sorted)."""
         out: list[Prediction] = []
+        spent = timings if timings is not None else {}
         for start in range(0, len(scenes), self.batch_size):
             chunk = range(start, min(start + self.batch_size, len(scenes)))
-            out.extend(self._predict_batch([scenes[i] for i in chunk], [agents[i] for i in chunk]))
+            out.extend(
+                self._predict_batch([scenes[i] for i in chunk], [agents[i] for i in chunk], spent)
+            )
         return out
 
     @torch.inference_mode()
-    def _predict_batch(self, scenes: list[Scene], agents: list[np.ndarray]) -> list[Prediction]:
+    def _predict_batch(
+        self, scenes: list[Scene], agents: list[np.ndarray], spent: dict[str, float]
+    ) -> list[Prediction]:
+        started = time.perf_counter()
         feats = [
             build_features(s, np.asarray(a, np.int64), self.loaded.features, with_future=False)
             for s, a in zip(scenes, agents, strict=True)
         ]
-        loc, logits = self.forward(collate(feats))
+        batch = collate(feats)
+        built = time.perf_counter()
+        loc, logits = self.forward(batch)
+        ran = time.perf_counter()
         local_traj = loc.numpy()  # (B, A, K, 60, 2)
         prob = torch.softmax(logits, dim=-1).numpy()
         results = []
@@ -148,6 +166,10 @@ class NeuralPredictor:
                     probabilities=p[rows, order].astype(np.float32),
                 )
             )
+        done = time.perf_counter()
+        for step, seconds in (("features", built - started), ("network", ran - built),
+                              ("world", done - ran)):  # fmt: skip
+            spent[step] = spent.get(step, 0.0) + seconds
         return results
 
 

@@ -56,7 +56,9 @@ class Job(Generic[R]):
     queued_at: float = field(default_factory=time.perf_counter)
     future: asyncio.Future = field(init=False, repr=False)  # set when submitted
     queue_s: float = field(default=0.0, init=False)  # waited for the worker
-    compute_s: float = field(default=0.0, init=False)  # its batch's forward pass
+    # its batch's model work in seconds per step (the predictor's timings: features,
+    # network, world), the whole batch's for every job in it
+    compute_s: dict[str, float] = field(default_factory=dict, init=False)
 
 
 @dataclass
@@ -227,8 +229,11 @@ def _run_batch(jobs: Sequence[Job], metrics: Metrics) -> list[tuple[bool, Any]]:
     if inputs:
         model = jobs[0].model
         started = time.perf_counter()
+        steps: dict[str, float] = {}
         try:
-            out = jobs[0].predictor.predict([s for _, s, _ in inputs], [t for _, _, t in inputs])
+            out = jobs[0].predictor.predict(
+                [s for _, s, _ in inputs], [t for _, _, t in inputs], steps
+            )
         except Exception as e:
             for i, _, _ in inputs:
                 outcomes[i] = (False, e)
@@ -238,7 +243,7 @@ def _run_batch(jobs: Sequence[Job], metrics: Metrics) -> list[tuple[bool, Any]]:
         metrics.compute_time.labels(model).observe(seconds)
         metrics.batch_size.labels(model).observe(len(inputs))
         for i, _, _ in inputs:
-            jobs[i].compute_s = seconds
+            jobs[i].compute_s = steps
             metrics.inference.labels(model).observe(seconds)
     for i, job in enumerate(jobs):
         if outcomes[i] is not None:

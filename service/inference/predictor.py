@@ -20,7 +20,13 @@ class Predictor(Protocol):
         """The served checkpoint's identity (its hash prefix), shown with every answer."""
         ...
 
-    def predict(self, scenes: list[Scene], agents: list[np.ndarray]) -> list[Prediction]:
+    def predict(
+        self,
+        scenes: list[Scene],
+        agents: list[np.ndarray],
+        timings: dict[str, float] | None = None,
+    ) -> list[Prediction]:
         """Per scene the prediction of its ``agents`` rows, in scene order; blocking (the
-        service runs it in its one inference worker)."""
+        service runs it in its one inference worker). ``timings`` gets seconds added per
+        step of the model's work (for NeuralPredictor: features, network, world)."""
         ...

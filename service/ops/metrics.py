@@ -14,9 +14,12 @@ LATENCY_BUCKETS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0,
 QUEUE_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 STAGE_BUCKETS = (0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-# one predict request's stages, in order (StageTimes); "model" is the forward pass of the
-# request's batch (features, network, world frame: model.predictor.NeuralPredictor.predict)
-STAGES = ("parse", "validate", "cache", "scene", "queue", "model", "respond", "render")
+# one predict request's stages, in order (StageTimes); features, network and world are the
+# model's steps for the request's batch (model.predictor.NeuralPredictor.predict's timings)
+STAGES = (
+    "parse", "validate", "cache", "scene", "queue", "features", "network", "world", "respond",
+    "render",
+)  # fmt: skip
 ERROR_BUCKETS_M = (0.1, 0.25, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 50.0)
 
 

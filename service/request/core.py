@@ -120,7 +120,8 @@ class PredictionCore:
         job = self._predict_job(request, tenant, entry, tracks, cache, stages)
         response = await self.batcher.submit(job)
         stages.add("queue", job.queue_s)
-        stages.add("model", job.compute_s)
+        for step, seconds in job.compute_s.items():
+            stages.add(step, seconds)
         self.scorer.record_request(name, time.perf_counter() - started, tenant)
         stages.start()
         return response

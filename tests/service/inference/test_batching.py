@@ -20,7 +20,7 @@ from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.inference.batching import Job, MicroBatcher
-from service.ops.metrics import Metrics
+from service.ops.metrics import STAGES, Metrics
 from tests.helpers.messages import request_message
 from tests.helpers.processes import LiveServer, serve
 from tests.helpers.scenes import av2_agents, av2_map
@@ -170,7 +170,7 @@ def test_an_idle_worker_dispatches_at_once_and_a_busy_one_coalesces() -> None:
         def __init__(self) -> None:
             self.calls: list[int] = []
 
-        def predict(self, scenes, agents):
+        def predict(self, scenes, agents, timings=None):
             self.calls.append(len(scenes))
             time.sleep(0.05)
             return [f"p{s}" for s in scenes]
@@ -198,12 +198,11 @@ def test_an_idle_worker_dispatches_at_once_and_a_busy_one_coalesces() -> None:
 def test_every_predict_request_is_timed_per_stage_on_both_transports(unbatched, av2_scene):
     """``pop_stage_duration_seconds{stage,transport}``: one observation per stage and
     answered request, HTTP and gRPC alike; time held behind a busy worker is "queue"."""
-    stages = ("parse", "validate", "cache", "scene", "queue", "model", "respond", "render")
 
     def counts(transport: str) -> dict[str, float]:
         return {
             s: unbatched.metric("pop_stage_duration_seconds_count", stage=s, transport=transport)
-            for s in stages
+            for s in STAGES
         }
 
     def queued(transport: str) -> float:
@@ -224,6 +223,6 @@ def test_every_predict_request_is_timed_per_stage_on_both_transports(unbatched, 
         pb_grpc.PredictionServiceStub(channel).Predict(request_message(body), timeout=30)
     for transport in ("http", "grpc"):
         after = counts(transport)
-        assert {s: after[s] - before[transport][s] for s in stages} == dict.fromkeys(stages, 1)
+        assert {s: after[s] - before[transport][s] for s in STAGES} == dict.fromkeys(STAGES, 1)
     assert queued("http") - queue_before >= 0.05
-    assert unbatched.metric("pop_stage_duration_seconds_sum", stage="model", transport="grpc") > 0
+    assert unbatched.metric("pop_stage_duration_seconds_sum", stage="network", transport="grpc") > 0
