@@ -187,7 +187,7 @@ def report(results: dict) -> str:
     return "\n".join(out)
 
 
-def plot(results: dict, path: Path) -> None:
+def plot(results: dict, path: Path, before: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -197,6 +197,12 @@ def plot(results: dict, path: Path) -> None:
     for name in results["paths"]:
         p50 = [r["p50"] for r in results["paths"][name]]
         ax.plot(results["agents"], p50, marker="o", label=name)
+    if before is not None:
+        for name, style in (("bare model", ":"), ("HTTP points", "--")):
+            if name in before["paths"]:
+                p50 = [r["p50"] for r in before["paths"][name]]
+                ax.plot(before["agents"], p50, color="grey", ls=style, marker=".",
+                        label=f"{name}, before")  # fmt: skip
     ax.axhline(100, color="grey", ls=":", lw=1)
     ax.text(results["agents"][0], 104, "10 Hz frame", color="grey", fontsize=8)
     ax.set_xscale("log", base=2)
@@ -220,14 +226,22 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=Path("docs/performance/scale.json"))
     parser.add_argument("--forms", nargs="+", choices=["points", "packed"],
                         default=["points", "packed"])  # fmt: skip
+    parser.add_argument("--before", type=Path, help="an earlier run's JSON, drawn in grey")
+    parser.add_argument(
+        "--report-only", action="store_true", help="table and plot of the --json run, no measuring"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    results = run(args.agents, args.budget_s, args.forms)
+    if args.report_only:
+        results = json.loads(args.json.read_text())
+    else:
+        results = run(args.agents, args.budget_s, args.forms)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=1))
     text = report(results)
     print("\n" + text)
-    plot(results, args.plot)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(results, indent=1))
+    before = json.loads(args.before.read_text()) if args.before else None
+    plot(results, args.plot, before)
     print(f"\nplot: {args.plot}, figures: {args.json}")
 
 
