@@ -1,5 +1,5 @@
 """The model's commands of ``pop``: ``pop data build|stats|compare|fit-noise|show``,
-``pop train STAGE``, ``pop curves``, ``pop ablation``, ``pop eval``.
+``pop train STAGE``, ``pop curves``, ``pop ablation``, ``pop export``, ``pop eval``.
 
 :func:`add_commands` adds them to a parser's subcommands; the ``pop`` command itself
 (``pop_cli``) adds them next to the service's ``pop serve``. ``python -m model.cli ...``
@@ -207,6 +207,14 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ablation.add_argument("--output", type=Path, default=Path("docs/ablation.md"))
     ablation.set_defaults(handler=_ablation)
 
+    export = commands.add_parser(
+        "export", help="a served model as a file for other runtimes, with a manifest"
+    )
+    export.add_argument("model", help="a shipped model name (hivt, pop, pop-ssl) or a .pt path")
+    export.add_argument("--format", default="torchscript", help="torchscript")
+    export.add_argument("--out", type=Path, default=Path("exported"), help="output folder")
+    export.set_defaults(handler=_export)
+
     ev = commands.add_parser("eval", help="accuracy against observation length, docs/results.md")
     ev.add_argument(
         "--checkpoints",
@@ -344,6 +352,18 @@ def _ablation(args: argparse.Namespace) -> int:
     )  # fmt: skip
     write_ablation(sections, args.output, " ".join(["pop", *sys.argv[1:]]))
     print(args.output.read_text())
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from model.export import ExportError, export_model
+
+    try:
+        path = export_model(args.model, args.out, args.format)
+    except ExportError as e:
+        print(f"pop export: {e}", file=sys.stderr)
+        return 2
+    print(f"{path} and its manifest {path.with_suffix('.json')}")
     return 0
 
 

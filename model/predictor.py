@@ -83,7 +83,9 @@ class NeuralPredictor:
         threads: int | None = None,
         batch_size: int = 32,
         jit: bool = True,
+        network: torch.jit.ScriptModule | None = None,
     ):
+        """``network``: a saved trace to run (model.export) instead of tracing one."""
         self.loaded = loaded
         self.name = loaded.name
         self.network = loaded.network.eval()
@@ -91,7 +93,9 @@ class NeuralPredictor:
         if threads is not None:
             torch.set_num_threads(threads)
         tune_allocator()
-        self.traced = trace_network(self.network) if jit else None
+        self.traced = (
+            network if network is not None else trace_network(self.network) if jit else None
+        )
 
     @classmethod
     def from_checkpoint(
