@@ -23,7 +23,13 @@ FORMAT_VERSION = 1
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used; the message names the file and the reason."""
+    """A checkpoint that cannot be used. The message names the file and the reason, and
+    the library's own words where there are some (``detail``); ``reason`` alone is what may
+    be shown to a client (with the file's name, not its directory)."""
+
+    def __init__(self, path: Path, reason: str, detail: str = "") -> None:
+        self.path, self.reason, self.detail = Path(path), reason, detail
+        super().__init__(f"{path}: {reason}" + (f" ({detail})" if detail else ""))
 
 
 @dataclass
@@ -84,33 +90,34 @@ def save_checkpoint(
 def load_checkpoint(path: Path) -> LoadedModel:
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
+        raise CheckpointError(path, "checkpoint file not found")
     mpath = manifest_path(path)
     if not mpath.is_file():
-        raise CheckpointError(f"{path}: manifest {mpath.name} not found beside it")
+        raise CheckpointError(path, f"manifest {mpath.name} not found beside it")
     try:
         manifest = json.loads(mpath.read_text())
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{mpath}: manifest is not valid JSON ({e})") from e
+        raise CheckpointError(mpath, "manifest is not valid JSON", str(e)) from e
     actual = sha256_of(path)
     if actual != manifest.get("sha256"):
         raise CheckpointError(
-            f"{path}: sha256 {actual[:12]}… does not match the manifest's "
-            f"{str(manifest.get('sha256'))[:12]}… (corrupted or modified file)"
+            path,
+            f"sha256 {actual[:12]}… does not match the manifest's "
+            f"{str(manifest.get('sha256'))[:12]}… (corrupted or modified file)",
         )
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for damaged archives
-        raise CheckpointError(f"{path}: cannot be read as a checkpoint ({e})") from e
+        raise CheckpointError(path, "cannot be read as a checkpoint", str(e)) from e
     if payload.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
-            f"{path}: format version {payload.get('format_version')}, expected {FORMAT_VERSION}"
+            path, f"format version {payload.get('format_version')}, expected {FORMAT_VERSION}"
         )
     network = TrajectoryNetwork(NetworkConfig.from_dict(payload["network_config"]))
     try:
         network.load_state_dict(payload["weights"], strict=True)
     except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not fit the network config ({e})") from e
+        raise CheckpointError(path, "weights do not fit the network config", str(e)) from e
     network.eval()
     return LoadedModel(
         name=str(payload["name"]),

@@ -631,8 +631,8 @@ def _train(
             "steps": total_steps,
             "seconds": round(elapsed, 1),
             "scenes_per_second": round(total_steps * global_batch / max(elapsed, 1e-9), 2),
-            "teacher": str(teacher_path) if teacher_path else None,
-            "init": str(init_path) if init_path else None,
+            "teacher": teacher_path.name if teacher_path else None,  # a file name: no paths
+            "init": init_path.name if init_path else None,
         },
         "metrics": {
             "val": last_val,

@@ -256,8 +256,8 @@ class ModelInfo(BaseModel):
     name: str
     ready: bool
     version: str | None
-    path: str
-    error: str | None
+    path: str = Field(description="the checkpoint's file name (no directory)")
+    error: str | None = Field(description="why the model is not served, in the service's words")
     modes: int | None
     warmup_ms: float | None
     manifest_metrics: dict

@@ -1,8 +1,9 @@
 """The served models, loaded through the model's door (``NeuralPredictor``) and warmed up.
 
 Readiness means every model loaded and ran one warm-up prediction; a checkpoint that
-cannot be used keeps the service unready, with the file and the reason in ``/readyz`` and
-``/v1/models`` (the other model is still served).
+cannot be used keeps the service unready, with the file's name and the reason in
+``/readyz`` and ``/v1/models`` (the other model is still served). Answers name files, never
+the directories of the serving machine, nor a library's error text: those go to the log.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import gc
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -27,7 +29,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class ModelEntry:
     name: str
-    path: str
+    path: str  # where the checkpoint is read from: for the log only (answers show ``file``)
     predictor: Predictor | None = None
     error: str | None = None
     modes: int | None = None
@@ -37,6 +39,11 @@ class ModelEntry:
     @property
     def ready(self) -> bool:
         return self.predictor is not None and self.modes is not None
+
+    @property
+    def file(self) -> str:
+        """The checkpoint's file name, as answers show it."""
+        return Path(self.path).name
 
     @property
     def version(self) -> str | None:
@@ -75,11 +82,14 @@ class ModelRegistry:
                     (time.perf_counter() - started) * 1000,
                 )
             except CheckpointError as e:
-                entry.error = str(e)  # names the file and the reason already
-            except Exception as e:  # a checkpoint that loads but cannot run is as unusable
-                entry.error = f"{entry.path}: {type(e).__name__}: {e}"
-            if entry.error:
-                log.error("model %s not served: %s", entry.name, entry.error)
+                entry.error = f"checkpoint {e.path.name}: {e.reason}"
+                log.error("model %s not served: %s", entry.name, e)
+            except Exception:  # a checkpoint that loads but cannot run is as unusable
+                entry.error = (
+                    f"checkpoint {entry.file} loads but fails its warm-up prediction "
+                    "(the server's log has the error)"
+                )
+                log.exception("model %s not served: %s fails its warm-up", entry.name, entry.path)
         # everything alive now (models, modules, the app) lives as long as the process: moved
         # out of the collector's sight, a full collection no longer walks its ~200,000 objects
         # (docs/performance.md: 100-165 ms pauses every ~10 requests were the service's p99)

@@ -141,7 +141,7 @@ class PredictionCore:
                     name=e.name,
                     ready=e.ready,
                     version=e.version,
-                    path=e.path,
+                    path=e.file,
                     error=e.error,
                     modes=e.modes,
                     warmup_ms=e.warmup_ms,

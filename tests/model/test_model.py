@@ -346,8 +346,9 @@ def test_three_stage_training_resume_and_checkpoints(data_dir: Path, tmp_path: P
         )  # fmt: skip
         assert (run / "metrics.jsonl").read_text().splitlines() == lines
         assert again["sha256"] == manifest["sha256"]
-    # stage 3 started from stage 2's weights, not from scratch
-    assert load_checkpoint(paths["pop"]).manifest["training"]["init"] == str(paths["pop-ssl"])
+    # stage 3 started from stage 2's weights, not from scratch (named, not located)
+    training = load_checkpoint(paths["pop"]).manifest["training"]
+    assert training["init"] == paths["pop-ssl"].name and training["teacher"] == "hivt.pt"
 
 
 def test_checkpoint_round_trip_and_tamper_detection(tmp_path: Path, scenes) -> None:

@@ -27,6 +27,16 @@ def test_manifest_describes_the_file(name: str) -> None:
     assert path.stat().st_size < 10 * 2**20  # a few MB
     for view in ("complete", "random"):
         assert manifest["metrics"]["val"][view]["minFDE6"] > 0
+    # files are named, never located: no directory of the machine that trained them
+    assert not [v for v in _strings(manifest) if v.startswith(("/", "~")) or ":\\" in v]
+
+
+def _strings(value: object) -> list[str]:
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in _strings(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in _strings(v)]
+    return [value] if isinstance(value, str) else []
 
 
 @pytest.mark.parametrize("name", ["hivt", "pop"])

@@ -542,11 +542,16 @@ def test_an_unusable_checkpoint_keeps_the_service_unready_and_says_why(checkpoin
         ready = server.http.get("/readyz")
         assert ready.status_code == 503 and ready.json()["status"] == "failed"
         error = ready.json()["models"]["pop"]["error"]
-        assert str(tmp_path / "pop.pt") in error and "sha256" in error
+        # the file by its name and the reason in the service's words: no directory
+        assert error.startswith("checkpoint pop.pt: sha256") and str(tmp_path) not in error
         assert ready.json()["models"]["hivt"]["ready"]
+        listed = {m["name"]: m for m in server.http.get("/v1/models").json()["models"]}
+        assert listed["pop"]["path"] == "pop.pt" and listed["pop"]["error"] == error
+        assert listed["hivt"]["path"] == "hivt.pt"
         refused = server.http.post(
             "/v1/predict", json={"model": "pop", "agents": [_agent("a", [P])]}
         )
         assert refused.status_code == 503 and "sha256" in refused.json()["message"]
+        assert str(tmp_path) not in refused.text
         served = server.predict({"model": "hivt", "agents": [_agent("a", [P])]})
         assert served["model"] == "hivt"

@@ -6,6 +6,7 @@ deadlines and cancellation, health, reflection, limits, and a SIGTERM drain of a
 from __future__ import annotations
 
 import filecmp
+import json
 import shutil
 import signal
 import sys
@@ -615,7 +616,7 @@ def test_health_says_not_serving_until_the_models_are_ready(checkpoint_dir) -> N
 
 
 def test_an_unusable_checkpoint_keeps_grpc_not_serving(checkpoint_dir, tmp_path) -> None:
-    from model.checkpoint import shipped_checkpoint
+    from model.checkpoint import sha256_of, shipped_checkpoint
     from service.assembly import assemble
     from service.ops.settings import Settings
 
@@ -623,10 +624,20 @@ def test_an_unusable_checkpoint_keeps_grpc_not_serving(checkpoint_dir, tmp_path)
         for suffix in (".pt", ".json"):
             shutil.copy(shipped_checkpoint(name).with_suffix(suffix), tmp_path)
     (tmp_path / "pop.pt").write_bytes(b"not a checkpoint")
+    # its manifest vouches for it, so that torch itself has to fail reading it
+    manifest = json.loads((tmp_path / "pop.json").read_text())
+    manifest["sha256"] = sha256_of(tmp_path / "pop.pt")
+    (tmp_path / "pop.json").write_text(json.dumps(manifest))
     with LiveServer(assemble(Settings(checkpoint_dir=tmp_path)), wait_ready=False) as server:
         assert wait_until(lambda: server.http.get("/readyz").json()["status"] == "failed", 30)
         time.sleep(0.2)
         assert health(server.grpc_target) == NOT_SERVING
+        with grpc.insecure_channel(server.grpc_target) as channel:
+            listed = pb_grpc.PredictionServiceStub(channel).ListModels(pb.ListModelsRequest())
+        models = {m.name: m for m in listed.models}
+        # the file's name and the reason in the service's words, not torch's error text
+        assert models["pop"].path == "pop.pt" and models["hivt"].path == "hivt.pt"
+        assert models["pop"].error == "checkpoint pop.pt: cannot be read as a checkpoint"
 
 
 def test_sigterm_ends_open_streams_cleanly_and_the_process_exits(av2_scene, tmp_path) -> None:
