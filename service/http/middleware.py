@@ -115,6 +115,7 @@ class RequestMetrics:
             route = scope.get("route")
             labels = (
                 getattr(route, "path", "unmatched"),
+                scope.get("method", ""),
                 scope.get("state", {}).get("model", "none"),
                 str(status),
             )

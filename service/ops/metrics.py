@@ -8,7 +8,16 @@ from __future__ import annotations
 
 import time
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    GCCollector,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+)
 
 LATENCY_BUCKETS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 QUEUE_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
@@ -27,13 +36,18 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
+        # the process's own: CPU seconds, resident and virtual memory, open files, start time
+        # (process_*), the interpreter (python_info) and the collector's passes (python_gc_*)
+        ProcessCollector(registry=r)
+        PlatformCollector(registry=r)
+        GCCollector(registry=r)
         self.requests = Counter(
-            "pop_requests", "HTTP requests", ["route", "model", "status"], registry=r
+            "pop_requests", "HTTP requests", ["route", "method", "model", "status"], registry=r
         )
         self.latency = Histogram(
             "pop_request_duration_seconds",
             "HTTP request latency",
-            ["route", "model", "status"],
+            ["route", "method", "model", "status"],
             buckets=LATENCY_BUCKETS,
             registry=r,
         )
@@ -61,8 +75,8 @@ class Metrics:
         )
         self.stage_time = Histogram(
             "pop_stage_duration_seconds",
-            "one predict request's time per stage (parse, validate, cache, scene, queue, model, "
-            "respond, render) and transport (http, grpc, grpc_stream)",
+            "one predict request's time per stage (parse, validate, cache, scene, queue, "
+            "features, network, world, respond, render) and transport (http, grpc, grpc_stream)",
             ["stage", "transport"],
             buckets=STAGE_BUCKETS,
             registry=r,

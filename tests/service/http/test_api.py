@@ -496,8 +496,14 @@ def test_models_health_metrics_and_docs(memory, registry) -> None:
     }
     memory.predict({"model": "hivt", "agents": [_agent("a", [P])]})
     assert memory.metric("pop_requests_total", route="/v1/predict", model="hivt", status="200") >= 1
+    assert memory.metric("pop_requests_total", route="/v1/predict", method="POST") >= 1
+    assert memory.metric("pop_requests_total", route="/readyz", method="GET") >= 1
     assert memory.metric("pop_request_duration_seconds_count", route="/v1/predict") >= 1
     assert memory.metric("pop_model_ready", model="pop") == 1.0
+    # the process's own metrics, for the operator's dashboards
+    assert memory.metric("process_resident_memory_bytes") > 0
+    assert memory.metric("process_cpu_seconds_total") > 0
+    assert memory.metric("python_gc_collections_total", generation="0") >= 0
     spec = memory.http.get("/openapi.json").json()
     assert {"/v1/predict", "/v1/compare", "/v1/maps/{map_id}", "/v1/ab/report"} <= set(
         spec["paths"]
