@@ -48,6 +48,7 @@ def serve_main(args: argparse.Namespace) -> int:
     import logging
 
     from service.assembly import assemble
+    from service.ops.request_ids import RequestIdFilter
     from service.ops.settings import Settings, SettingsError
     from service.process import Server
 
@@ -65,8 +66,13 @@ def serve_main(args: argparse.Namespace) -> int:
     except SettingsError as e:
         print(f"pop serve: {e}", file=sys.stderr)
         return 2
-    # uvicorn configures its own loggers only; this shows the service's (models loaded, ...)
-    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s:     %(message)s")
+    # uvicorn configures its own loggers only; this shows the service's (models loaded, ...),
+    # each line with the id of the request it was written for ("-" outside one)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(levelname)s:     [%(request_id)s] %(message)s"
+    )
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(RequestIdFilter())
     server = Server(
         service,
         host=settings.host,

@@ -11,9 +11,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import ServiceError
 from service.http.errors import BodyTooLarge, send_error
+from service.ops import request_ids
 from service.ops.auth import Tenants
 from service.ops.limits import TenantLimits
 from service.ops.metrics import Metrics
+from service.ops.request_ids import request_id
+
+REQUEST_ID_HEADER = request_ids.HEADER.encode()
 
 # paths that need neither a key nor a tenant, and take nothing of a tenant's limits
 OPEN_PATHS = frozenset(
@@ -90,7 +94,9 @@ class BodyLimit:
 
 
 class RequestMetrics:
-    """Counts and times every request by route template, model and status."""
+    """Counts and times every request by route template, method, model and status, and gives
+    it its request id (:mod:`service.ops.request_ids`): in the logs while it runs and in the
+    answer's ``x-request-id`` header, errors included."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
@@ -102,11 +108,16 @@ class RequestMetrics:
             return
         started = time.perf_counter()
         status = 500
+        given = next((v for k, v in scope["headers"] if k == REQUEST_ID_HEADER), None)
+        rid = request_id(given.decode("latin-1") if given is not None else None)
+        request_ids.current.set(rid)
 
         async def recorded(message: Message) -> None:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
+                headers = [(k, v) for k, v in message.get("headers", []) if k != REQUEST_ID_HEADER]
+                message = {**message, "headers": [*headers, (REQUEST_ID_HEADER, rid.encode())]}
             await send(message)
 
         try:

@@ -561,3 +561,28 @@ def test_an_unusable_checkpoint_keeps_the_service_unready_and_says_why(checkpoin
         assert str(tmp_path) not in refused.text
         served = server.predict({"model": "hivt", "agents": [_agent("a", [P])]})
         assert served["model"] == "hivt"
+
+
+def test_every_answer_carries_a_request_id_and_logs_name_it(memory) -> None:
+    """x-request-id: the client's own when usable, a fresh one otherwise, on errors too."""
+    import logging
+
+    from service.ops import request_ids
+
+    fresh = memory.http.get("/readyz").headers["x-request-id"]
+    assert len(fresh) == 32 and fresh != memory.http.get("/readyz").headers["x-request-id"]
+    kept = memory.http.post(
+        "/v1/predict", json={"agents": []}, headers={"x-request-id": "car-17:42"}
+    )
+    assert kept.status_code == 422 and kept.headers["x-request-id"] == "car-17:42"
+    replaced = memory.http.get("/livez", headers={"x-request-id": "bad id\twith spaces"})
+    assert replaced.headers["x-request-id"] != "bad id\twith spaces"
+    assert len(replaced.headers.get_list("x-request-id")) == 1
+    record = logging.LogRecord("pop", logging.INFO, __file__, 1, "loaded", None, None)
+    token = request_ids.current.set("car-17:42")
+    try:
+        assert request_ids.RequestIdFilter().filter(record) and record.request_id == "car-17:42"
+    finally:
+        request_ids.current.reset(token)
+    request_ids.RequestIdFilter().filter(record)
+    assert record.request_id == "-"
