@@ -16,8 +16,8 @@ from starlette.types import Scope
 
 from service.assembly import Service
 from service.http.errors import add_error_handlers
-from service.http.middleware import BodyLimit, RequestMetrics, TenantGate
-from service.http.openapi import publish_bodies
+from service.http.middleware import BodyLimit, RequestMetrics, TenantGate, is_open_path
+from service.http.openapi import publish_bodies, publish_security
 from service.http.routes import maps, models, predictions, probes
 from service.ops.settings import Settings
 from service.schemas import MapIn, PredictRequest
@@ -42,6 +42,7 @@ def create_app(service: Service) -> FastAPI:
         app.include_router(routes.router)
     mount_ui(app)  # the A/B viewer: GET /ui and its small API (service/ui)
     publish_bodies(app, [PredictRequest, MapIn])
+    publish_security(app, service.tenants.keys_required, is_open_path)
     return app
 
 

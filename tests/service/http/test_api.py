@@ -505,6 +505,9 @@ def test_models_health_metrics_and_docs(memory, registry) -> None:
     assert memory.metric("process_cpu_seconds_total") > 0
     assert memory.metric("python_gc_collections_total", generation="0") >= 0
     spec = memory.http.get("/openapi.json").json()
+    # no keys configured: the schemes are declared, no operation requires one
+    assert set(spec["components"]["securitySchemes"]) == {"bearer", "apiKey"}
+    assert spec["paths"]["/v1/predict"]["post"]["security"] == []
     assert {"/v1/predict", "/v1/compare", "/v1/maps/{map_id}", "/v1/ab/report"} <= set(
         spec["paths"]
     )

@@ -131,6 +131,18 @@ def test_a_missing_or_wrong_key_is_a_401_and_runs_nothing(keyed) -> None:
     assert keyed.predict(body, headers={"X-API-Key": "key-b2"})["predictions"]
 
 
+def test_the_openapi_document_says_which_routes_need_a_key_and_how_to_send_it(keyed) -> None:
+    spec = keyed.http.get("/openapi.json").json()  # an open path itself
+    schemes = spec["components"]["securitySchemes"]
+    assert schemes["bearer"] == {**schemes["bearer"], "type": "http", "scheme": "bearer"}
+    assert schemes["apiKey"] == {"type": "apiKey", "in": "header", "name": "x-api-key"}
+    either = [{"bearer": []}, {"apiKey": []}]
+    assert spec["paths"]["/v1/predict"]["post"]["security"] == either
+    assert spec["paths"]["/v1/maps/{map_id}"]["put"]["security"] == either
+    assert spec["paths"]["/readyz"]["get"]["security"] == []  # open: no key
+    assert spec["paths"]["/metrics"]["get"]["security"] == []
+
+
 def test_the_key_decides_the_tenant_whatever_the_header_says(keyed) -> None:
     http, a, b = keyed.http, bearer("key-a"), {"X-API-Key": "key-b"}
     mid = f"m-{uuid.uuid4().hex[:6]}"
