@@ -6,12 +6,17 @@ same typed requests and results as the HTTP client (:mod:`clients.sdk.types`).
 opens a :class:`StreamSession`, one ``StreamPredict`` stream that is one session: send the
 agents seen in each frame, get that frame's predictions from the accumulated tracks.
 Calls are retried with backoff on UNAVAILABLE only (models loading, a replica restarting,
-no connection yet): the service refuses those before touching anything.
+no connection yet): the service refuses those before touching anything. Unary calls are
+retried by gRPC itself, under the retry policy of the channel's service config
+(:func:`service_config`); a stream is reopened by :class:`StreamSession`. The channel pings
+the server every 30 s (keepalive), and the server's INVALID_ARGUMENT carries every offending
+field as a ``google.rpc.BadRequest`` (the rich status of the gRPC error model).
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import queue
 import threading
 import time
@@ -21,7 +26,10 @@ from typing import Any, TypeVar
 
 import grpc
 from google.protobuf import json_format
+from google.protobuf.message import DecodeError
+from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_status import rpc_status
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
@@ -58,6 +66,16 @@ DEFAULT_TARGET = "127.0.0.1:50051"
 ERROR_FIELD_KEY = "pop-error-field"  # trailing metadata the service sets on an error
 ERROR_CODE_KEY = "pop-error-code"
 MAX_MESSAGE_BYTES = 64 << 20  # a registered city map is the largest message
+SERVICE = pb.DESCRIPTOR.services_by_name["PredictionService"]
+# keepalive: ping a connection silent for this long, give it up without an answer in this
+# long (the service accepts pings every 10 s or slower, idle connections included)
+KEEPALIVE_TIME_MS = 30_000
+KEEPALIVE_TIMEOUT_MS = 10_000
+# the first reconnection after a failed connection waits this long, later ones longer (gRPC's
+# x1.6 backoff), never longer than the retry policy's max_backoff: a retried call then finds
+# the new connection of a server that came back, not a channel still waiting to reconnect
+INITIAL_RECONNECT_BACKOFF_MS = 100
+GRPC_MAX_ATTEMPTS = 5  # gRPC caps a retry policy's maxAttempts at 5
 _CLOSE = object()  # ends the outgoing side of a stream
 
 
@@ -223,9 +241,34 @@ def ab_report(r: pb.ABReport) -> ABReport:
     )
 
 
+def field_violations(error: grpc.RpcError) -> list[ErrorDetail] | None:
+    """Every ``FieldViolation`` of the ``google.rpc.BadRequest`` details in the call's rich
+    status (trailer ``grpc-status-details-bin``), in order; None when it carries none."""
+    if not isinstance(error, grpc.Call):
+        return None
+    try:
+        status = rpc_status.from_call(error)
+    except (ValueError, DecodeError):  # contradicts the call's status, or is no Status
+        return None
+    if status is None:
+        return None
+    violations: list[ErrorDetail] = []
+    found = False
+    for detail in status.details:
+        if detail.Is(error_details_pb2.BadRequest.DESCRIPTOR):
+            bad_request = error_details_pb2.BadRequest()
+            detail.Unpack(bad_request)
+            found = True
+            violations += [
+                ErrorDetail(v.field, v.description) for v in bad_request.field_violations
+            ]
+    return violations if found else None
+
+
 def rpc_error(error: grpc.RpcError) -> ServiceError:
     """A failed call as the SDK's error: the status code picks the class; the service's
-    trailing metadata names the field."""
+    trailing metadata names the field, and its rich status (INVALID_ARGUMENT) every field:
+    ``details``, as the HTTP client's error has them."""
     code = error.code() if isinstance(error, grpc.Call) else grpc.StatusCode.UNKNOWN
     message = (error.details() if isinstance(error, grpc.Call) else None) or str(error)
     trailing = dict(error.trailing_metadata() or ()) if isinstance(error, grpc.Call) else {}
@@ -233,13 +276,66 @@ def rpc_error(error: grpc.RpcError) -> ServiceError:
     cls = error_class(code.name)
     if code == grpc.StatusCode.UNAVAILABLE and not trailing.get(ERROR_CODE_KEY):
         cls = TransportError if "connect" in message.lower() else cls
+    details = field_violations(error)
+    if details is None:  # a server without rich status: the one field it names
+        details = [ErrorDetail(field, message)] if field else []
     return cls(
         message,
         status=code.name,
         code=str(trailing.get(ERROR_CODE_KEY, "")),
-        field=field,
-        details=[ErrorDetail(field, message)] if field else [],
+        field=field or (details[0].field if details else ""),
+        details=details,
     )
+
+
+def _duration(seconds: float) -> str:
+    """Seconds as a service config duration (``"0.2s"``; gRPC wants more than 0)."""
+    return f"{max(seconds, 0.001):.9f}".rstrip("0").rstrip(".") + "s"
+
+
+def service_config(retry: RetryPolicy) -> str:
+    """The channel's service config (JSON): the unary methods of ``PredictionService``
+    are retried on UNAVAILABLE only, ``retry.retries`` times (at most 4: gRPC's cap of 5
+    attempts), the n-th retry after a random wait of up to
+    ``min(max_backoff, backoff * 2**n)``; the streaming method has no retry policy
+    (:class:`StreamSession` reopens its stream itself). The call's deadline (the client's
+    ``timeout``) covers every attempt."""
+    unary = [
+        {"service": SERVICE.full_name, "method": m.name}
+        for m in SERVICE.methods
+        if not (m.client_streaming or m.server_streaming)
+    ]
+    method: dict[str, Any] = {"name": unary}
+    if retry.retries > 0:
+        method["retryPolicy"] = {
+            "maxAttempts": min(retry.retries + 1, GRPC_MAX_ATTEMPTS),
+            "initialBackoff": _duration(retry.backoff),
+            "maxBackoff": _duration(max(retry.max_backoff, retry.backoff)),
+            "backoffMultiplier": 2,
+            "retryableStatusCodes": ["UNAVAILABLE"],
+        }
+    return json.dumps({"methodConfig": [method]})
+
+
+def channel_options(retry: RetryPolicy) -> list[tuple[str, Any]]:
+    """The client channel's arguments: message sizes, keepalive, reconnection, retries."""
+    max_reconnect_ms = max(INITIAL_RECONNECT_BACKOFF_MS, round(retry.max_backoff * 1000))
+    return [
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.keepalive_time_ms", KEEPALIVE_TIME_MS),
+        ("grpc.keepalive_timeout_ms", KEEPALIVE_TIMEOUT_MS),
+        # keep pinging an idle connection (a NAT or a proxy may drop it silently otherwise)
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.max_pings_without_data", 0),
+        ("grpc.initial_reconnect_backoff_ms", INITIAL_RECONNECT_BACKOFF_MS),
+        ("grpc.max_reconnect_backoff_ms", max_reconnect_ms),
+        ("grpc.enable_retries", 1),
+        ("grpc.service_config", service_config(retry)),
+        # a call whose request is larger than this is not retried (gRPC keeps the request to
+        # send again; 256 KiB by default): every request the client may send can be retried
+        ("grpc.per_rpc_retry_buffer_size", MAX_MESSAGE_BYTES),
+    ]
 
 
 def frame_error(error: pb.FrameError) -> ServiceError:
@@ -279,13 +375,7 @@ class GrpcPredictionClient:
         self.timeout = timeout
         self.retry = retry or RetryPolicy()
         self.metadata = tuple(metadata)
-        self.channel = grpc.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ],
-        )
+        self.channel = grpc.insecure_channel(target, options=channel_options(self.retry))
         self.stub = pb_grpc.PredictionServiceStub(self.channel)
         self._health = health_pb2_grpc.HealthStub(self.channel)
 
@@ -299,19 +389,15 @@ class GrpcPredictionClient:
         self.channel.close()
 
     def _call(self, method: Any, message: Any, from_agents: bool = False) -> Any:
-        """``from_agents``: ``message`` holds agents from :func:`request_message`, so that
-        errors name their values as the caller wrote them (:func:`as_sent`)."""
-        attempt = 0
-        while True:
-            try:
-                return method(message, timeout=self.timeout, metadata=self.metadata)
-            except grpc.RpcError as e:
-                error = as_sent(rpc_error(e)) if from_agents else rpc_error(e)
-            # only UNAVAILABLE means "nothing ran, try again"; DEADLINE_EXCEEDED may have run
-            if error.status != "UNAVAILABLE" or attempt >= self.retry.retries:
-                raise error
-            time.sleep(self.retry.backoff_s(attempt))
-            attempt += 1
+        """One unary call, which gRPC retries on UNAVAILABLE under the channel's service
+        config (:func:`service_config`; only UNAVAILABLE means "nothing ran, try again":
+        DEADLINE_EXCEEDED may have run). ``from_agents``: ``message`` holds agents from
+        :func:`request_message`, so that errors name their values as the caller wrote them
+        (:func:`as_sent`)."""
+        try:
+            return method(message, timeout=self.timeout, metadata=self.metadata)
+        except grpc.RpcError as e:
+            raise as_sent(rpc_error(e)) if from_agents else rpc_error(e) from None
 
     # -- unary -----------------------------------------------------------------------------
 

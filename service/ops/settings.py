@@ -29,6 +29,15 @@ class Settings:
     port: int = 8000
     grpc_port: int = 50051
     grpc_max_concurrent_rpcs: int = 100
+    # gRPC connections (service/rpc/server.py): the server pings an idle client every
+    # keepalive_time_s and drops it after keepalive_timeout_s without an answer; it ends every
+    # connection after max_connection_age_s (GOAWAY, +-10 % jitter), and calls still open on
+    # it get max_connection_age_grace_s more. A ClusterIP Service balances connections, not
+    # calls: the age is what spreads a long-lived client over the replicas after a scale-out
+    grpc_keepalive_time_s: float = 30.0
+    grpc_keepalive_timeout_s: float = 10.0
+    grpc_max_connection_age_s: float = 300.0
+    grpc_max_connection_age_grace_s: float = 30.0
     checkpoint_dir: Path | None = None
     default_model: str = "pop"
     ab_weights: Mapping[str, float] = field(default_factory=lambda: {"hivt": 0.5, "pop": 0.5})

@@ -18,7 +18,14 @@ from google.protobuf import struct_pb2
 from pop.v1 import prediction_pb2 as pb
 from pydantic import ValidationError
 
-from service.errors import FieldError, NotFound, RequestError, ServiceError, from_pydantic
+from service.errors import (
+    MAX_REPORTED_ERRORS,
+    FieldError,
+    NotFound,
+    RequestError,
+    ServiceError,
+    from_pydantic,
+)
 from service.ops.settings import ROUTES
 from service.request.parse import REQUIRED_COLUMNS, ParsedRequest, parse_body, parse_plain
 from service.request.results import AgentModes, CompareResult, PredictResult
@@ -47,8 +54,8 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
         body["map"] = _map(message.map, f"{prefix}map.", errors)
     elif source == "map_id":
         body["map_id"] = message.map_id
-    if errors:
-        raise RequestError(errors)
+    if errors:  # odd coordinate lists: reported under the cap every error has
+        raise RequestError(errors[:MAX_REPORTED_ERRORS])
     # points go to the columnar reader as arrays or tuples, tracks as columns: never one
     # dict a point
     parsed = parse_plain(body, [_history(a) for a in message.agents])
@@ -68,8 +75,8 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
 def map_in(message: pb.Map) -> MapIn:
     errors: list[FieldError] = []
     body = _map(message, "map.", errors)
-    if errors:
-        raise RequestError(errors)
+    if errors:  # odd coordinate lists: reported under the cap every error has
+        raise RequestError(errors[:MAX_REPORTED_ERRORS])
     try:
         return MapIn.model_validate(body)
     except ValidationError as e:

@@ -12,11 +12,42 @@ from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.assembly import Service
+from service.ops.settings import Settings
 from service.rpc.gate import GrpcTenantGate
 from service.rpc.servicer import PredictionServicer
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PredictionService"].full_name
 HEALTH_POLL_S = 0.05
+# clients may ping an idle connection this often (the SDK pings every 30 s: clients.sdk.grpc);
+# a client pinging faster gets GOAWAY "too_many_pings" after two strikes
+MIN_CLIENT_PING_INTERVAL_MS = 10_000
+
+
+def _ms(seconds: float) -> int:
+    return max(1, round(seconds * 1000))
+
+
+def server_options(settings: Settings) -> list[tuple[str, int]]:
+    """The channel arguments of the gRPC server: message sizes, keepalive and connection age
+    (POP_GRPC_KEEPALIVE_*, POP_GRPC_MAX_CONNECTION_AGE_*)."""
+    max_message = max(settings.max_map_bytes, settings.max_body_bytes)
+    return [
+        # the largest message either limit allows (a registered city map, usually);
+        # Predict, Compare and stream frames check POP_MAX_BODY_BYTES themselves
+        ("grpc.max_receive_message_length", max_message),
+        ("grpc.max_send_message_length", max_message),
+        ("grpc.so_reuseport", 0),
+        # ping every client whose connection was silent this long; drop it without an answer
+        ("grpc.keepalive_time_ms", _ms(settings.grpc_keepalive_time_s)),
+        ("grpc.keepalive_timeout_ms", _ms(settings.grpc_keepalive_timeout_s)),
+        # the clients' keepalive pings are welcome, idle connections included
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.min_ping_interval_without_data_ms", MIN_CLIENT_PING_INTERVAL_MS),
+        # GOAWAY after this age (gRPC adds +-10 % jitter): clients reconnect, through the
+        # Service's balancing, so that new replicas get connections; open calls get the grace
+        ("grpc.max_connection_age_ms", _ms(settings.grpc_max_connection_age_s)),
+        ("grpc.max_connection_age_grace_ms", _ms(settings.grpc_max_connection_age_grace_s)),
+    ]
 
 
 class GrpcServer:
@@ -25,19 +56,13 @@ class GrpcServer:
         self.registry = service.registry
         self.servicer = PredictionServicer(service.core, service.tenants, service.metrics, settings)
         self.health = health.aio.HealthServicer()
-        max_message = max(settings.max_map_bytes, settings.max_body_bytes)
+        self.options = server_options(settings)
         self.server = grpc.aio.server(
             # API keys and per-tenant limits: the same ones as HTTP's (service/assembly.py)
             interceptors=[GrpcTenantGate(service.tenants, service.limits, service.metrics)],
             # past this many open calls (streams included) new ones get RESOURCE_EXHAUSTED
             maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
-            options=[
-                # the largest message either limit allows (a registered city map, usually);
-                # Predict, Compare and stream frames check POP_MAX_BODY_BYTES themselves
-                ("grpc.max_receive_message_length", max_message),
-                ("grpc.max_send_message_length", max_message),
-                ("grpc.so_reuseport", 0),
-            ],
+            options=self.options,
         )
         pb_grpc.add_PredictionServiceServicer_to_server(self.servicer, self.server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)

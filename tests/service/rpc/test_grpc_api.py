@@ -19,8 +19,10 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from grpc_status import rpc_status
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
@@ -318,6 +320,152 @@ def test_odd_coordinates_and_oversized_messages(stub) -> None:
         ]
     )
     assert rpc_error(stub.Predict, big).code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+# -- the rich status of INVALID_ARGUMENT ------------------------------------------------------
+
+
+def _point(t: float, x: float = 0.0) -> dict:
+    return {"t": t, "x": x, "y": 0.0}
+
+
+def _agents(*histories: tuple[str, list[dict]]) -> list[dict]:
+    return [{"id": i, "type": "vehicle", "history": h} for i, h in histories]
+
+
+# bodies with several mistakes each: found by the request core, by the schema, past the cap
+MANY_MISTAKES = {
+    "core": {
+        "agents": _agents(
+            ("a", [_point(1.0), _point(0.5, 1.0)]),
+            ("a", [_point(0.0)]),
+            ("c", [_point(0.0), _point(0.0005, 1.0)]),
+        )
+    },
+    "schema": {"agents": _agents(("", [_point(0.0)]), ("b", [_point(0.0)])), "num_modes": 9},
+    "past the cap": {
+        "agents": _agents(*((f"a{i}", [_point(1.0), _point(0.5)]) for i in range(25)))
+    },
+}
+
+
+def bad_request(error: grpc.RpcError) -> list[tuple[str, str]]:
+    """The field violations of the call's ``google.rpc.Status`` (``grpc-status-details-bin``)."""
+    status = rpc_status.from_call(error)  # checks its code and message against the call's
+    assert status is not None, "no grpc-status-details-bin trailer"
+    assert status.code == error.code().value[0]
+    [detail] = status.details
+    assert detail.Is(error_details_pb2.BadRequest.DESCRIPTOR)
+    found = error_details_pb2.BadRequest()
+    detail.Unpack(found)
+    return [(v.field, v.description) for v in found.field_violations]
+
+
+@pytest.mark.parametrize("case", MANY_MISTAKES)
+@pytest.mark.parametrize("packed_tracks", [False, True], ids=["points", "tracks"])
+def test_invalid_argument_lists_every_field_as_http_details_do(
+    live, stub, case, packed_tracks
+) -> None:
+    body = packed(MANY_MISTAKES[case]) if packed_tracks else MANY_MISTAKES[case]
+    answer = live.http.post("/v1/predict", json=body)
+    assert answer.status_code == 422, answer.text
+    over_http = [(d["field"], d["message"]) for d in answer.json()["details"]]
+    assert len(over_http) > 1
+    error = rpc_error(stub.Predict, request_message(body))
+    assert error.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert bad_request(error) == over_http  # same fields, same order, same cap
+    # the trailers of before are still there, unchanged
+    trailers = dict(error.trailing_metadata())
+    assert trailers["pop-error-field"] == over_http[0][0]
+    assert trailers["pop-error-code"] == "invalid_request"
+    assert error.details().startswith(over_http[0][0])
+    if case == "past the cap":
+        assert len(over_http) == 20  # service.errors.MAX_REPORTED_ERRORS
+
+
+def test_the_rich_status_fits_the_trailers_however_long_the_errors() -> None:
+    """Twenty 64-character ids, each repeated (each error quotes it): the message names the
+    first fields only, the rich status still every one, and both stay within the budget; ids
+    of four-byte characters (twelve bytes each on the wire) keep the call answerable too."""
+    from service.errors import FieldError, RequestError
+    from service.rpc.status import TRAILER_BUDGET_BYTES, error_status
+
+    for char, listed in (("x", 20), ("\N{GRINNING FACE}", 13)):
+        errors = [
+            FieldError(f"agents[{i}].id", f"duplicate id {char * 64!r} (agents[0])")
+            for i in range(1, 21)
+        ]
+        message, status = error_status(RequestError(errors), grpc.StatusCode.INVALID_ARGUMENT)
+        assert status is not None and status.message == message
+        assert message.startswith(str(errors[0])) and message.endswith("more: see the details")
+        found = error_details_pb2.BadRequest()
+        status.details[0].Unpack(found)
+        assert [v.field for v in found.field_violations] == [e.field for e in errors[:listed]]
+        # on the wire: grpc-message percent-encoded, the status in base64
+        wire = sum(1 if 0x20 <= b <= 0x7E and b != 0x25 else 3 for b in message.encode())
+        assert wire + status.ByteSize() * 4 / 3 < TRAILER_BUDGET_BYTES
+
+
+def test_odd_coordinate_lists_are_reported_under_the_cap(stub) -> None:
+    agent = pb.Agent(id="a", type="vehicle", history=[pb.Point(t=0, x=0, y=0)])
+    lanes = [pb.Lane(id=f"l{i}", centerline=[0, 0, 1]) for i in range(25)]
+    error = rpc_error(stub.Predict, pb.PredictRequest(agents=[agent], map=pb.Map(lanes=lanes)))
+    assert error.code() == grpc.StatusCode.INVALID_ARGUMENT
+    fields = [field for field, _ in bad_request(error)]
+    assert fields == [f"map.lanes[{i}].centerline" for i in range(20)]
+
+
+def test_other_codes_carry_no_rich_status(stub) -> None:
+    body = {"agents": _agents(("a", [_point(0.0)])), "map_id": "nowhere"}
+    error = rpc_error(stub.Predict, request_message(body))
+    assert error.code() == grpc.StatusCode.NOT_FOUND
+    assert rpc_status.from_call(error) is None
+    assert dict(error.trailing_metadata())["pop-error-field"] == "map_id"
+
+
+# -- connections -------------------------------------------------------------------------------
+
+
+def test_keepalive_and_connection_age_come_from_the_settings() -> None:
+    from service.ops.settings import Settings
+    from service.rpc.server import MIN_CLIENT_PING_INTERVAL_MS, server_options
+
+    defaults = dict(server_options(Settings()))
+    assert defaults["grpc.keepalive_time_ms"] == 30_000
+    assert defaults["grpc.keepalive_timeout_ms"] == 10_000
+    assert defaults["grpc.max_connection_age_ms"] == 300_000
+    assert defaults["grpc.max_connection_age_grace_ms"] == 30_000
+    # the SDK's keepalive pings (every 30 s, idle or not) are welcome
+    assert defaults["grpc.keepalive_permit_without_calls"] == 1
+    assert defaults["grpc.http2.min_ping_interval_without_data_ms"] == MIN_CLIENT_PING_INTERVAL_MS
+    env = {
+        "POP_GRPC_KEEPALIVE_TIME_S": "5",
+        "POP_GRPC_KEEPALIVE_TIMEOUT_S": "2.5",
+        "POP_GRPC_MAX_CONNECTION_AGE_S": "60",
+        "POP_GRPC_MAX_CONNECTION_AGE_GRACE_S": "0.5",
+    }
+    options = dict(server_options(Settings.from_env(env)))
+    assert options["grpc.keepalive_time_ms"] == 5000
+    assert options["grpc.keepalive_timeout_ms"] == 2500
+    assert options["grpc.max_connection_age_ms"] == 60_000
+    assert options["grpc.max_connection_age_grace_ms"] == 500
+
+
+def test_the_server_ends_a_connection_past_its_age_and_the_client_reconnects(registry) -> None:
+    with (
+        serve(registry, grpc_max_connection_age_s=0.5, grpc_max_connection_age_grace_s=0.2) as live,
+        grpc.insecure_channel(live.grpc_target) as channel,
+    ):
+        states: list[grpc.ChannelConnectivity] = []
+        channel.subscribe(states.append)
+        stub = pb_grpc.PredictionServiceStub(channel)
+        stub.ListModels(pb.ListModelsRequest(), timeout=5)
+        assert grpc.ChannelConnectivity.READY in states
+        ready = states.index(grpc.ChannelConnectivity.READY)
+        # GOAWAY after 0.5 s (+-10 %): the channel drops to IDLE until its next call
+        assert wait_until(lambda: grpc.ChannelConnectivity.IDLE in states[ready:], 5)
+        assert stub.ListModels(pb.ListModelsRequest(), timeout=5).models
+        channel.unsubscribe(states.append)
 
 
 # -- packed histories and the answer option ---------------------------------------------------
