@@ -20,8 +20,10 @@ from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.errors import NotFound, Overloaded, RequestError, ServiceError, TooLarge
+from service.ops import request_ids
 from service.ops.auth import Tenants
 from service.ops.metrics import Metrics, StageTimes
+from service.ops.request_ids import request_id
 from service.ops.settings import Settings
 from service.request.core import PredictionCore
 from service.request.results import PredictResult
@@ -57,11 +59,16 @@ class _Outcome:
 async def _call_status(
     servicer: PredictionServicer, method: str, context: grpc.aio.ServicerContext
 ) -> AsyncIterator[_Outcome]:
-    """Around every call: the service's errors become status codes, anything else INTERNAL;
-    the call is counted and timed under the code it ended with."""
+    """Around every call: its request id (the client's ``x-request-id`` or a new one) in the
+    logs and in the answer's initial metadata; the service's errors become status codes,
+    anything else INTERNAL; the call is counted and timed under the code it ended with."""
     started = time.perf_counter()
     outcome = _Outcome()
+    given = dict(context.invocation_metadata() or ()).get(request_ids.HEADER)
+    rid = request_id(given if isinstance(given, str) else None)
+    request_ids.current.set(rid)
     try:
+        await context.send_initial_metadata(((request_ids.HEADER, rid),))
         yield outcome
     except ServiceError as e:
         outcome.code = status_code(e)

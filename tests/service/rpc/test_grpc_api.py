@@ -460,7 +460,8 @@ def test_the_server_ends_a_connection_past_its_age_and_the_client_reconnects(reg
         channel.subscribe(states.append)
         stub = pb_grpc.PredictionServiceStub(channel)
         stub.ListModels(pb.ListModelsRequest(), timeout=5)
-        assert grpc.ChannelConnectivity.READY in states
+        # the channel reports its states from a thread of its own: wait for READY to arrive
+        assert wait_until(lambda: grpc.ChannelConnectivity.READY in states, 5)
         ready = states.index(grpc.ChannelConnectivity.READY)
         # GOAWAY after 0.5 s (+-10 %): the channel drops to IDLE until its next call
         assert wait_until(lambda: grpc.ChannelConnectivity.IDLE in states[ready:], 5)
@@ -822,3 +823,19 @@ def _serving(target: str) -> bool:
         return health(target) == SERVING
     except grpc.RpcError:
         return False
+
+
+def test_every_call_answers_with_a_request_id(stub) -> None:
+    """x-request-id in the initial metadata: the client's own when usable, else a new one."""
+    _, call = stub.ListModels.with_call(pb.ListModelsRequest(), timeout=10)
+    fresh = dict(call.initial_metadata())["x-request-id"]
+    _, again = stub.ListModels.with_call(pb.ListModelsRequest(), timeout=10)
+    assert len(fresh) == 32 and dict(again.initial_metadata())["x-request-id"] != fresh
+    _, kept = stub.ListModels.with_call(
+        pb.ListModelsRequest(), metadata=(("x-request-id", "car-17:42"),), timeout=10
+    )
+    assert dict(kept.initial_metadata())["x-request-id"] == "car-17:42"
+    with pytest.raises(grpc.RpcError) as refused:
+        stub.Predict(pb.PredictRequest(), metadata=(("x-request-id", "car-17:43"),), timeout=10)
+    assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert dict(refused.value.initial_metadata())["x-request-id"] == "car-17:43"
