@@ -51,6 +51,7 @@ COMMANDS: list[str] = [
     "clients.cli:add_models_command",
     "clients.replay:add_replay_command",
     "clients.sim.cli:add_sim_command",
+    "clients.bag:add_bag_command",
 ]
 
 
