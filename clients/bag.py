@@ -553,10 +553,15 @@ def bag_main(args: argparse.Namespace) -> int:
     storage = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}.get(args.storage)
     client: PredictionClient | GrpcPredictionClient = (
         GrpcPredictionClient(
-            args.grpc, timeout=args.timeout, retry=RetryPolicy(retries=args.retries)
+            args.grpc,
+            timeout=args.timeout,
+            retry=RetryPolicy(retries=args.retries),
+            api_key=args.api_key,
         )
         if args.grpc
-        else PredictionClient(args.url, timeout=args.timeout, retries=args.retries)
+        else PredictionClient(
+            args.url, timeout=args.timeout, retries=args.retries, api_key=args.api_key
+        )
     )
 
     def show(n: int, t: float, objects: int, predicted: int) -> None:

@@ -32,6 +32,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
+from clients.sdk.auth import API_KEY_ENV
 from clients.sdk.http import DEFAULT_TIMEOUT_S, DEFAULT_URL, PredictionClient
 from clients.sdk.types import (
     Conflict,
@@ -77,10 +78,21 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--retries", type=int, default=3, help="retries of a 503 or a failed connect (default 3)"
     )
+    add_api_key_argument(parser)
+
+
+def add_api_key_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--api-key",
+        default=None,
+        help=f"the service's API key, sent as 'Authorization: Bearer' (default: ${API_KEY_ENV})",
+    )
 
 
 def connect(args: argparse.Namespace) -> PredictionClient:
-    return PredictionClient(args.url, timeout=args.timeout, retries=args.retries)
+    return PredictionClient(
+        args.url, timeout=args.timeout, retries=args.retries, api_key=args.api_key
+    )
 
 
 def read_json_object(path: str, stdin: TextIO | None = None) -> dict[str, Any]:

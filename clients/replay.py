@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clients.cli import add_api_key_argument
 from clients.scenes import load_scene, scene_agents, scene_lanes, step_time
 from clients.sdk.grpc import DEFAULT_TARGET, FrameResult, GrpcPredictionClient
 from clients.sdk.types import PredictResult, ServiceError, TransportError
@@ -157,6 +158,7 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--num-modes", type=int, default=6)
     parser.add_argument("--realtime", action="store_true", help="pace the frames at 10 Hz")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds per call")
+    add_api_key_argument(parser)
     parser.add_argument("--quiet", action="store_true", help="no line per frame")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     parser.set_defaults(handler=replay_main)
@@ -178,7 +180,9 @@ def replay_main(args: argparse.Namespace) -> int:
             )
 
     try:
-        with GrpcPredictionClient(args.target, timeout=args.timeout) as client:
+        with GrpcPredictionClient(
+            args.target, timeout=args.timeout, api_key=args.api_key
+        ) as client:
             result = replay(
                 client,
                 scene,

@@ -33,6 +33,7 @@ from grpc_status import rpc_status
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
+from clients.sdk.auth import authorization
 from clients.sdk.http import RetryPolicy
 from clients.sdk.types import (
     ABReport,
@@ -361,7 +362,8 @@ class FrameResult:
 
 class GrpcPredictionClient:
     """A blocking gRPC client. ``timeout`` (s) is every unary call's deadline; ``metadata``
-    is sent with every call (e.g. a tenant header behind a gateway)."""
+    is sent with every call (e.g. a tenant header behind a gateway), and ``api_key`` (else
+    ``$POP_API_KEY``) as ``authorization: Bearer``."""
 
     def __init__(
         self,
@@ -370,11 +372,12 @@ class GrpcPredictionClient:
         timeout: float = 10.0,
         retry: RetryPolicy | None = None,
         metadata: Sequence[tuple[str, str]] = (),
+        api_key: str | None = None,
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retry = retry or RetryPolicy()
-        self.metadata = tuple(metadata)
+        self.metadata = (*authorization(api_key).items(), *metadata)
         self.channel = grpc.insecure_channel(target, options=channel_options(self.retry))
         self.stub = pb_grpc.PredictionServiceStub(self.channel)
         self._health = health_pb2_grpc.HealthStub(self.channel)

@@ -22,6 +22,7 @@ from urllib.parse import quote
 
 import httpx
 
+from clients.sdk.auth import authorization
 from clients.sdk.types import (
     ABReport,
     Agent,
@@ -229,12 +230,12 @@ def _readiness(outcome: Outcome) -> tuple[bool, str]:
 
 
 def _http_options(
-    base_url: str, timeout: float, headers: Mapping[str, str] | None
+    base_url: str, timeout: float, headers: Mapping[str, str] | None, api_key: str | None
 ) -> dict[str, Any]:
     return {
         "base_url": base_url.rstrip("/"),
         "timeout": httpx.Timeout(timeout),
-        "headers": {"user-agent": USER_AGENT, **(headers or {})},
+        "headers": {"user-agent": USER_AGENT, **authorization(api_key), **(headers or {})},
     }
 
 
@@ -246,8 +247,8 @@ class PredictionClient:
 
     ``timeout`` (s) bounds every phase of every call (connect, send, each read);
     ``retries``, ``backoff`` and ``max_backoff`` set the :class:`RetryPolicy`; ``headers``
-    go with every call (e.g. the tenant header). Use it as a context manager or
-    ``close()`` it.
+    go with every call (e.g. the tenant header); ``api_key`` (else ``$POP_API_KEY``) goes as
+    ``Authorization: Bearer``. Use it as a context manager or ``close()`` it.
     """
 
     def __init__(
@@ -259,11 +260,12 @@ class PredictionClient:
         backoff: float = 0.2,
         max_backoff: float = 5.0,
         headers: Mapping[str, str] | None = None,
+        api_key: str | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
         self.retry = RetryPolicy(retries, backoff, max_backoff)
-        self._http = httpx.Client(**_http_options(base_url, timeout, headers))
+        self._http = httpx.Client(**_http_options(base_url, timeout, headers, api_key))
 
     def __enter__(self) -> PredictionClient:
         return self
@@ -375,11 +377,12 @@ class AsyncPredictionClient:
         backoff: float = 0.2,
         max_backoff: float = 5.0,
         headers: Mapping[str, str] | None = None,
+        api_key: str | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
         self.retry = RetryPolicy(retries, backoff, max_backoff)
-        self._http = httpx.AsyncClient(**_http_options(base_url, timeout, headers))
+        self._http = httpx.AsyncClient(**_http_options(base_url, timeout, headers, api_key))
 
     async def __aenter__(self) -> AsyncPredictionClient:
         return self
