@@ -45,10 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def serve_main(args: argparse.Namespace) -> int:
-    import logging
-
     from service.assembly import assemble
-    from service.ops.request_ids import RequestIdFilter
+    from service.ops import logs
     from service.ops.settings import Settings, SettingsError
     from service.process import Server
 
@@ -68,17 +66,14 @@ def serve_main(args: argparse.Namespace) -> int:
         return 2
     # uvicorn configures its own loggers only; this shows the service's (models loaded, ...),
     # each line with the id of the request it was written for ("-" outside one)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(levelname)s:     [%(request_id)s] %(message)s"
-    )
-    for handler in logging.getLogger().handlers:
-        handler.addFilter(RequestIdFilter())
+    log_config = logs.configure(args.log_level, settings.log_format)
     server = Server(
         service,
         host=settings.host,
         port=settings.port,
         grpc_port=settings.grpc_port,
         log_level=args.log_level,
+        log_config=log_config,
     )
     server.run()
     if server.failure:

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import logging
 import socket
+from typing import Any
 
 import uvicorn
+from uvicorn.config import LOGGING_CONFIG
 
 from service.assembly import Service
 from service.http.app import create_app
@@ -33,6 +35,7 @@ class Server(uvicorn.Server):
         port: int,
         grpc_port: int,
         log_level: str = "info",
+        log_config: dict[str, Any] | None = None,
     ) -> None:
         self.service = service
         self.app = create_app(service)
@@ -42,6 +45,8 @@ class Server(uvicorn.Server):
                 host=host,
                 port=port,
                 log_level=log_level,
+                # None: uvicorn's own format; a dict: service.ops.logs' (JSON lines)
+                log_config=log_config if log_config is not None else LOGGING_CONFIG,
                 timeout_graceful_shutdown=int(GRACE_S),
                 # the C parser, not h11 (docs/performance.md); the standard event loop, which
                 # grpc.aio is tested on, whether or not uvloop happens to be installed

@@ -16,6 +16,7 @@ from model.checkpoint import shipped_checkpoint
 from service.schemas import ModelName, Route
 
 MODEL_NAMES: tuple[str, ...] = get_args(ModelName)
+LOG_FORMATS = ("text", "json")
 ROUTES: tuple[str, ...] = get_args(Route)
 
 
@@ -76,8 +77,11 @@ class Settings:
     tenant_rps: float | None = None  # token bucket refill per tenant (requests/s)
     tenant_burst: int | None = None  # bucket size; default: max(1, ceil(rps))
     tenant_max_streams: int | None = None  # open gRPC streams per tenant
+    log_format: str = "text"  # "json": one JSON object a line (service/ops/logs.py)
 
     def __post_init__(self) -> None:
+        if self.log_format not in LOG_FORMATS:
+            raise SettingsError(f"POP_LOG_FORMAT={self.log_format!r}: use one of {LOG_FORMATS}")
         if self.default_model not in ROUTES:
             raise SettingsError(f"POP_DEFAULT_MODEL={self.default_model!r}: use one of {ROUTES}")
         unknown = set(self.ab_weights) - set(MODEL_NAMES)

@@ -19,7 +19,7 @@ from model.checkpoint import shipped_checkpoint
 from service.cli import add_serve_command, serve_main
 from service.ops.settings import Settings, SettingsError
 from tests.helpers.paths import REPO
-from tests.helpers.processes import free_port
+from tests.helpers.processes import ServeProcess, free_port, wait_until
 
 README = REPO / "README.md"
 
@@ -123,3 +123,31 @@ def test_readme_serve_and_curl_work(checkpoint_dir) -> None:
         output = proc.communicate(timeout=20)[0]
     # uvicorn shuts down gracefully, then re-raises SIGTERM so the exit status tells why
     assert proc.returncode in (0, -15) and "Traceback" not in output, output
+
+
+def test_json_logs_are_one_object_a_line_with_the_request_id(tmp_path) -> None:
+    """POP_LOG_FORMAT=json: the service's lines and uvicorn's alike; a request's lines name
+    the id its answer carries."""
+    with ServeProcess(tmp_path / "serve.log", {"POP_LOG_FORMAT": "json"}) as served:
+        base = f"http://127.0.0.1:{served.port}"
+        assert wait_until(lambda: _ready(base), 90), served.log()
+        answer = httpx.get(f"{base}/v1/models", headers={"x-request-id": "log-check-1"})
+        assert answer.headers["x-request-id"] == "log-check-1"
+        assert wait_until(lambda: "log-check-1" in served.log(), 10), served.log()
+        served.proc.terminate()
+        served.proc.wait(20)
+    lines = [line for line in served.log().splitlines() if line.strip()]
+    entries = [json.loads(line) for line in lines]  # every line is one JSON object
+    assert all({"time", "level", "logger", "request_id", "message"} <= set(e) for e in entries)
+    assert any(e["logger"] == "service.inference.registry" for e in entries)  # models loaded
+    access = [
+        e for e in entries if e["logger"] == "uvicorn.access" and "/v1/models" in e["message"]
+    ]
+    assert access and access[0]["time"].endswith("Z")
+
+
+def _ready(base: str) -> bool:
+    try:
+        return httpx.get(f"{base}/readyz", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
