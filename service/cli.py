@@ -48,6 +48,7 @@ def serve_main(args: argparse.Namespace) -> int:
     from service.assembly import assemble
     from service.ops import logs
     from service.ops.settings import Settings, SettingsError
+    from service.ops.tls import TlsFiles
     from service.process import Server
 
     try:
@@ -60,6 +61,7 @@ def serve_main(args: argparse.Namespace) -> int:
             default_model=args.default_model,
             torch_threads=args.torch_threads,
         )
+        TlsFiles.of(settings)  # the certificate files are readable, or a setting error
         service = assemble(settings)  # reads the API keys (POP_API_KEYS...), checks REDIS_URL
     except SettingsError as e:
         print(f"pop serve: {e}", file=sys.stderr)

@@ -20,6 +20,7 @@ from uvicorn.config import LOGGING_CONFIG
 
 from service.assembly import Service
 from service.http.app import create_app
+from service.ops.tls import TlsFiles
 from service.rpc.server import GrpcServer
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,7 @@ class Server(uvicorn.Server):
     ) -> None:
         self.service = service
         self.app = create_app(service)
+        tls = TlsFiles.of(service.settings)
         super().__init__(
             uvicorn.Config(
                 self.app,
@@ -52,6 +54,7 @@ class Server(uvicorn.Server):
                 # grpc.aio is tested on, whether or not uvloop happens to be installed
                 http="httptools",
                 loop="asyncio",
+                **(tls.uvicorn_options() if tls is not None else {}),
             )
         )
         self.grpc_port = grpc_port

@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 import grpc
@@ -33,7 +34,7 @@ from grpc_status import rpc_status
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
-from clients.sdk.auth import authorization
+from clients.sdk.auth import CertFiles, authorization, grpc_credentials
 from clients.sdk.http import RetryPolicy
 from clients.sdk.types import (
     ABReport,
@@ -363,7 +364,9 @@ class FrameResult:
 class GrpcPredictionClient:
     """A blocking gRPC client. ``timeout`` (s) is every unary call's deadline; ``metadata``
     is sent with every call (e.g. a tenant header behind a gateway), and ``api_key`` (else
-    ``$POP_API_KEY``) as ``authorization: Bearer``."""
+    ``$POP_API_KEY``) as ``authorization: Bearer``. ``tls`` (or ``ca_file``, a CA to trust
+    instead of the system's, or ``client_cert``, certificate and key PEM files for mutual TLS)
+    makes the channel secure."""
 
     def __init__(
         self,
@@ -373,12 +376,20 @@ class GrpcPredictionClient:
         retry: RetryPolicy | None = None,
         metadata: Sequence[tuple[str, str]] = (),
         api_key: str | None = None,
+        tls: bool = False,
+        ca_file: str | Path | None = None,
+        client_cert: CertFiles | None = None,
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retry = retry or RetryPolicy()
         self.metadata = (*authorization(api_key).items(), *metadata)
-        self.channel = grpc.insecure_channel(target, options=channel_options(self.retry))
+        options = channel_options(self.retry)
+        if tls or ca_file is not None or client_cert is not None:
+            credentials = grpc.ssl_channel_credentials(*grpc_credentials(ca_file, client_cert))
+            self.channel = grpc.secure_channel(target, credentials, options=options)
+        else:
+            self.channel = grpc.insecure_channel(target, options=options)
         self.stub = pb_grpc.PredictionServiceStub(self.channel)
         self._health = health_pb2_grpc.HealthStub(self.channel)
 

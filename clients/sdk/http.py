@@ -17,12 +17,13 @@ import random
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 from urllib.parse import quote
 
 import httpx
 
-from clients.sdk.auth import authorization
+from clients.sdk.auth import CertFiles, authorization, ssl_context
 from clients.sdk.types import (
     ABReport,
     Agent,
@@ -230,13 +231,21 @@ def _readiness(outcome: Outcome) -> tuple[bool, str]:
 
 
 def _http_options(
-    base_url: str, timeout: float, headers: Mapping[str, str] | None, api_key: str | None
+    base_url: str,
+    timeout: float,
+    headers: Mapping[str, str] | None,
+    api_key: str | None,
+    ca_file: str | Path | None = None,
+    client_cert: CertFiles | None = None,
 ) -> dict[str, Any]:
-    return {
+    options: dict[str, Any] = {
         "base_url": base_url.rstrip("/"),
         "timeout": httpx.Timeout(timeout),
         "headers": {"user-agent": USER_AGENT, **authorization(api_key), **(headers or {})},
     }
+    if ca_file is not None or client_cert is not None:
+        options["verify"] = ssl_context(ca_file, client_cert)
+    return options
 
 
 # -- the clients ---------------------------------------------------------------------------
@@ -248,7 +257,9 @@ class PredictionClient:
     ``timeout`` (s) bounds every phase of every call (connect, send, each read);
     ``retries``, ``backoff`` and ``max_backoff`` set the :class:`RetryPolicy`; ``headers``
     go with every call (e.g. the tenant header); ``api_key`` (else ``$POP_API_KEY``) goes as
-    ``Authorization: Bearer``. Use it as a context manager or ``close()`` it.
+    ``Authorization: Bearer``. For an ``https://`` URL, ``ca_file`` trusts that CA instead of
+    the system's, and ``client_cert`` (certificate, key: PEM files) answers a server that asks
+    for one (mutual TLS). Use it as a context manager or ``close()`` it.
     """
 
     def __init__(
@@ -261,11 +272,15 @@ class PredictionClient:
         max_backoff: float = 5.0,
         headers: Mapping[str, str] | None = None,
         api_key: str | None = None,
+        ca_file: str | Path | None = None,
+        client_cert: CertFiles | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
         self.retry = RetryPolicy(retries, backoff, max_backoff)
-        self._http = httpx.Client(**_http_options(base_url, timeout, headers, api_key))
+        self._http = httpx.Client(
+            **_http_options(base_url, timeout, headers, api_key, ca_file, client_cert)
+        )
 
     def __enter__(self) -> PredictionClient:
         return self
@@ -378,11 +393,15 @@ class AsyncPredictionClient:
         max_backoff: float = 5.0,
         headers: Mapping[str, str] | None = None,
         api_key: str | None = None,
+        ca_file: str | Path | None = None,
+        client_cert: CertFiles | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
         self.retry = RetryPolicy(retries, backoff, max_backoff)
-        self._http = httpx.AsyncClient(**_http_options(base_url, timeout, headers, api_key))
+        self._http = httpx.AsyncClient(
+            **_http_options(base_url, timeout, headers, api_key, ca_file, client_cert)
+        )
 
     async def __aenter__(self) -> AsyncPredictionClient:
         return self

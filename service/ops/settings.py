@@ -78,10 +78,22 @@ class Settings:
     tenant_burst: int | None = None  # bucket size; default: max(1, ceil(rps))
     tenant_max_streams: int | None = None  # open gRPC streams per tenant
     log_format: str = "text"  # "json": one JSON object a line (service/ops/logs.py)
+    # TLS for both servers (service/ops/tls.py): HTTPS and a secure gRPC port; with a client
+    # CA, every client must show a certificate it signed (mutual TLS)
+    tls_cert_file: Path | None = None  # PEM: the server's certificate (chain)
+    tls_key_file: Path | None = None  # PEM: its private key
+    tls_client_ca_file: Path | None = None  # PEM: the CA that signs client certificates
 
     def __post_init__(self) -> None:
         if self.log_format not in LOG_FORMATS:
             raise SettingsError(f"POP_LOG_FORMAT={self.log_format!r}: use one of {LOG_FORMATS}")
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise SettingsError("POP_TLS_CERT_FILE and POP_TLS_KEY_FILE: give both or neither")
+        if self.tls_client_ca_file is not None and self.tls_cert_file is None:
+            raise SettingsError(
+                "POP_TLS_CLIENT_CA_FILE: needs POP_TLS_CERT_FILE and POP_TLS_KEY_FILE (mutual "
+                "TLS is TLS first)"
+            )
         if self.default_model not in ROUTES:
             raise SettingsError(f"POP_DEFAULT_MODEL={self.default_model!r}: use one of {ROUTES}")
         unknown = set(self.ab_weights) - set(MODEL_NAMES)

@@ -13,6 +13,7 @@ from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.assembly import Service
 from service.ops.settings import Settings
+from service.ops.tls import TlsFiles
 from service.rpc.gate import GrpcTenantGate
 from service.rpc.servicer import PredictionServicer
 
@@ -70,7 +71,12 @@ class GrpcServer:
             (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
         )
         self.address = f"{host}:{port}"
-        self.port = self.server.add_insecure_port(self.address)
+        tls = TlsFiles.of(settings)
+        self.port = (
+            self.server.add_secure_port(self.address, tls.grpc_credentials())
+            if tls is not None
+            else self.server.add_insecure_port(self.address)
+        )
         if self.port == 0:
             raise OSError(f"gRPC: cannot bind {self.address}")
         self._watch: asyncio.Task | None = None
