@@ -14,7 +14,7 @@ from model.cli import main as model_main
 from pop_cli.main import build_parser
 from service.cli import serve_main
 
-MODEL_COMMANDS = {"data", "train", "curves", "ablation", "eval"}
+MODEL_COMMANDS = {"data", "train", "curves", "ablation", "export", "eval"}
 
 
 def commands(parser) -> set[str]:

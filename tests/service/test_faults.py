@@ -207,7 +207,9 @@ def test_a_missing_model_file_keeps_the_service_unready_and_names_it(checkpoint_
         ready = server.http.get("/readyz")
         assert ready.status_code == 503 and ready.json()["status"] == "failed"
         error = ready.json()["models"]["pop"]["error"]
-        assert str(tmp_path / "pop.pt") in error and "not found" in error
+        # the file by its name, not the serving machine's directory
+        assert error == "checkpoint pop.pt: checkpoint file not found"
+        assert str(tmp_path) not in ready.text
         models = {m["name"]: m for m in server.http.get("/v1/models").json()["models"]}
         assert models["pop"]["error"] == error and models["hivt"]["ready"]
 
