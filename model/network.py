@@ -490,7 +490,10 @@ class TrajectoryNetwork(nn.Module):
         rotation = torch.stack([torch.cos(head_now), torch.sin(head_now)], dim=-1)
         pairs = PairGeometry(rotation, (pos_now - ref) * 0.1, vectors, metres * 0.1, has_edges)
         h = gather(h_a, members)
-        out = self.agent_lane(h, table, pairs, mask, lambda kv: kv[rows])
+        # index_select, not kv[rows]: indexing's backward accumulates in thread order, which
+        # made training irreproducible (tests/model/test_model.py)
+        select = lambda kv: kv.index_select(0, rows.flatten()).view(*rows.shape, -1)  # noqa: E731
+        out = self.agent_lane(h, table, pairs, mask, select)
         return scatter_blocks(out - h, batch.agent_slot)
 
     def interact(self, batch: Batch, local: torch.Tensor) -> torch.Tensor:

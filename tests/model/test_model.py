@@ -321,6 +321,27 @@ def test_a_few_steps_reduce_the_loss(stage: str, scenes) -> None:
         assert all(p.grad is None for p in teacher.parameters())
 
 
+def test_training_steps_are_reproducible(scenes) -> None:
+    """The same seed gives the same weights, bit for bit: no step of the forward or the
+    backward accumulates in a thread-dependent order (indexing a table with a tensor of
+    indices did, in its backward, before it became an index_select)."""
+
+    def run() -> torch.Tensor:
+        torch.manual_seed(0)
+        config = replace(preset("hivt", "tiny"), network=SMALL)
+        net = TrajectoryNetwork(SMALL).train()
+        batch, _ = prepare_batch(scenes[:6], config, np.random.default_rng(0), False)
+        opt = torch.optim.AdamW(param_groups(net, 1e-4), lr=3e-3)
+        for _ in range(5):
+            losses = compute_losses(net, batch, config, None, None)
+            opt.zero_grad()
+            losses["total"].backward()
+            opt.step()
+        return torch.cat([p.detach().flatten() for p in net.parameters()])
+
+    assert torch.equal(run(), run())
+
+
 def test_three_stage_training_resume_and_checkpoints(data_dir: Path, tmp_path: Path) -> None:
     paths = {}
     for stage in ("hivt", "pop-ssl", "pop"):
