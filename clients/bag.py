@@ -42,7 +42,7 @@ from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, cast
+from typing import Any, cast
 
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection, ConnectionExtRosbag2, Nodetype
@@ -53,7 +53,7 @@ from rosbags.typesys.store import Typestore
 from clients.cli import UsageError, add_connection_arguments
 from clients.sdk.grpc import GrpcPredictionClient
 from clients.sdk.http import PredictionClient, RetryPolicy
-from clients.sdk.types import Agent, Lane, MapInfo, Point, PredictResult
+from clients.sdk.types import Agent, Lane, Point, PredictResult
 
 PKG = "autoware_perception_msgs/msg"
 TRACKED_OBJECTS = f"{PKG}/TrackedObjects"
@@ -365,26 +365,6 @@ class Rebuild:
 # -- streaming a bag -------------------------------------------------------------------------
 
 
-class Predicting(Protocol):
-    """What this tool needs of a client: the SDK's HTTP and gRPC clients both have it."""
-
-    def predict(
-        self,
-        agents: Sequence[Agent],
-        *,
-        model: str | None = None,
-        session_id: str | None = None,
-        timestamp: float | None = None,
-        lanes: Sequence[Lane] | None = None,
-        map_id: str | None = None,
-        num_modes: int | None = None,
-    ) -> PredictResult: ...
-
-    def put_map(self, map_id: str, lanes: Sequence[Lane]) -> MapInfo: ...
-
-    def delete_map(self, map_id: str) -> None: ...
-
-
 @dataclass(frozen=True)
 class BagSummary:
     messages: int
@@ -437,7 +417,7 @@ def read_tracked(
 
 
 def stream_bag(
-    client: Predicting,
+    client: PredictionClient | GrpcPredictionClient,
     source: Path,
     target: Path,
     *,

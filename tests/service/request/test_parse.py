@@ -215,7 +215,8 @@ def test_batched_completion_keeps_every_track_to_itself() -> None:
             np.testing.assert_array_equal(together, complete_track(track.copy(), 0.5))
 
 
-def test_the_json_answer_is_the_documented_schema() -> None:
+def _answer(assumed: list[str | None], skipped: list[Skipped]) -> tuple[PredictResult, np.ndarray]:
+    """A result of three agents with random modes, and its trajectories."""
     rng = np.random.default_rng(0)
     traj, prob = rng.normal(0, 50, (3, 6, 60, 2)), rng.dirichlet(np.ones(6), 3)
     result = PredictResult(
@@ -224,10 +225,15 @@ def test_the_json_answer_is_the_documented_schema() -> None:
         session_id=None,
         timestamp=12.5,
         time_step=0.1,
-        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], [None, "vehicle", None], traj, prob),
-        skipped=[Skipped(agent_id="d", reason="no history")],
+        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], assumed, traj, prob),
+        skipped=skipped,
         cache="off",
     )
+    return result, traj
+
+
+def test_the_json_answer_is_the_documented_schema() -> None:
+    result, traj = _answer([None, "vehicle", None], [Skipped(agent_id="d", reason="no history")])
     raw = result.json()
     value = orjson.loads(raw)
     assert set(value) == set(PredictResponse.model_fields)
@@ -444,18 +450,7 @@ def test_the_standard_request_packed_takes_the_columnar_reader() -> None:
 
 
 def test_the_packed_json_answer_is_the_documented_schema_and_the_same_numbers() -> None:
-    rng = np.random.default_rng(0)
-    traj, prob = rng.normal(0, 50, (3, 6, 60, 2)), rng.dirichlet(np.ones(6), 3)
-    result = PredictResult(
-        model="pop",
-        model_version="v",
-        session_id=None,
-        timestamp=12.5,
-        time_step=0.1,
-        predictions=AgentModes.of(["a", "b", "c"], [50, 3, 1], [None, None, None], traj, prob),
-        skipped=[],
-        cache="off",
-    )
+    result, _ = _answer([None, None, None], [])
     pairs, columns = orjson.loads(result.json()), orjson.loads(result.json(packed=True))
     PredictResponse.model_validate(columns)
     for p, c in zip(pairs["predictions"], columns["predictions"], strict=True):
