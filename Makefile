@@ -5,21 +5,45 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install test lint serve data stats bench proto clean
+.PHONY: install test lint serve data stats bench proto clean lock
 
 install: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
+# the two distributions (the server here, the client in clients/), editable, with every
+# third-party package at the version of requirements-dev.lock (`make lock` rewrites it)
+$(VENV)/.installed: pyproject.toml clients/pyproject.toml requirements-dev.lock
 	$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required"'
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet -r requirements-dev.lock
+	$(BIN)/python -m pip install --quiet --no-deps -e ./clients -e .
+	$(BIN)/python -m pip check
 	touch $@
+
+# resolve pyproject's ranges afresh: requirements-dev.lock (both distributions, every extra:
+# make install, CI) and requirements.lock (what `pop serve` needs: the image), the second
+# resolved under the first so that the two agree
+FREEZE = pip freeze --all --exclude pop-client --exclude pop-prediction-service \
+	--exclude pip --exclude setuptools --exclude wheel
+lock:
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet ./clients ".[dev]"
+	{ echo "# make lock: pip install ./clients '.[dev]' (Python 3.11, Linux x86_64)"; \
+	  .lock-venv/bin/python -m $(FREEZE); } > requirements-dev.lock
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet -c requirements-dev.lock ./clients .
+	{ echo "# make lock: pip install ./clients . (Python 3.11, Linux x86_64), as in requirements-dev.lock"; \
+	  .lock-venv/bin/python -m $(FREEZE); } > requirements.lock
+	rm -rf .lock-venv
 
 lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	# the client distribution on the oldest Python it supports
+	$(BIN)/mypy --python-version 3.10 clients/pop
 
 test: lint
 	$(BIN)/python -m pytest

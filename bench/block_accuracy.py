@@ -23,9 +23,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_speed import table  # noqa: E402
 
-from model.data.av2 import load_av2_scenario  # noqa: E402
-from model.data.ngsim import default_ngsim_dir, ngsim_plan, ngsim_windows  # noqa: E402
-from model.evaluate import (  # noqa: E402
+from pop.model.data.av2 import load_av2_scenario  # noqa: E402
+from pop.model.data.ngsim import default_ngsim_dir, ngsim_plan, ngsim_windows  # noqa: E402
+from pop.model.evaluate import (  # noqa: E402
     NGSIM_MIN_FUTURE_STEPS,
     NGSIM_SPLIT,
     SCORED,
@@ -33,8 +33,8 @@ from model.evaluate import (  # noqa: E402
     results_to_dict,
     scored_agents,
 )
-from model.predictor import NeuralPredictor  # noqa: E402
-from model.scene import NUM_FUTURE, Scene  # noqa: E402
+from pop.model.predictor import NeuralPredictor  # noqa: E402
+from pop.model.scene import NUM_FUTURE, Scene  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 LENGTHS = ("1", "10", "50", "random")

@@ -5,7 +5,7 @@ core.
     .venv/bin/python bench/cache_stream.py [--requests 60] [--frames 200] [--core 1]
 
 Starts its own ``redis-server`` on a free port (so its command statistics are this run's
-alone) and real ``python -m service.cli`` servers; the streaming server is pinned to one core
+alone) and real ``python -m pop.service.cli`` servers; the streaming server is pinned to one core
 with ``taskset``. Each request or frame carries one new point per agent under a session, as a
 driving stack streaming at 10 Hz would send it; the map is registered once and named by id.
 Round trips count the service's calls to Redis, less the A/B scoreboard's once-a-second
@@ -26,6 +26,7 @@ import grpc
 import httpx
 import numpy as np
 import redis
+
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
@@ -127,7 +128,7 @@ def cache_cost(requests: int, agent_counts: list[int]) -> None:
                 after, published_after = snapshot(client, server)
                 published = published_after - published
                 delta = {c: _minus(after[c], before.get(c, (0, 0))) for c in after}
-                # the A/B scoreboard's publications (once a second, service/request/ab.py) are
+                # the A/B scoreboard's publications (once a second, pop/service/request/ab.py) are
                 # script calls of no request: counted apart
                 sent = {c: delta.get(c, (0, 0))[0] for c in CLIENT_COMMANDS if c != "info"}
                 handshakes = sum(sent[c] for c in HANDSHAKE)

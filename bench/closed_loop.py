@@ -22,11 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from servers import REPO, ServerProcess  # noqa: E402
 
-from clients.sim.cli import PLANNERS, families_of  # noqa: E402
-from clients.sim.protocol import ConstantVelocityPredictor, PredictorFactory  # noqa: E402
-from clients.sim.remote import ServicePredictor  # noqa: E402
-from clients.sim.report import render_report, update_docs  # noqa: E402
-from clients.sim.runner import collect_summaries, run_experiment, write_results  # noqa: E402
+from pop.sim.cli import PLANNERS, families_of  # noqa: E402
+from pop.sim.protocol import ConstantVelocityPredictor, PredictorFactory  # noqa: E402
+from pop.sim.remote import ServicePredictor  # noqa: E402
+from pop.sim.report import render_report, update_docs  # noqa: E402
+from pop.sim.runner import collect_summaries, run_experiment, write_results  # noqa: E402
 
 RUNS: tuple[tuple[str, int], ...] = (("cv", 1), ("hivt", 1), ("pop", 1), ("hivt", 3), ("pop", 3))
 DURATION_S = 8.0  # the paper's episode length; the families' conflicts lie in the first 80 m

@@ -23,8 +23,8 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scenes import scene, targets  # noqa: E402
 
-from model.features import build_features, collate  # noqa: E402
-from model.predictor import NeuralPredictor  # noqa: E402
+from pop.model.features import build_features, collate  # noqa: E402
+from pop.model.predictor import NeuralPredictor  # noqa: E402
 
 
 def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:

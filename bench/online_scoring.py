@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from service.ops.metrics import Metrics
-from service.request.ab import OnlineScorer
-from service.request.resample import complete_track
+from pop.service.ops.metrics import Metrics
+from pop.service.request.ab import OnlineScorer
+from pop.service.request.resample import complete_track
 
 
 def stream(

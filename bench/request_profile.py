@@ -4,7 +4,7 @@ before and after each block of requests) next to the client's end-to-end time.
 
     .venv/bin/python bench/request_profile.py [--agents 32 256] [--requests 30]
 
-One ``python -m service.cli`` subprocess on loopback (bench/servers.py), requests one at a
+One ``python -m pop.service.cli`` subprocess on loopback (bench/servers.py), requests one at a
 time (so queue is ~0 and features, network, world are the request's own), the two transports
 interleaved. The scenes are bench/scenes.py's (every agent predicted, 50-step histories, 100
 lanes); packed means ``track`` columns and ``packed_trajectories`` on HTTP, ``Agent.track``
@@ -29,7 +29,7 @@ from scenes import packed, request  # noqa: E402
 from servers import ServerProcess, metric  # noqa: E402
 from service_speed import Clients, message, pct  # noqa: E402
 
-from service.ops.metrics import STAGES  # noqa: E402
+from pop.service.ops.metrics import STAGES  # noqa: E402
 
 TRANSPORTS = ("http", "grpc")
 FORMS = ("points", "packed")

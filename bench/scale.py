@@ -9,7 +9,7 @@ a request goes.
 ``--forms points`` measures a server that predates the packed forms (an earlier commit's
 checkout, with this file copied in and ``PYTHONPATH`` at that checkout), for a before/after.
 
-One ``python -m service.cli`` subprocess on loopback (bench/servers.py), one inference thread.
+One ``python -m pop.service.cli`` subprocess on loopback (bench/servers.py), one inference thread.
 Packed means ``track`` columns in JSON and ``Agent.track`` in protobuf, and on HTTP the answer
 as columns (``packed_trajectories``). Each path of one agent count gets the same number of
 calls, chosen so that a count takes about ``--budget-s`` seconds (at least 15 calls, so the
@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from pop.v1 import prediction_pb2 as pb
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,8 +37,8 @@ from scenes import packed, request, scene, targets  # noqa: E402
 from servers import ServerProcess, metric  # noqa: E402
 from service_speed import Clients, message, pct  # noqa: E402
 
-from model.features import build_features, collate  # noqa: E402
-from model.predictor import NeuralPredictor  # noqa: E402
+from pop.model.features import build_features, collate  # noqa: E402
+from pop.model.predictor import NeuralPredictor  # noqa: E402
 
 DEFAULT_AGENTS = [8, 32, 64, 128, 256, 512, 1024]
 PATHS = ("bare model", "HTTP points", "HTTP packed", "gRPC points", "gRPC packed")

@@ -54,7 +54,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    from model.data.av2 import load_av2_scenario
+    from pop.model.data.av2 import load_av2_scenario
 
     scene = load_av2_scenario(AV2_SCENE)
     now = 49
@@ -72,7 +72,7 @@ def main() -> None:
     if args.redis_url:
         env["REDIS_URL"] = args.redis_url
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "--log-level", "warning"], env=env, cwd=ROOT
+        [sys.executable, "-m", "pop.service.cli", "--log-level", "warning"], env=env, cwd=ROOT
     )
     try:
         client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)

@@ -1,4 +1,4 @@
-"""Real servers for the service benchmarks: ``python -m service.cli`` as a subprocess on free
+"""Real servers for the service benchmarks: ``python -m pop.service.cli`` as a subprocess on free
 loopback ports (so the server's CPU is its own process's, not shared with the client's GIL)."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def free_port() -> int:
 
 
 class ServerProcess:
-    """``python -m service.cli`` with the given ``POP_*`` settings, ready on entry; ``cpus``
+    """``python -m pop.service.cli`` with the given ``POP_*`` settings, ready on entry; ``cpus``
     pins it (``taskset``) to those cores."""
 
     def __init__(self, cpus: str | None = None, **settings: object) -> None:
@@ -34,7 +34,7 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
 
     def __enter__(self) -> ServerProcess:
-        command = [sys.executable, "-m", "service.cli", "--port", str(self.port)]
+        command = [sys.executable, "-m", "pop.service.cli", "--port", str(self.port)]
         command += ["--grpc-port", str(self.grpc_port), "--log-level", "warning"]
         if self.cpus is not None:
             command = ["taskset", "-c", self.cpus, *command]

@@ -4,7 +4,7 @@ with batching on and off.
 
     .venv/bin/python bench/service_speed.py [--requests 200] [--seconds 3] [--repeats 3]
 
-Servers are real ``python -m service.cli`` subprocesses on loopback (bench/servers.py).
+Servers are real ``python -m pop.service.cli`` subprocesses on loopback (bench/servers.py).
 Clients send pre-encoded requests (JSON bytes, a built protobuf message) and read the answer
 without decoding it, so the client's own cost stays small next to the server's.
 """
@@ -22,6 +22,7 @@ from pathlib import Path
 import grpc
 import httpx
 import numpy as np
+
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
@@ -30,7 +31,7 @@ from model_speed import table  # noqa: E402
 from scenes import request, scene, targets  # noqa: E402
 from servers import ServerProcess  # noqa: E402
 
-from model.predictor import NeuralPredictor  # noqa: E402
+from pop.model.predictor import NeuralPredictor  # noqa: E402
 
 
 def message(body: dict) -> pb.PredictRequest:

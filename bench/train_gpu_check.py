@@ -1,11 +1,11 @@
 """Training on a GPU against the CPU, and N processes against one: a check of the CUDA/NCCL
-path of model/train.py for a machine with GPUs (the build machine has none).
+path of pop/model/train.py for a machine with GPUs (the build machine has none).
 
     python bench/train_gpu_check.py                          # --device cuda, N = the GPUs here
     python bench/train_gpu_check.py --device cpu --nproc 2   # the same on the CPU (gloo)
 
 It writes a small dataset of synthetic scenes (bench/scenes.py: cars on parallel lanes, with
-60 future steps) to a temporary folder and runs the real command, ``python -m model.cli
+60 future steps) to a temporary folder and runs the real command, ``python -m pop.model.cli
 train STAGE --preset tiny``, for stage hivt and then stage pop (distilled from the reference
 hivt run, which is also its initialisation, so the teacher runs on the device too):
 
@@ -40,9 +40,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scenes import scene, targets  # noqa: E402
 
-from model.checkpoint import load_checkpoint  # noqa: E402
-from model.data.store import ShardScene, save_lane_graph, write_shard  # noqa: E402
-from model.predictor import NeuralPredictor  # noqa: E402
+from pop.model.checkpoint import load_checkpoint  # noqa: E402
+from pop.model.data.store import ShardScene, save_lane_graph, write_shard  # noqa: E402
+from pop.model.predictor import NeuralPredictor  # noqa: E402
 
 
 def write_dataset(root: Path, train: int, val: int, agents: int, lanes: int) -> Path:
@@ -69,7 +69,7 @@ def pop_train(args: list[str], nproc: int | None) -> None:
     cmd = [sys.executable]
     if nproc:
         cmd += ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"]
-    cmd += ["-m", "model.cli", "train", *args]
+    cmd += ["-m", "pop.model.cli", "train", *args]
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     if done.returncode != 0:
         sys.exit(f"failed ({done.returncode}): {' '.join(cmd)}\n{done.stdout[-3000:]}"

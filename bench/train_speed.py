@@ -4,7 +4,7 @@
 
 The data set in data/ is not in the repository, so the scenes are synthetic (bench/scenes.py:
 32 agents with 50 history and 60 future steps, 100 lanes), through the real training path:
-``model.train.prepare_batch`` (observation masking, features, reconstruction targets, the
+``pop.model.train.prepare_batch`` (observation masking, features, reconstruction targets, the
 teacher's view) → ``compute_losses`` → backward → gradient clipping → AdamW, with the shipped
 preset's network (hidden 64). Stage ``pop`` distils from the shipped ``hivt`` checkpoint.
 """
@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_speed import table  # noqa: E402
 from scenes import scene  # noqa: E402
 
-from model.checkpoint import load_checkpoint, shipped_checkpoint  # noqa: E402
-from model.network import TrajectoryNetwork  # noqa: E402
-from model.train import STAGES, compute_losses, param_groups, prepare_batch, preset  # noqa: E402
+from pop.model.checkpoint import load_checkpoint, shipped_checkpoint  # noqa: E402
+from pop.model.network import TrajectoryNetwork  # noqa: E402
+from pop.model.train import STAGES, compute_losses, param_groups, prepare_batch, preset  # noqa: E402
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # pop serve: HTTP (POP_PORT 8000) and gRPC (POP_GRPC_PORT 50051) in one process, CPU torch,
-# the shipped checkpoints inside (package data of model/checkpoints).
+# the shipped checkpoints inside (package data of pop/model/checkpoints).
 #   docker build -f deploy/Dockerfile -t pop-prediction-service .     (from the repository root)
 # Checked offline by tests/deploy/test_deploy.py (a rule check, not hadolint); dockerfilelint 1.8.0
 # flags only HEALTHCHECK --start-period, a false positive of its option regex (--\w+).
@@ -15,15 +15,17 @@ ENV PATH=/opt/venv/bin:$PATH
 # the CPU build first, from PyTorch's CPU index: PyPI's torch==2.13.0 would pull CUDA
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 WORKDIR /src
+# every runtime dependency at its locked version (make lock), torch already satisfied above
+COPY requirements.lock ./
+RUN pip install -r requirements.lock
+# the two distributions of the namespace pop: the client (SDK, stubs) and the server, which
+# carries the shipped checkpoints as package data of pop/model/checkpoints
 COPY pyproject.toml README.md ./
-COPY model/ model/
-COPY pop_cli/ pop_cli/
-COPY service/ service/
 COPY clients/ clients/
-COPY proto/ proto/
-# torch==2.13.0 is already satisfied, so this resolves the rest from PyPI without CUDA
-RUN pip install . \
-    && python -c "from model.checkpoint import shipped_checkpoint as c; \
+COPY pop/ pop/
+RUN pip install --no-deps ./clients . \
+    && pip check \
+    && python -c "from pop.model.checkpoint import shipped_checkpoint as c; \
 assert all(c(n).is_file() for n in ('hivt', 'pop')), 'shipped checkpoints missing'"
 
 # -- runtime: the environment only, as a non-root user ------------------------------------
@@ -45,7 +47,7 @@ EXPOSE 8000 50051
 # ready = both models loaded (503 while loading); the start period covers the model load
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('POP_PORT', '8000'), timeout=2)"]
-# SIGTERM drains gRPC then HTTP within 10 s (service/process.py GRACE_S)
+# SIGTERM drains gRPC then HTTP within 10 s (pop/service/process.py GRACE_S)
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["pop"]
 CMD ["serve"]

@@ -1,8 +1,8 @@
 """Generate the Python gRPC stubs of ``pop.v1`` from ``proto/pop/v1/*.proto``.
 
 Run from the repository root with ``make proto`` (= ``.venv/bin/python proto/generate.py``).
-The generated modules are committed next to their ``.proto`` files and imported as
-``pop.v1.prediction_pb2`` (pyproject maps the package ``pop`` to ``proto/pop``);
+The generated modules are committed in the client distribution, ``clients/pop/v1/``, and
+imported as ``pop.v1.prediction_pb2`` by the SDK and the server alike;
 ``tests/service/rpc/test_grpc_api.py::test_committed_stubs_match_the_proto_sources`` fails
 when they are stale.
 """
@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 PROTO_ROOT = Path(__file__).resolve().parent
+STUBS_ROOT = PROTO_ROOT.parent / "clients"  # the client distribution: clients/pop/v1
 GENERATED_SUFFIXES = ("_pb2.py", "_pb2.pyi", "_pb2_grpc.py")
 
 
@@ -20,8 +21,9 @@ def proto_files() -> list[Path]:
     return sorted((PROTO_ROOT / "pop").rglob("*.proto"))
 
 
-def generate(out_dir: Path = PROTO_ROOT) -> list[Path]:
-    """Write the stubs under ``out_dir`` (same tree as the sources); returns their paths."""
+def generate(out_dir: Path = STUBS_ROOT) -> list[Path]:
+    """Write the stubs under ``out_dir`` (``pop/v1/...``, the tree of the sources); returns
+    their paths."""
     import grpc_tools
     from grpc_tools import protoc
 
@@ -39,7 +41,7 @@ def generate(out_dir: Path = PROTO_ROOT) -> list[Path]:
     ]
     if protoc.main(args) != 0:
         raise RuntimeError(f"protoc failed: {' '.join(args)}")
-    return sorted(p for s in GENERATED_SUFFIXES for p in out_dir.rglob(f"*{s}"))
+    return sorted(p for s in GENERATED_SUFFIXES for p in (out_dir / "pop").rglob(f"*{s}"))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 ``redis-server`` of the session's own, and a real AV2 scene. The helpers they use (ports,
 processes, servers, scenes as requests) are in ``tests/helpers``.
 
-Checkpoints: the shipped ones in ``model/checkpoints``.
+Checkpoints: the shipped ones in ``pop/model/checkpoints``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from model.checkpoint import shipped_checkpoint
+from pop.model.checkpoint import shipped_checkpoint
 from tests.helpers.processes import RedisProcess, start_redis
 from tests.helpers.scenes import AV2_SCENE
 
@@ -30,8 +30,8 @@ def checkpoint_dir() -> Path | None:
 @pytest.fixture(scope="session")
 def registry(checkpoint_dir: Path | None):
     """Both models loaded and warmed once, shared by every server of the run."""
-    from service.inference.registry import ModelRegistry
-    from service.ops.settings import Settings
+    from pop.service.inference.registry import ModelRegistry
+    from pop.service.ops.settings import Settings
 
     loaded = ModelRegistry(Settings(checkpoint_dir=checkpoint_dir))
     loaded.load()
@@ -51,6 +51,6 @@ def redis_server() -> Iterator[RedisProcess]:
 
 @pytest.fixture(scope="session")
 def av2_scene():
-    from model.data.av2 import load_av2_scenario
+    from pop.model.data.av2 import load_av2_scenario
 
     return load_av2_scenario(AV2_SCENE)

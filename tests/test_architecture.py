@@ -1,8 +1,9 @@
 """The import rules of the code's rooms (README, Architecture), read from the source:
 
 - no module imports one that imports it back, directly or around a longer loop;
-- the layers point one way: ``model`` knows nothing of ``service``, ``clients`` or the
-  ``pop`` command; ``service`` and ``clients`` know nothing of each other or of the command;
+- the layers point one way: ``pop.model`` knows nothing of any other room; ``pop.service``
+  and ``pop.client`` know nothing of each other; the client distribution (``pop.client``,
+  ``pop.v1``) imports nothing of the server's, so it installs and runs alone;
 - no private name (``_x``) is imported from another package, tests and benchmarks included.
 
 Every import counts, also those inside functions: a lazy import still ties the two files.
@@ -19,13 +20,18 @@ import pytest
 
 from tests.helpers.paths import REPO
 
-PACKAGES = ("model", "service", "clients", "pop_cli")
-# what each top-level package may import of the others
+# the rooms, each a package of the namespace pop, by the folder that holds it
+ROOTS = {"pop": ("model", "service", "sim", "replay", "cli"), "clients/pop": ("client", "v1")}
+PACKAGES = tuple(f"pop.{room}" for rooms in ROOTS.values() for room in rooms)
+# what each room may import of the others
 ALLOWED = {
-    "model": set(),
-    "service": {"model"},
-    "clients": {"model"},
-    "pop_cli": {"model", "service"},
+    "pop.model": set(),
+    "pop.service": {"pop.model", "pop.v1"},
+    "pop.v1": set(),
+    "pop.client": {"pop.v1"},
+    "pop.replay": {"pop.model", "pop.client"},
+    "pop.sim": {"pop.model", "pop.client", "pop.replay"},
+    "pop.cli": {"pop.model", "pop.service"},
 }
 
 
@@ -37,18 +43,24 @@ class Import:
     line: int
 
 
-def module_name(path: Path) -> str:
-    parts = path.relative_to(REPO).with_suffix("").parts
+def module_name(path: Path, base: Path = REPO) -> str:
+    parts = path.relative_to(base).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def sources(*roots: str) -> dict[str, Path]:
-    return {
-        module_name(p): p
-        for root in roots
-        for p in sorted((REPO / root).rglob("*.py"))
-        if "_pb2" not in p.name
-    }
+def sources(*packages: str) -> dict[str, Path]:
+    """Dotted name -> file of every module of ``packages`` (rooms ``pop.<room>``, or folders
+    of the repository such as ``tests``), generated stubs left out."""
+    out: dict[str, Path] = {}
+    for package in packages:
+        if package.startswith("pop."):
+            room = package.removeprefix("pop.")
+            folder = next(f for f, rooms in ROOTS.items() if room in rooms)
+            base, files = (REPO / folder).parent, (REPO / folder / room).rglob("*.py")
+        else:
+            base, files = REPO, (REPO / package).rglob("*.py")
+        out.update({module_name(p, base): p for p in sorted(files) if "_pb2" not in p.name})
+    return out
 
 
 def imports(name: str, path: Path, modules: dict[str, Path]) -> Iterator[Import]:
@@ -80,7 +92,9 @@ def code() -> tuple[dict[str, Path], list[Import]]:
 
 
 def top(module: str) -> str:
-    return module.split(".")[0]
+    """The room of a module: ``pop.<room>``, else its top-level package."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "pop" else parts[0]
 
 
 def test_the_layers_point_one_way(code) -> None:
@@ -170,10 +184,13 @@ def test_the_rules_catch_what_they_forbid(tmp_path) -> None:
     assert strongly_connected(graph) == [{"a", "b", "c"}]
     assert strongly_connected({"a": {"b"}, "b": set()}) == []
     source = tmp_path / "mod.py"
-    source.write_text("from service.core import _hidden, shown\nimport model.scene\n")
+    source.write_text("from pop.service.core import _hidden, shown\nimport pop.model.scene\n")
     found = list(
         Import(i.importer, i.module, i.names, i.line)
-        for i in imports("model.mod", source, {"model.scene": source})
+        for i in imports("pop.client.mod", source, {"pop.model.scene": source})
     )
-    assert Import("model.mod", "service.core", ("_hidden", "shown"), 1) in found
-    assert Import("model.mod", "model.scene", (), 2) in found
+    assert Import("pop.client.mod", "pop.service.core", ("_hidden", "shown"), 1) in found
+    assert Import("pop.client.mod", "pop.model.scene", (), 2) in found
+    assert top("pop.model.scene") == "pop.model" and top("tests.helpers") == "tests"
+    assert "pop.model" not in ALLOWED["pop.client"]  # the client distribution stands alone
+    assert module_name(REPO / "clients/pop/client/http.py", REPO / "clients") == "pop.client.http"

@@ -1,7 +1,7 @@
 """deploy/ checked offline: the Kubernetes manifests against the official schemas (strict,
 so an unknown or misspelt field fails), the kustomizations' references, the Dockerfile
 against the rules that matter (a rule check written here, not hadolint), the compose file,
-and every environment variable they set against ``service.ops.settings.env_names()``.
+and every environment variable they set against ``pop.service.ops.settings.env_names()``.
 
 Validator: ``kubernetes-validate`` (dev extra), which bundles the JSON schemas of the
 Kubernetes OpenAPI per release and validates with ``jsonschema``; no network, no cluster.
@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from service.ops.settings import Settings, env_names
-from service.process import GRACE_S
+from pop.service.ops.settings import Settings, env_names
+from pop.service.process import GRACE_S
 from tests.helpers.paths import REPO
 
 ROOT = REPO
@@ -195,7 +195,7 @@ def settings_env(env: dict[str, str]) -> None:
     """Every variable is a setting (or pending) and the values parse as Settings."""
     names = set(env_names().values())
     unknown = {k for k in env if k not in names and k not in PENDING}
-    assert not unknown, f"not settings (service.ops.settings.env_names()): {sorted(unknown)}"
+    assert not unknown, f"not settings (pop.service.ops.settings.env_names()): {sorted(unknown)}"
     Settings.from_env({k: v for k, v in env.items() if k in names})
 
 
@@ -297,8 +297,11 @@ def test_dockerfile_rules() -> None:
     pin = re.search(r'"torch==([^"]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
     assert f"torch=={pin}" in torch_run
     assert "--index-url https://download.pytorch.org/whl/cpu" in torch_run
-    package_run = next(i for i, r in enumerate(runs) if re.search(r"pip install \.(\s|$)", r))
-    assert torch_runs[0] < package_run
+    # then the lock, then the two distributions without resolving anything again
+    lock_run = next(i for i, r in enumerate(runs) if "pip install -r requirements.lock" in r)
+    package_run = next(i for i, r in enumerate(runs) if "pip install --no-deps ./clients ." in r)
+    assert torch_runs[0] < lock_run < package_run
+    assert "pip check" in runs[package_run]
     env = dockerfile_env()
     assert env["POP_HOST"] == "0.0.0.0" and env["POP_TORCH_THREADS"] == "1"
     # hadolint's DL3000/DL3006/DL4006-style basics: absolute WORKDIR, tagged base images
@@ -321,13 +324,31 @@ def test_dockerignore_keeps_the_context_small_and_sufficient() -> None:
         if w == "COPY" and "--from" not in rest
         for src in rest.split()[:-1]
     ]
-    assert "pyproject.toml" in copied and "model/" in copied
+    assert {"pyproject.toml", "requirements.lock", "clients/", "pop/"} <= set(copied)
     for src in copied:
         name = src.rstrip("/")
         assert (ROOT / name).exists(), src
         assert name not in patterns, f"{src} is copied but ignored"
-    # the checkpoints travel as package data of model/
+    # the checkpoints travel as package data of pop/model/
     assert not any("checkpoints" in p or p.endswith(".pt") for p in patterns)
+
+
+def test_the_lock_pins_every_runtime_dependency_of_both_distributions() -> None:
+    """requirements.lock (the image's) pins exact versions, and the dev lock holds it."""
+
+    def pins(name: str) -> dict[str, str]:
+        lines = (ROOT / name).read_text().splitlines()
+        rows = [ln.split("==") for ln in lines if ln.strip() and not ln.startswith("#")]
+        assert all(len(r) == 2 for r in rows), f"{name}: only name==version lines"
+        return {n.lower().replace("_", "-"): v for n, v in rows}
+
+    runtime, dev = pins("requirements.lock"), pins("requirements-dev.lock")
+    assert runtime.items() <= dev.items(), "the runtime lock is a part of the dev lock"
+    for required in ("torch", "numpy", "fastapi", "grpcio", "protobuf", "httpx", "redis"):
+        assert required in runtime, required
+    # what the image must not carry: the simulator, the training extras, the test tools
+    for extra in ("eclipse-sumo", "matplotlib", "pytest", "selenium"):
+        assert extra not in runtime and extra in dev, extra
 
 
 # -- what the image carries: the build stage's `pip install .`, served from outside the repo --
@@ -362,17 +383,23 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     wheels = tmp_path / "wheels"
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
     subprocess.run(
-        pip + ["wheel", "--no-deps", "--no-build-isolation", ".", "-w", str(wheels)],
+        pip + ["wheel", "--no-deps", "--no-build-isolation", "./clients", ".", "-w", str(wheels)],
         cwd=context,
         check=True,
         timeout=120,
     )
-    (wheel,) = wheels.glob("*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
-    assert {"model/checkpoints/hivt.pt", "model/checkpoints/pop.pt"} <= set(names)
+    server, client = (
+        next(wheels.glob(f"{name}-*.whl")) for name in ("pop_prediction_service", "pop_client")
+    )
+    names = zipfile.ZipFile(server).namelist()
+    assert {"pop/model/checkpoints/hivt.pt", "pop/model/checkpoints/pop.pt"} <= set(names)
+    assert not any(n.startswith(("pop/client/", "pop/v1/", "pop/__init__")) for n in names)
+    assert "pop/v1/prediction_pb2.py" in zipfile.ZipFile(client).namelist()
     site = tmp_path / "site"
     subprocess.run(
-        pip + ["install", "--no-deps", "--target", str(site), str(wheel)], check=True, timeout=120
+        pip + ["install", "--no-deps", "--target", str(site), str(client), str(server)],
+        check=True,
+        timeout=120,
     )
 
     image_env = {k: v for k, v in dockerfile_env().items() if k != "PATH"}
@@ -380,21 +407,25 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     env.update(POP_HOST="127.0.0.1", POP_PORT=str(free_port()), POP_GRPC_PORT=str(free_port()))
     env.pop("REDIS_URL", None)
     probe = subprocess.run(
-        [sys.executable, "-c", "import model; print(model.__file__)"],
+        [
+            sys.executable,
+            "-c",
+            "import pop.model, pop.v1; print(pop.model.__file__, pop.v1.__file__)",
+        ],
         env=env,
         cwd=tmp_path,
         capture_output=True,
         text=True,
         check=True,
     )
-    assert probe.stdout.strip().startswith(str(site)), "served from the repository, not the wheel"
+    assert all(f.startswith(str(site)) for f in probe.stdout.split()), "served from the repository"
     (health,) = [rest for w, rest in instructions() if w == "HEALTHCHECK"]
     check = _json.loads(health[health.index("CMD") + 3 :].strip())
     assert check[0] == "python"  # the image's venv python; here, this interpreter
     check[0] = sys.executable
     log = (tmp_path / "serve.log").open("w")
     server = subprocess.Popen(
-        [sys.executable, "-m", "pop_cli", "serve", "--log-level", "info"],
+        [sys.executable, "-m", "pop.cli", "serve", "--log-level", "info"],
         env=env,
         cwd=tmp_path,
         stdout=subprocess.DEVNULL,

@@ -99,9 +99,9 @@ class LiveServer:
     ports, ready on entry: HTTP at ``url``, gRPC at ``grpc_target``."""
 
     def __init__(self, service, wait_ready: bool = True) -> None:
-        from service.process import Server
+        from pop.service.process import Server
 
-        self.service = service  # the parts (service.assembly.Service) the servers run on
+        self.service = service  # the parts (pop.service.assembly.Service) the servers run on
         self.wait_ready = wait_ready
         self.port = free_port()
         self.grpc_port = free_port()
@@ -152,7 +152,7 @@ class LiveServer:
 
 
 class ServeProcess:
-    """``python -m service.cli`` (what ``pop serve`` runs) as a process of the test's own, on
+    """``python -m pop.service.cli`` (what ``pop serve`` runs) as a process of the test's own, on
     free loopback ports, its output in ``log_path``, ``env`` added to the environment;
     killed on exit if still running."""
 
@@ -165,7 +165,7 @@ class ServeProcess:
         self.log_path = log_path
         self._log = log_path.open("w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "--port", str(self.port),
+            [sys.executable, "-m", "pop.service.cli", "--port", str(self.port),
              "--grpc-port", str(self.grpc_port)],
             cwd=REPO,
             env={**os.environ, "POP_TORCH_THREADS": "1", **(env or {})},
@@ -188,7 +188,7 @@ class ServeProcess:
 
 def serve(registry, **settings) -> LiveServer:
     """A server over the shared models; ``settings`` override Settings' defaults."""
-    from service.assembly import assemble
-    from service.ops.settings import Settings
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
 
     return LiveServer(assemble(Settings(**settings), registry=registry))

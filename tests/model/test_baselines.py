@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.baselines import ConstantVelocityPredictor
-from model.observation import observe
-from model.prediction import Predictor
-from model.scene import CURRENT_STEP, NUM_FUTURE, NUM_STEPS, TIME_STEP, Agents, LaneGraph, Scene
+from pop.model.baselines import ConstantVelocityPredictor
+from pop.model.observation import observe
+from pop.model.prediction import Predictor
+from pop.model.scene import CURRENT_STEP, NUM_FUTURE, NUM_STEPS, TIME_STEP, Agents, LaneGraph, Scene
 
 SECONDS = np.arange(NUM_STEPS) * TIME_STEP
 

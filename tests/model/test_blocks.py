@@ -1,4 +1,4 @@
-"""Blocked interaction (model/features.py, model/network.py): every agent in one block, a block
+"""Blocked interaction (pop/model/features.py, network.py): every agent in one block, a block
 attends to a bounded set of agents and lanes, and where that set covers the scene the
 network's outputs are those of one block over everything (the dense interaction)."""
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.data.polyline import resample_polyline
-from model.features import (
+from pop.model.data.polyline import resample_polyline
+from pop.model.features import (
     FeatureConfig,
     block_sources,
     build_features,
@@ -22,8 +22,8 @@ from model.features import (
     padded_rows,
     spatial_blocks,
 )
-from model.network import NetworkConfig, TrajectoryNetwork
-from model.scene import LaneGraph
+from pop.model.network import NetworkConfig, TrajectoryNetwork
+from pop.model.scene import LaneGraph
 from tests.helpers.paths import REPO
 
 sys.path.insert(0, str(REPO / "bench"))

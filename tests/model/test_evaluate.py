@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.baselines import ConstantVelocityPredictor
-from model.data.av2 import load_av2_scenario
-from model.evaluate import (
+from pop.model.baselines import ConstantVelocityPredictor
+from pop.model.data.av2 import load_av2_scenario
+from pop.model.evaluate import (
     DEFAULT_LENGTHS,
     KEPT_SECTIONS_MARKER,
     MIN_SCORED_DISPLACEMENT_M,
@@ -30,8 +30,8 @@ from model.evaluate import (
     split_scenes,
     write_results_markdown,
 )
-from model.prediction import Prediction
-from model.scene import (
+from pop.model.prediction import Prediction
+from pop.model.scene import (
     AGENT_GROUPS,
     CURRENT_STEP,
     NUM_FUTURE,
@@ -427,9 +427,9 @@ def test_markdown_ratio_group_and_calibration_tables(tmp_path: Path) -> None:
 def _dataset(root: Path) -> dict[str, int]:
     """A built dataset by hand: ``test`` of synthetic SUMO scenes; ``val`` of those beside the
     NGSIM fixture recordings (Peachtree gives two windows, Lankershim's clip none)."""
-    from model.data.ngsim import build_ngsim_shard
-    from model.data.store import ShardScene, save_lane_graph, write_shard
-    from model.data.sumo.build import NgsimJob
+    from pop.model.data.ngsim import build_ngsim_shard
+    from pop.model.data.store import ShardScene, save_lane_graph, write_shard
+    from pop.model.data.sumo.build import NgsimJob
 
     ngsim = FIXTURES / "commonroad-ngsim"
     save_lane_graph(LaneGraph.empty(), root / "networks" / "testville.npz")
@@ -454,7 +454,7 @@ def _dataset(root: Path) -> dict[str, int]:
 
 
 def test_ngsim_windows_are_told_from_sumo_ones(tmp_path: Path) -> None:
-    from model.data.store import SplitReader
+    from pop.model.data.store import SplitReader
 
     assert _dataset(tmp_path) == {"test": 4, "val": 4 + 2 + 0 + 4}
     val = SplitReader(tmp_path, "val")
@@ -481,8 +481,8 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     (the network is not what this test is about)."""
     from types import SimpleNamespace
 
-    from model import cli
-    from model.predictor import NeuralPredictor
+    from pop.model import cli
+    from pop.model.predictor import NeuralPredictor
 
     class Loaded(Confident):
         def __init__(self, name: str) -> None:

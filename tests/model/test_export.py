@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from model.export import ExportError, export_model, load_exported
-from model.features import build_features, collate
-from model.predictor import BATCH_FIELDS, NeuralPredictor
-from model.scene import CURRENT_STEP
+from pop.model.export import ExportError, export_model, load_exported
+from pop.model.features import build_features, collate
+from pop.model.predictor import BATCH_FIELDS, NeuralPredictor
+from pop.model.scene import CURRENT_STEP
 from tests.helpers.paths import REPO
 
 sys.path.insert(0, str(REPO / "bench"))
@@ -25,7 +25,7 @@ from scenes import scene as synthetic_scene  # noqa: E402
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("exported")
     done = subprocess.run(
-        [sys.executable, "-m", "model.cli", "export", "pop", "--out", str(out)],
+        [sys.executable, "-m", "pop.model.cli", "export", "pop", "--out", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr

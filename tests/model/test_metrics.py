@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from model.metrics import (
+from pop.model.metrics import (
     CALIBRATION_NAMES,
     RELIABILITY_BINS,
     MetricAccumulator,

@@ -11,26 +11,26 @@ import numpy as np
 import pytest
 import torch
 
-from model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, sha256_of
-from model.data.store import SplitReader
-from model.data.sumo.build import build_dataset, tiny_plan
-from model.features import FeatureConfig, build_features, collate, reconstruction_targets
-from model.losses import (
+from pop.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, sha256_of
+from pop.model.data.store import SplitReader
+from pop.model.data.sumo.build import build_dataset, tiny_plan
+from pop.model.features import FeatureConfig, build_features, collate, reconstruction_targets
+from pop.model.losses import (
     distillation_loss,
     laplace_wta,
     mixture_classification,
     reconstruction_loss,
 )
-from model.network import NetworkConfig, TrajectoryNetwork, count_parameters
-from model.observation import (
+from pop.model.network import NetworkConfig, TrajectoryNetwork, count_parameters
+from pop.model.observation import (
     MaskConfig,
     hidden_history,
     observe,
     random_observation,
 )
-from model.predictor import NeuralPredictor
-from model.scene import CURRENT_STEP, NUM_FUTURE, NUM_HISTORY, ObjectType
-from model.train import compute_losses, param_groups, prepare_batch, preset, train
+from pop.model.predictor import NeuralPredictor
+from pop.model.scene import CURRENT_STEP, NUM_FUTURE, NUM_HISTORY, ObjectType
+from pop.model.train import compute_losses, param_groups, prepare_batch, preset, train
 
 torch.set_num_threads(2)
 SMALL = NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1, dropout=0.0)
@@ -141,7 +141,7 @@ def test_modes_keep_their_identity_through_decoder_and_sort(scenes) -> None:
     torch.testing.assert_close(after.loc, before.loc[:, :, swap], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(after.logits, before.logits[:, :, swap], atol=1e-5, rtol=1e-5)
 
-    from model.checkpoint import LoadedModel
+    from pop.model.checkpoint import LoadedModel
 
     loaded = LoadedModel("m", net, FeatureConfig(), {"sha256": "0" * 64}, Path("m.pt"))
     [prediction] = NeuralPredictor(loaded, jit=False).predict([scene], [targets])
@@ -266,7 +266,7 @@ def test_reconstruction_loss_ignores_visible_steps() -> None:
 
 
 def _fake_output(b: int, a: int, k: int):
-    from model.network import Output
+    from pop.model.network import Output
 
     d = 8
     return Output(
@@ -407,7 +407,7 @@ def test_checkpoint_round_trip_and_tamper_detection(tmp_path: Path, scenes) -> N
 
 
 def test_the_ablation_s_proposal_view_answers_with_the_first_pass(scenes) -> None:
-    from model.ablation import ProposalView
+    from pop.model.ablation import ProposalView
 
     torch.manual_seed(6)
     net = TrajectoryNetwork(SMALL).eval()

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.predictor import NeuralPredictor, example_batch
-from model.scene import CURRENT_STEP
+from pop.model.predictor import NeuralPredictor, example_batch
+from pop.model.scene import CURRENT_STEP
 from tests.helpers.paths import REPO
 
 sys.path.insert(0, str(REPO / "bench"))

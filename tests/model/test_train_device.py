@@ -1,4 +1,4 @@
-"""``pop train --device`` (model/train.py): which device a process takes, the refusal of an
+"""``pop train --device`` (pop/model/train.py): which device a process takes, the refusal of an
 unusable one, and state files that resume on another kind of device.
 
 What runs here, without a GPU: the device choice (with ``torch.cuda`` faked for the GPU
@@ -26,9 +26,9 @@ import numpy as np
 import pytest
 import torch
 
-import model.train
-from model.checkpoint import load_checkpoint
-from model.train import DeviceError, preset, resolve_device, to_device, train
+import pop.model.train
+from pop.model.checkpoint import load_checkpoint
+from pop.model.train import DeviceError, preset, resolve_device, to_device, train
 from tests.helpers.paths import REPO
 
 ROOT = REPO
@@ -41,7 +41,7 @@ EPOCHS = 2  # the tiny train split: 40 scenes, 5 steps of 8 per epoch
 
 def test_this_checkout_is_the_code_under_test() -> None:
     # the venv's editable install points at another checkout; PYTHONPATH must win
-    assert Path(model.train.__file__).resolve().is_relative_to(ROOT), model.train.__file__
+    assert Path(pop.model.train.__file__).resolve().is_relative_to(ROOT), pop.model.train.__file__
 
 
 def test_auto_is_cuda_when_torch_sees_a_gpu_and_the_cpu_otherwise() -> None:
@@ -72,7 +72,7 @@ def test_each_local_rank_takes_its_own_gpu(monkeypatch) -> None:
 def test_pop_train_device_cuda_without_a_gpu_stops_with_the_message(tmp_path: Path) -> None:
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "proto")])}
-    cmd = [sys.executable, "-m", "model.cli", "train", "hivt", "--preset", "tiny"]
+    cmd = [sys.executable, "-m", "pop.model.cli", "train", "hivt", "--preset", "tiny"]
     cmd += ["--device", "cuda", "--data-dir", str(tmp_path / "none"), "--run-dir", str(run)]
     done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1, done.stderr
@@ -84,7 +84,7 @@ def test_pop_train_device_cuda_without_a_gpu_stops_with_the_message(tmp_path: Pa
 def test_a_batch_moves_whole_and_stays_the_same_on_the_cpu() -> None:
     config = preset("pop-ssl", "tiny")  # the stage with every optional field (recon targets)
     scenes = [bench_scene(6, 50, 10, seed=i, future=True) for i in range(2)]
-    batch, teacher_batch = model.train.prepare_batch(
+    batch, teacher_batch = pop.model.train.prepare_batch(
         scenes, config, np.random.default_rng(0), teacher_view=True
     )
     for b in (batch, teacher_batch):
@@ -98,11 +98,11 @@ def test_a_batch_moves_whole_and_stays_the_same_on_the_cpu() -> None:
 
 
 def test_the_forward_pass_creates_nothing_off_the_batch_device() -> None:
-    from model.network import TrajectoryNetwork
+    from pop.model.network import TrajectoryNetwork
 
     config = preset("pop-ssl", "tiny")
     scenes = [bench_scene(6, 50, 10, seed=i, future=True) for i in range(2)]
-    batch, _ = model.train.prepare_batch(scenes, config, np.random.default_rng(0), False)
+    batch, _ = pop.model.train.prepare_batch(scenes, config, np.random.default_rng(0), False)
     net = TrajectoryNetwork(config.network).to("meta")
     out = net(to_device(batch, torch.device("meta")), reconstruct=True)
     assert out.loc.device.type == "meta" and out.recon_loc.device.type == "meta"
@@ -113,7 +113,7 @@ def test_the_forward_pass_creates_nothing_off_the_batch_device() -> None:
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from model.data.sumo.build import build_dataset, tiny_plan
+    from pop.model.data.sumo.build import build_dataset, tiny_plan
 
     root = tmp_path_factory.mktemp("data")
     build_dataset(root, tiny_plan(), workers=1, progress=False)
@@ -166,7 +166,7 @@ def test_a_run_resumes_from_a_state_written_on_another_device(
 
     # the same run, stopped at the first epoch's end (its state.pt is written, step 5)
     run = tmp_path / "moved"
-    prepare, calls = model.train.prepare_batch, []
+    prepare, calls = pop.model.train.prepare_batch, []
 
     def stop_in_the_second_epoch(*args, **kwargs):
         calls.append(1)
@@ -174,10 +174,10 @@ def test_a_run_resumes_from_a_state_written_on_another_device(
             raise Interrupted
         return prepare(*args, **kwargs)
 
-    monkeypatch.setattr(model.train, "prepare_batch", stop_in_the_second_epoch)
+    monkeypatch.setattr(pop.model.train, "prepare_batch", stop_in_the_second_epoch)
     with pytest.raises(Interrupted):
         train(config, data, run, run / "hivt.pt", "test", progress=False, device="cpu")
-    monkeypatch.setattr(model.train, "prepare_batch", prepare)
+    monkeypatch.setattr(pop.model.train, "prepare_batch", prepare)
     state_file = run / "state.pt"
     state = torch.load(state_file, weights_only=True)
     assert state["step"] == 5 and len((run / "metrics.jsonl").read_text().splitlines()) == 1
@@ -245,7 +245,7 @@ def test_two_gpus_under_torchrun_follow_one_gpu_with_the_doubled_batch(
         cmd = [sys.executable]
         if nproc:
             cmd += ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"]
-        cmd += ["-m", "model.cli", "train", "hivt", "--preset", "tiny", "--device", "cuda"]
+        cmd += ["-m", "pop.model.cli", "train", "hivt", "--preset", "tiny", "--device", "cuda"]
         cmd += ["--data-dir", str(data), "--run-dir", str(run), "--epochs", "3"]
         cmd += ["--batch-size", str(batch), "--threads", "1"]
         done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,

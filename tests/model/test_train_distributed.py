@@ -1,4 +1,4 @@
-"""Data-parallel training under ``torchrun`` (model/train.py): two processes with batch B
+"""Data-parallel training under ``torchrun`` (pop/model/train.py): two processes with batch B
 follow one process with batch 2B (the same scenes per step, gradients averaged), rank 0
 alone writes, and the run resumes from its state.
 
@@ -33,9 +33,9 @@ def pop(*args: str, cwd: Path, torchrun: int | None = None) -> subprocess.Comple
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     if torchrun:
         cmd = [str(BIN / "torchrun"), "--standalone", f"--nproc-per-node={torchrun}"]
-        cmd += ["-m", "model.cli", *args]
+        cmd += ["-m", "pop.model.cli", *args]
     else:
-        cmd = [sys.executable, "-m", "model.cli", *args]
+        cmd = [sys.executable, "-m", "pop.model.cli", *args]
     done = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return done
@@ -92,7 +92,7 @@ def test_two_processes_follow_one_process_with_the_doubled_batch(runs) -> None:
 
 
 def test_rank_zero_alone_writes_and_the_checkpoint_loads(runs) -> None:
-    from model.checkpoint import load_checkpoint, manifest_path
+    from pop.model.checkpoint import load_checkpoint, manifest_path
 
     run = runs["two-b"]
     # no other rank's temporary or duplicate files
@@ -117,8 +117,8 @@ def test_a_finished_run_resumes_in_place_and_a_world_size_change_is_refused(
     assert (run / "metrics.jsonl").read_text() == before
     from dataclasses import replace
 
-    from model.train import preset
-    from model.train import train as train_fn
+    from pop.model.train import preset
+    from pop.model.train import train as train_fn
 
     config = replace(preset("hivt", "tiny"), epochs=EPOCHS, batch_size=8, threads=1)
     with pytest.raises(ValueError, match="2 processes"):

@@ -15,9 +15,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from model.checkpoint import shipped_checkpoint
-from service.cli import add_serve_command, serve_main
-from service.ops.settings import Settings, SettingsError
+from pop.model.checkpoint import shipped_checkpoint
+from pop.service.cli import add_serve_command, serve_main
+from pop.service.ops.settings import Settings, SettingsError
 from tests.helpers.paths import REPO
 from tests.helpers.processes import ServeProcess, free_port, wait_until
 
@@ -62,7 +62,7 @@ def test_settings_default_to_a_laptop_and_read_the_environment() -> None:
 
 def test_a_cluster_url_with_a_database_is_refused_at_startup() -> None:
     """Redis Cluster has database 0 only: the server does not start, naming REDIS_URL."""
-    from service.assembly import assemble
+    from pop.service.assembly import assemble
 
     with pytest.raises(SettingsError) as e:
         assemble(Settings(redis_url="redis://127.0.0.1:7000/2", redis_cluster=True))
@@ -92,7 +92,7 @@ def test_readme_serve_and_curl_work(checkpoint_dir) -> None:
         env["POP_CHECKPOINT_DIR"] = str(checkpoint_dir)
     env.pop("REDIS_URL", None)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "--log-level", "warning"],
+        [sys.executable, "-m", "pop.service.cli", "--log-level", "warning"],
         env=env,
         cwd=README.parent,
         stdout=subprocess.PIPE,
@@ -139,7 +139,7 @@ def test_json_logs_are_one_object_a_line_with_the_request_id(tmp_path) -> None:
     lines = [line for line in served.log().splitlines() if line.strip()]
     entries = [json.loads(line) for line in lines]  # every line is one JSON object
     assert all({"time", "level", "logger", "request_id", "message"} <= set(e) for e in entries)
-    assert any(e["logger"] == "service.inference.registry" for e in entries)  # models loaded
+    assert any(e["logger"] == "pop.service.inference.registry" for e in entries)  # models loaded
     access = [
         e for e in entries if e["logger"] == "uvicorn.access" and "/v1/models" in e["message"]
     ]

@@ -19,10 +19,10 @@ from urllib.parse import quote
 import grpc
 import numpy as np
 import pytest
+
+from pop.service.state.tracks import decode_points
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-
-from service.state.tracks import decode_points
 from tests.helpers.processes import (
     LiveServer,
     RedisProcess,
@@ -195,9 +195,9 @@ def test_a_frozen_redis_times_out_and_the_thawed_history_is_what_it_holds(regist
 
 
 def test_a_missing_model_file_keeps_the_service_unready_and_names_it(checkpoint_dir, tmp_path):
-    from model.checkpoint import shipped_checkpoint
-    from service.assembly import assemble
-    from service.ops.settings import Settings
+    from pop.model.checkpoint import shipped_checkpoint
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
 
     for suffix in (".pt", ".json"):
         shutil.copy(shipped_checkpoint("hivt").with_suffix(suffix), tmp_path)

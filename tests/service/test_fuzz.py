@@ -98,7 +98,7 @@ def _without_prefix_items(node):
 
 
 def test_without_a_key_every_operation_but_the_open_ones_is_a_401(fuzzed: LiveServer) -> None:
-    from service.http.middleware import is_open_path
+    from pop.service.http.middleware import is_open_path
 
     document = fuzzed.http.get("/openapi.json").json()
     schema = schemathesis.openapi.from_dict(_without_prefix_items(document))

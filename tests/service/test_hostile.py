@@ -12,9 +12,9 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 import pytest
+
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-
 from tests.helpers.processes import LiveServer, serve
 
 LIMITS = dict(
@@ -276,8 +276,8 @@ def test_hostile_stream_frames_are_refused_one_by_one(server, stub) -> None:
 
 
 def test_only_lanes_of_kilometres_are_clipped_to_the_agents_surroundings(av2_scene) -> None:
-    from model.scene import LaneGraph
-    from service.state.maps import bound_lanes
+    from pop.model.scene import LaneGraph
+    from pop.service.state.maps import bound_lanes
 
     here = np.array([[50.0, 0.0]])
     assert bound_lanes(av2_scene.lanes, here, 100.0) is av2_scene.lanes  # a real map: as is

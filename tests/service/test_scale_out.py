@@ -5,7 +5,8 @@ Redis key layout is cluster-safe (every key of one call hashes to one slot), and
 Two replicas here are two LiveServers in this process over the shared models (separate app
 state: their own A/B scorer, map registry, inference worker); a session's frames alternate
 between them. What replicas do *not* share is measured too: registered maps are per replica
-(service/maps.py), and pending predictions stay in the replica that made them (service/ab.py).
+(pop/service/state/maps.py), and pending predictions stay in the replica that made them
+(pop/service/request/ab.py).
 """
 
 from __future__ import annotations
@@ -222,7 +223,7 @@ def _owner(ports: list[int], key: str) -> int:
 
 
 def _store(port: int, cluster: bool = False):
-    from service.state.tracks import RedisTrackStore
+    from pop.service.state.tracks import RedisTrackStore
 
     return RedisTrackStore(
         f"redis://127.0.0.1:{port}/0",
@@ -238,7 +239,7 @@ def _store(port: int, cluster: bool = False):
 async def _merge_on(
     port: int, tenant: str, session: str, agents: list[str], t: float, cluster: bool = False
 ):
-    from service.state.tracks import NO_CUTOFF, TrackUpdate
+    from pop.service.state.tracks import NO_CUTOFF, TrackUpdate
 
     store = _store(port, cluster)
     try:
@@ -282,7 +283,7 @@ def test_a_non_owner_node_redirects_and_the_store_degrades(cluster) -> None:
     the cache (TrackStoreUnavailable), never wrongly."""
     import asyncio
 
-    from service.state.tracks import TrackStoreUnavailable
+    from pop.service.state.tracks import TrackStoreUnavailable
 
     tenant, session = "default", "moved"
     index, _ = _store(cluster[0]).keys(tenant, session)
@@ -329,8 +330,8 @@ def test_a_cluster_client_with_no_node_up_degrades_and_backs_off() -> None:
     plain client's connection error: the request is answered without the cache."""
     import asyncio
 
-    from service.state.scoreboard import RedisScoreBoard, ScoreBoardUnavailable, Tally
-    from service.state.tracks import TrackStoreUnavailable
+    from pop.service.state.scoreboard import RedisScoreBoard, ScoreBoardUnavailable, Tally
+    from pop.service.state.tracks import TrackStoreUnavailable
     from tests.helpers.processes import free_port
 
     port = free_port()

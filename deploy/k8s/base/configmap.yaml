@@ -1,4 +1,4 @@
-# Settings of service/ops/settings.py (README, Settings); every key is an environment variable.
+# Settings of pop/service/ops/settings.py (README, Settings); every key is an environment variable.
 apiVersion: v1
 kind: ConfigMap
 metadata:

@@ -24,7 +24,7 @@ spec:
         prometheus.io/port: "8000"
         prometheus.io/path: /metrics
     spec:
-      # > preStop sleep (5 s) + the server's drain (service/process.py GRACE_S = 10 s)
+      # > preStop sleep (5 s) + the server's drain (pop/service/process.py GRACE_S = 10 s)
       terminationGracePeriodSeconds: 30
       securityContext:
         runAsNonRoot: true

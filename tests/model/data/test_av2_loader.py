@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from model.data.av2 import load_av2_map, load_av2_scenario
-from model.scene import (
+from pop.model.data.av2 import load_av2_map, load_av2_scenario
+from pop.model.scene import (
     CURRENT_STEP,
     NUM_STEPS,
     LaneType,

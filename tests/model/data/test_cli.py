@@ -9,14 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from model.data.store import SplitReader
+from pop.model.data.store import SplitReader
 from tests.helpers.paths import FIXTURES
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def pop(*args: str) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-m", "model.cli", *args],
+    done = subprocess.run([sys.executable, "-m", "pop.model.cli", *args],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     return done
@@ -93,6 +93,6 @@ def test_show_renders_every_source(built: Path, tmp_path: Path, spec: str) -> No
 
 
 def test_show_rejects_unknown_scene(built: Path) -> None:
-    done = subprocess.run([sys.executable, "-m", "model.cli", "data", "show", "nowhere:x"],
+    done = subprocess.run([sys.executable, "-m", "pop.model.cli", "data", "show", "nowhere:x"],
                           capture_output=True, text=True)  # fmt: skip
     assert done.returncode != 0 and "neither an existing file nor SPLIT:INDEX" in done.stderr

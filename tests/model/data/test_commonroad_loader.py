@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.commonroad import default_current_frame, load_commonroad
-from model.scene import CURRENT_STEP, NUM_STEPS, LaneType, ObjectType, TrackCategory
+from pop.model.data.commonroad import default_current_frame, load_commonroad
+from pop.model.scene import CURRENT_STEP, NUM_STEPS, LaneType, ObjectType, TrackCategory
 from tests.helpers.paths import FIXTURES
 
 COMMONROAD = FIXTURES / "commonroad"

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.cli import main
-from model.data.likeness import (
+from pop.model.cli import main
+from pop.model.data.likeness import (
     GROUPS,
     HISTORY_BIN_LABELS,
     KINEMATICS_FIRST_STEP,
@@ -22,8 +22,8 @@ from model.data.likeness import (
     total_variation,
     wasserstein1,
 )
-from model.data.store import ShardScene, SplitReader, save_lane_graph, write_shard
-from model.scene import (
+from pop.model.data.store import ShardScene, SplitReader, save_lane_graph, write_shard
+from pop.model.scene import (
     CURRENT_STEP,
     NUM_HISTORY,
     NUM_STEPS,

@@ -1,4 +1,4 @@
-"""NGSIM CommonRoad files as a training source (model/data/ngsim.py) and the loader's
+"""NGSIM CommonRoad files as a training source (pop/model/data/ngsim.py) and the loader's
 time units, against the fixtures of tests/fixtures/commonroad-ngsim (see its SOURCE.md)."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.commonroad import clip_window, load_commonroad
-from model.data.ngsim import (
+from pop.model.data.commonroad import clip_window, load_commonroad
+from pop.model.data.ngsim import (
     MIN_FOCAL_DISPLACEMENT_M,
     NgsimFile,
     assign_splits,
@@ -27,8 +27,8 @@ from model.data.ngsim import (
     split_of_group,
     velocity_residual,
 )
-from model.data.store import Shard
-from model.scene import CURRENT_STEP, NUM_STEPS, TrackCategory
+from pop.model.data.store import Shard
+from pop.model.scene import CURRENT_STEP, NUM_STEPS, TrackCategory
 from tests.helpers.paths import FIXTURES, REPO
 
 NGSIM = FIXTURES / "commonroad-ngsim"

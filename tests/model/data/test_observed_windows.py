@@ -8,13 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.data.perception.tracker import TrackerConfig
-from model.data.perception.visibility import SensorConfig
-from model.data.sumo.networks import load_lane_graph, network_file
-from model.data.sumo.observed import EGO_ID, ObserverConfig, observed_windows
-from model.data.sumo.simulate import SimulationRun, Tracks, simulate
-from model.data.sumo.windows import Window
-from model.scene import CURRENT_STEP, NUM_HISTORY, NUM_STEPS, ObjectType, TrackCategory
+from pop.model.data.perception.tracker import TrackerConfig
+from pop.model.data.perception.visibility import SensorConfig
+from pop.model.data.sumo.networks import load_lane_graph, network_file
+from pop.model.data.sumo.observed import EGO_ID, ObserverConfig, observed_windows
+from pop.model.data.sumo.simulate import SimulationRun, Tracks, simulate
+from pop.model.data.sumo.windows import Window
+from pop.model.scene import CURRENT_STEP, NUM_HISTORY, NUM_STEPS, ObjectType, TrackCategory
 
 RUN = SimulationRun(
     "grid-3-walk", density=90.0, seed=5, duration_s=80.0, pedestrian_density=100.0,

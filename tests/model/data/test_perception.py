@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.data.perception.noise import (
+from pop.model.data.perception.noise import (
     DEFAULT_NOISE,
     NoiseConfig,
     TypeNoise,
@@ -14,14 +14,14 @@ from model.data.perception.noise import (
     residual_sigma,
     tracker_velocity,
 )
-from model.data.perception.tracker import (
+from pop.model.data.perception.tracker import (
     TrackerConfig,
     bridge_coasts,
     detections,
     track_labels,
 )
-from model.data.perception.visibility import Boxes, SensorConfig, visible
-from model.scene import ObjectType
+from pop.model.data.perception.visibility import Boxes, SensorConfig, visible
+from pop.model.scene import ObjectType
 from tests.helpers.paths import FIXTURES
 
 SENSOR = SensorConfig(range_m=80.0)
@@ -162,8 +162,8 @@ def test_noisy_tracks_measure_the_configured_noise(group: str) -> None:
 
 def test_the_defaults_are_what_the_estimator_measures_on_the_real_fixtures() -> None:
 
-    from model.data.av2 import load_av2_scenario
-    from model.data.perception.noise import fit_noise
+    from pop.model.data.av2 import load_av2_scenario
+    from pop.model.data.perception.noise import fit_noise
 
     folder = FIXTURES / "av2"
     fitted = fit_noise([load_av2_scenario(d) for d in sorted(folder.iterdir()) if d.is_dir()])

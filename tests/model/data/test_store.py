@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.store import Shard, ShardScene, load_lane_graph, save_lane_graph, write_shard
-from model.scene import NUM_STEPS, Agents, LaneGraph, Scene, TrackCategory
+from pop.model.data.store import Shard, ShardScene, load_lane_graph, save_lane_graph, write_shard
+from pop.model.scene import NUM_STEPS, Agents, LaneGraph, Scene, TrackCategory
 
 
 def _network() -> LaneGraph:

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.sumo.networks import load_lane_graph, network_file
-from model.data.sumo.simulate import SimulationRun, Tracks, simulate, taint_collisions
-from model.data.sumo.vtypes import CYCLIST_MAX_SPEED, PEDESTRIAN_MAX_SPEED
-from model.data.sumo.windows import Window, WindowConfig, cut_windows
-from model.scene import (
+from pop.model.data.sumo.networks import load_lane_graph, network_file
+from pop.model.data.sumo.simulate import SimulationRun, Tracks, simulate, taint_collisions
+from pop.model.data.sumo.vtypes import CYCLIST_MAX_SPEED, PEDESTRIAN_MAX_SPEED
+from pop.model.data.sumo.windows import Window, WindowConfig, cut_windows
+from pop.model.scene import (
     CURRENT_STEP,
     NUM_STEPS,
     LaneGraph,

@@ -429,7 +429,7 @@ def _crowd(n: int, predicted: int) -> list[dict]:
 
 
 def test_the_default_limit_answers_1024_agents_and_refuses_1025(registry) -> None:
-    from service.ops.settings import Settings
+    from pop.service.ops.settings import Settings
 
     assert Settings().max_agents == 1024
     with serve(registry) as server:  # the default limits
@@ -525,7 +525,7 @@ def test_redis_cache_metrics_and_one_round_trip_per_request(redis, redis_server)
                 {"session_id": sid, "agents": [_agent("a", [point]), _agent("b", [point])]}
             )
     sent = [line for line in lines if " lua] " not in line]
-    # the A/B scoreboard's once-a-second publication (service/ab.py) may fall in the window:
+    # the A/B scoreboard's once-a-second publication (pop/service/ab.py) may fall in the window:
     # it is no request's; every other command is one request's one script call
     merges = [line for line in sent if "pop:ab:" not in line]
     assert len(merges) == 5 and all('"evalsha"' in line.lower() for line in merges), sent
@@ -534,8 +534,8 @@ def test_redis_cache_metrics_and_one_round_trip_per_request(redis, redis_server)
 
 
 def test_an_unusable_checkpoint_keeps_the_service_unready_and_says_why(checkpoint_dir, tmp_path):
-    from service.assembly import assemble
-    from service.ops.settings import Settings
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
 
     source = Settings(checkpoint_dir=checkpoint_dir)
     for name in ("hivt", "pop"):
@@ -570,7 +570,7 @@ def test_every_answer_carries_a_request_id_and_logs_name_it(memory) -> None:
     """x-request-id: the client's own when usable, a fresh one otherwise, on errors too."""
     import logging
 
-    from service.ops import request_ids
+    from pop.service.ops import request_ids
 
     fresh = memory.http.get("/readyz").headers["x-request-id"]
     assert len(fresh) == 32 and fresh != memory.http.get("/readyz").headers["x-request-id"]

@@ -16,11 +16,11 @@ import grpc
 import httpx
 import numpy as np
 import pytest
+
+from pop.service.inference.batching import Job, MicroBatcher
+from pop.service.ops.metrics import STAGES, Metrics
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-
-from service.inference.batching import Job, MicroBatcher
-from service.ops.metrics import STAGES, Metrics
 from tests.helpers.messages import request_message
 from tests.helpers.processes import LiveServer, serve
 from tests.helpers.scenes import av2_agents, av2_map

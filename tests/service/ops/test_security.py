@@ -9,9 +9,9 @@ import uuid
 
 import grpc
 import pytest
+
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-
 from tests.helpers.processes import serve
 
 TENANT = "X-Pop-Tenant"
@@ -209,9 +209,9 @@ def test_grpc_keys_tenants_and_open_services(keyed) -> None:
 
 
 def test_key_settings_are_checked_at_startup(tmp_path) -> None:
-    from service.assembly import assemble
-    from service.ops.auth import parse_keys
-    from service.ops.settings import Settings, SettingsError
+    from pop.service.assembly import assemble
+    from pop.service.ops.auth import parse_keys
+    from pop.service.ops.settings import Settings, SettingsError
 
     assert parse_keys("k1=a, k2=b\nk3=a # c\n", "X") == {"k1": "a", "k2": "b", "k3": "a"}
     for bad, says in [
@@ -232,7 +232,7 @@ def test_key_settings_are_checked_at_startup(tmp_path) -> None:
 
 
 def test_pop_serve_refuses_to_start_on_a_bad_key_setting(monkeypatch, capsys) -> None:
-    from service.cli import main
+    from pop.service.cli import main
 
     monkeypatch.setenv("POP_API_KEYS", "secret-key-without-tenant")
     assert main(["--port", "1", "--grpc-port", "2"]) == 2
@@ -244,7 +244,7 @@ def test_pop_serve_refuses_to_start_on_a_bad_key_setting(monkeypatch, capsys) ->
 
 
 def test_token_buckets_refill_at_the_rate_up_to_the_burst() -> None:
-    from service.ops.limits import TokenBuckets
+    from pop.service.ops.limits import TokenBuckets
 
     now = [0.0]
     buckets = TokenBuckets(rate=2.0, burst=3, clock=lambda: now[0])
@@ -341,8 +341,8 @@ def test_checkpoints_are_hashed_before_torch_reads_them_and_loaded_weights_only(
 
     import torch
 
-    from model import checkpoint
-    from model.checkpoint import CheckpointError, load_checkpoint, sha256_of, shipped_checkpoint
+    from pop.model import checkpoint
+    from pop.model.checkpoint import CheckpointError, load_checkpoint, sha256_of, shipped_checkpoint
 
     path = tmp_path / "pop.pt"
     shutil.copy(shipped_checkpoint("pop"), path)

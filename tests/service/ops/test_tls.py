@@ -12,7 +12,7 @@ import httpx
 import pytest
 import trustme
 
-from clients.sdk import GrpcPredictionClient, PredictionClient, RetryPolicy, ServiceError
+from pop.client import GrpcPredictionClient, PredictionClient, RetryPolicy, ServiceError
 from tests.helpers.paths import REPO
 from tests.helpers.processes import ServeProcess, free_port, wait_until
 
@@ -111,7 +111,7 @@ def test_mutual_tls_wants_a_client_certificate_the_ca_signed(tmp_path, pki) -> N
 def test_bad_tls_settings_stop_pop_serve_with_the_variable_named(pki, env, says) -> None:
     full = {k: str(pki / v) for k, v in env.items()}
     done = subprocess.run(
-        [sys.executable, "-m", "service.cli", "--port", str(free_port())],
+        [sys.executable, "-m", "pop.service.cli", "--port", str(free_port())],
         cwd=REPO, env={**_base_env(), **full}, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert done.returncode == 2 and says in done.stderr, done.stderr

@@ -9,7 +9,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from service.request.ab import Router
+from pop.service.request.ab import Router
 from tests.helpers.processes import serve
 from tests.helpers.scenes import av2_agents, av2_map
 

@@ -1,5 +1,5 @@
-"""The fast request and response paths give what the schemas give (service/parse.py,
-service/resample.py's batched resampling, service/results.py).
+"""The fast request and response paths give what the schemas give (pop/service/parse.py,
+pop/service/resample.py's batched resampling, pop/service/results.py).
 
 The columnar reader must accept only what ``PredictRequest`` accepts, read it the same way,
 and leave every error's wording to pydantic: each mutation of a valid body below is parsed
@@ -24,17 +24,23 @@ from tests.helpers.paths import REPO
 sys.path.insert(0, str(REPO / "bench"))
 from scenes import request as standard_request  # noqa: E402
 
-from service.errors import ServiceError, from_pydantic  # noqa: E402
-from service.request.parse import ParsedRequest, from_schema, parse_body, parse_json, parse_plain  # noqa: E402
-from service.request.resample import (  # noqa: E402
+from pop.service.errors import ServiceError, from_pydantic  # noqa: E402
+from pop.service.request.parse import (  # noqa: E402
+    ParsedRequest,
+    from_schema,
+    parse_body,
+    parse_json,
+    parse_plain,
+)
+from pop.service.request.resample import (  # noqa: E402
     complete_track,
     complete_tracks,
     history_times,
     resample,
     resample_tracks,
 )
-from service.request.results import AgentModes, PredictResult  # noqa: E402
-from service.schemas import PredictRequest, PredictResponse, Skipped  # noqa: E402
+from pop.service.request.results import AgentModes, PredictResult  # noqa: E402
+from pop.service.schemas import PredictRequest, PredictResponse, Skipped  # noqa: E402
 from tests.helpers.messages import packed, track_path  # noqa: E402
 
 
@@ -249,8 +255,8 @@ def test_the_json_answer_is_the_documented_schema() -> None:
 
 
 def test_history_errors_in_order_and_never_across_agents() -> None:
-    from service.assembly import assemble
-    from service.ops.settings import Settings
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
 
     core = assemble(Settings(max_points=4)).core
 
@@ -348,8 +354,8 @@ def _same_forms(points: Any, packed: Any) -> None:
 def test_packed_and_point_forms_read_and_fail_alike() -> None:
     """Random bodies and value mutations of them, each sent both ways: the same arrays (on
     both readers), else the same errors at the packed paths (``agents[i].track.t[j]``)."""
-    from service.assembly import assemble
-    from service.ops.settings import Settings
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
 
     core = assemble(Settings(max_points=5)).core
     rng = random.Random(7)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.scene import NUM_HISTORY
-from service.request.resample import (
+from pop.model.scene import NUM_HISTORY
+from pop.service.request.resample import (
     complete_track,
     history_times,
     keep_window,

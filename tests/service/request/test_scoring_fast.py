@@ -3,7 +3,7 @@ the batched interpolation gives ``resample``'s bits, the incremental fill record
 resampling every pending step again on every frame records, and on a fixed stream (gaps,
 a vanishing agent, two models, two mode counts, expiry and eviction) the stacked scorer
 reports the numbers that the scorer of one object per prediction reported (pinned below,
-from ``service/ab.py`` before the stacked layout)."""
+from ``pop/service/ab.py`` before the stacked layout)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import asyncio
 import numpy as np
 import pytest
 
-from service.ops.metrics import Metrics
-from service.request.resample import complete_track, future_times, resample, resample_queries
+from pop.service.ops.metrics import Metrics
+from pop.service.request.resample import complete_track, future_times, resample, resample_queries
 
 GAP = 0.5
 
@@ -47,7 +47,7 @@ def test_grouped_queries_are_the_bits_of_one_track_resample() -> None:
 
 
 def test_incremental_fill_matches_the_full_resample() -> None:
-    from service.request.ab import OnlineScorer
+    from pop.service.request.ab import OnlineScorer
 
     rng = np.random.default_rng(3)
     scorer = OnlineScorer(Metrics(), ttl_s=120, max_pending=10_000, max_gap_s=GAP)
@@ -152,7 +152,7 @@ PINNED = {
 def test_the_stacked_scorer_reports_the_numbers_of_the_one_by_one_scorer(
     ttl_s: float, max_pending: int
 ) -> None:
-    from service.request.ab import OnlineScorer
+    from pop.service.request.ab import OnlineScorer
 
     clock = [0.0]
     scorer = OnlineScorer(Metrics(), ttl_s, max_pending, GAP, clock=lambda: clock[0])
@@ -168,7 +168,7 @@ def test_the_stacked_scorer_reports_the_numbers_of_the_one_by_one_scorer(
 
 
 def test_a_session_of_agents_that_come_and_go_scores_as_before() -> None:
-    from service.request.ab import OnlineScorer
+    from pop.service.request.ab import OnlineScorer
 
     clock = [0.0]
     scorer = OnlineScorer(Metrics(), 120.0, 100_000, GAP, clock=lambda: clock[0])

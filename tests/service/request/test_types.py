@@ -10,9 +10,9 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 import pytest
+
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-
 from tests.helpers.processes import LiveServer, serve
 
 SPEED_MPS = 1.4

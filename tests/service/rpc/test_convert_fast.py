@@ -1,6 +1,6 @@
 """The gRPC conversions that read and write the wire form directly give what the message
 by message conversions give: histories with every field and tracks read as arrays, answers
-packed mode by mode from one array (service/rpc/convert.py)."""
+packed mode by mode from one array (pop/service/rpc/convert.py)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import random
 
 import numpy as np
 import pytest
-from pop.v1 import prediction_pb2 as pb
 
-from service.errors import ServiceError
-from service.request.results import AgentModes, CompareResult, ModelResult, PredictResult
-from service.rpc import convert
+from pop.service.errors import ServiceError
+from pop.service.request.results import AgentModes, CompareResult, ModelResult, PredictResult
+from pop.service.rpc import convert
+from pop.v1 import prediction_pb2 as pb
 
 VALUES = [0.0, -0.0, 1.5, -3.25, 7.0, 123.456, 1e9, float("nan"), float("inf")]
 

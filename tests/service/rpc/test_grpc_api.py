@@ -23,9 +23,9 @@ from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from grpc_status import rpc_status
+
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-
 from tests.helpers.messages import packed, request_message, track_path
 from tests.helpers.paths import REPO
 from tests.helpers.processes import LiveServer, ServeProcess, serve, wait_until
@@ -108,7 +108,7 @@ def test_committed_stubs_match_the_proto_sources(tmp_path: Path) -> None:
     fresh = generate(tmp_path)
     assert fresh, "protoc generated nothing"
     for path in fresh:
-        committed = REPO / "proto" / path.relative_to(tmp_path)
+        committed = REPO / "clients" / path.relative_to(tmp_path)
         assert committed.is_file(), f"{committed} missing: run make proto"
         assert filecmp.cmp(path, committed, shallow=False), f"{committed} is stale: make proto"
 
@@ -380,15 +380,15 @@ def test_invalid_argument_lists_every_field_as_http_details_do(
     assert trailers["pop-error-code"] == "invalid_request"
     assert error.details().startswith(over_http[0][0])
     if case == "past the cap":
-        assert len(over_http) == 20  # service.errors.MAX_REPORTED_ERRORS
+        assert len(over_http) == 20  # pop.service.errors.MAX_REPORTED_ERRORS
 
 
 def test_the_rich_status_fits_the_trailers_however_long_the_errors() -> None:
     """Twenty 64-character ids, each repeated (each error quotes it): the message names the
     first fields only, the rich status still every one, and both stay within the budget; ids
     of four-byte characters (twelve bytes each on the wire) keep the call answerable too."""
-    from service.errors import FieldError, RequestError
-    from service.rpc.status import TRAILER_BUDGET_BYTES, error_status
+    from pop.service.errors import FieldError, RequestError
+    from pop.service.rpc.status import TRAILER_BUDGET_BYTES, error_status
 
     for char, listed in (("x", 20), ("\N{GRINNING FACE}", 13)):
         errors = [
@@ -427,8 +427,8 @@ def test_other_codes_carry_no_rich_status(stub) -> None:
 
 
 def test_keepalive_and_connection_age_come_from_the_settings() -> None:
-    from service.ops.settings import Settings
-    from service.rpc.server import MIN_CLIENT_PING_INTERVAL_MS, server_options
+    from pop.service.ops.settings import Settings
+    from pop.service.rpc.server import MIN_CLIENT_PING_INTERVAL_MS, server_options
 
     defaults = dict(server_options(Settings()))
     assert defaults["grpc.keepalive_time_ms"] == 30_000
@@ -499,10 +499,10 @@ def test_packed_tracks_give_the_point_forms_answers(live, stub, av2_scene) -> No
 def test_packed_and_point_messages_convert_and_fail_alike() -> None:
     """Random messages sent both ways (points, and the same values as a ``Track``), with odd
     numbers put in both: the same arrays, or the same errors at the packed paths."""
-    from service.assembly import assemble
-    from service.errors import ServiceError
-    from service.ops.settings import Settings
-    from service.rpc.convert import predict_request
+    from pop.service.assembly import assemble
+    from pop.service.errors import ServiceError
+    from pop.service.ops.settings import Settings
+    from pop.service.rpc.convert import predict_request
 
     core = assemble(Settings(max_points=5)).core
 
@@ -734,9 +734,9 @@ def health(target: str, service: str = "") -> int:
 
 
 def test_health_says_not_serving_until_the_models_are_ready(checkpoint_dir) -> None:
-    from service.assembly import assemble
-    from service.inference.registry import ModelRegistry
-    from service.ops.settings import Settings
+    from pop.service.assembly import assemble
+    from pop.service.inference.registry import ModelRegistry
+    from pop.service.ops.settings import Settings
 
     release = threading.Event()
 
@@ -765,9 +765,9 @@ def test_health_says_not_serving_until_the_models_are_ready(checkpoint_dir) -> N
 
 
 def test_an_unusable_checkpoint_keeps_grpc_not_serving(checkpoint_dir, tmp_path) -> None:
-    from model.checkpoint import sha256_of, shipped_checkpoint
-    from service.assembly import assemble
-    from service.ops.settings import Settings
+    from pop.model.checkpoint import sha256_of, shipped_checkpoint
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
 
     for name in ("hivt", "pop"):
         for suffix in (".pt", ".json"):

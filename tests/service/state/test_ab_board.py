@@ -10,10 +10,10 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 
-from service.ops.metrics import Metrics
-from service.request.ab import OnlineScorer
-from service.request.resample import complete_track
-from service.state.scoreboard import (
+from pop.service.ops.metrics import Metrics
+from pop.service.request.ab import OnlineScorer
+from pop.service.request.resample import complete_track
+from pop.service.state.scoreboard import (
     LATENCY_WINDOW,
     MemoryScoreBoard,
     RedisScoreBoard,

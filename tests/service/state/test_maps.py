@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.scene import LaneGraph
-from service.schemas import MapIn
-from service.state.maps import LaneIndex, MapStore
+from pop.model.scene import LaneGraph
+from pop.service.schemas import MapIn
+from pop.service.state.maps import LaneIndex, MapStore
 
 
 def scan(graph: LaneGraph, points: np.ndarray, radius: float) -> np.ndarray:

@@ -10,8 +10,8 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 import pytest
 
-from service.request.resample import HISTORY_S
-from service.state.tracks import (
+from pop.service.request.resample import HISTORY_S
+from pop.service.state.tracks import (
     MEMBER_CHARS,
     NO_CUTOFF,
     MemoryTrackStore,

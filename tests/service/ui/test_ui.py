@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from model.data.av2 import load_av2_scenario
-from model.metrics import agent_metrics
-from service.ui.scenes import AV2_ATTRIBUTION, SCENES_DIR, list_scenes, scene_document
+from pop.model.data.av2 import load_av2_scenario
+from pop.model.metrics import agent_metrics
+from pop.service.ui.scenes import AV2_ATTRIBUTION, SCENES_DIR, list_scenes, scene_document
 from tests.helpers.paths import REPO
 from tests.helpers.processes import LiveServer, serve
 from tests.helpers.scenes import AV2_DIR, AV2_SCENE, av2_agents, av2_map
@@ -36,7 +36,7 @@ CHROMEDRIVER = Path("/usr/bin/chromedriver")
 ARTIFACTS = REPO / "test-artifacts" / "ui"
 TENANT = "X-Pop-Tenant"
 SCENE_ID = f"av2-{AV2_SCENE.name}"  # six agents seen all 11 s
-SUMO_SCENE_ID = "sumo-ingolstadt_d300_s303_v114_f4240"  # a turn (service/ui/scenes/sumo)
+SUMO_SCENE_ID = "sumo-ingolstadt_d300_s303_v114_f4240"  # a turn (pop/service/ui/scenes/sumo)
 UPLOAD_DIR = AV2_DIR / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 WAIT_S = 60
 

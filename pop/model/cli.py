@@ -1,0 +1,574 @@
+"""The model's commands of ``pop``: ``pop data build|stats|compare|fit-noise|show``,
+``pop train STAGE``, ``pop curves``, ``pop ablation``, ``pop export``, ``pop eval``.
+
+:func:`add_commands` adds them to a parser's subcommands; the ``pop`` command itself
+(``pop.cli``) adds them next to the service's ``pop serve``. ``python -m pop.model.cli ...``
+(torchrun, the docs, the tests) runs these commands alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pop.model.data.paths import default_data_dir
+
+if TYPE_CHECKING:
+    from pop.model.scene import Scene
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``pop`` with the model's commands only (no ``serve``)."""
+    parser = argparse.ArgumentParser(prog="pop", description="POP prediction service")
+    add_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return int(args.handler(args) or 0)
+
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    """Add ``data``, ``train``, ``curves``, ``ablation`` and ``eval`` to ``commands`` (the
+    object ``ArgumentParser.add_subparsers`` returns); each sets ``handler`` to the function
+    that runs it and returns the exit status."""
+    data = commands.add_parser("data", help="build, inspect and render datasets")
+    data_commands = data.add_subparsers(dest="data_command", required=True)
+    data_dir_help = "dataset directory (default: $POP_DATA_DIR or ./data)"
+
+    build = data_commands.add_parser("build", help="simulate SUMO runs and cut scenes")
+    build.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    build.add_argument(
+        "--plan",
+        choices=["full", "classic", "tiny", "tiny-classic"],  # pop.model.data.sumo.build.PLANS
+        default="full",
+        help="full (default): observed traffic + NGSIM; classic: the earlier cars-only set",
+    )
+    build.add_argument(
+        "--ngsim-dir",
+        type=Path,
+        default=None,
+        help="the CommonRoad NGSIM recordings of the full plan (default: $POP_NGSIM_DIR, else "
+        "../shared/data/commonroad-ngsim when it exists; none: SUMO only)",
+    )
+    build.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    build.set_defaults(handler=_data_build)
+
+    stats = data_commands.add_parser("stats", help="per-split statistics and a PNG plot")
+    stats.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    stats.add_argument("--splits", nargs="+", default=["train", "val", "test"])
+    stats.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        help="PNG of the history-length distribution (default: <data-dir>/history_lengths.png)",
+    )
+    stats.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    stats.add_argument(
+        "--av2",
+        type=Path,
+        default=None,
+        help="a folder of Argoverse 2 scenario folders to add as a real reference",
+    )
+    stats.add_argument(
+        "--by-city", action="store_true", help="also one row per city (network) of each split"
+    )
+    stats.set_defaults(handler=_data_stats)
+
+    compare = data_commands.add_parser(
+        "compare", help="likeness of each split to the real recordings, one distance each"
+    )
+    compare.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help=data_dir_help + "; unbuilt splits there are skipped unless it is given",
+    )
+    compare.add_argument(
+        "--splits", nargs="*", default=["train", "val", "test"], help="none: fixtures only"
+    )
+    compare.add_argument(
+        "--before", type=Path, default=None, help="an older build of the same splits, side by side"
+    )
+    compare.add_argument(
+        "--av2",
+        type=Path,
+        default=Path("tests/fixtures/av2"),
+        help="scenario folders: the reference",
+    )
+    compare.add_argument(
+        "--commonroad",
+        type=Path,
+        default=Path("tests/fixtures/commonroad"),
+        help="a folder of CommonRoad .xml files (sub-folders included): a second real source",
+    )
+    compare.add_argument(
+        "--max-scenes", type=int, default=2000, help="per split, spread evenly over its runs"
+    )
+    compare.add_argument("--plot", type=Path, default=None, help="PNG, one panel per distribution")
+    compare.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    compare.add_argument("--json", type=Path, default=None, help="every number, as JSON")
+    compare.set_defaults(handler=_data_compare)
+
+    fit = data_commands.add_parser(
+        "fit-noise", help="tracker noise of real recordings, per agent type (docs/data.md)"
+    )
+    fit.add_argument("--av2", type=Path, default=Path("tests/fixtures/av2"))
+    fit.add_argument(
+        "--commonroad",
+        type=Path,
+        nargs="*",
+        default=[Path("tests/fixtures/commonroad")],
+        help="folders of CommonRoad .xml files (sub-folders included)",
+    )
+    fit.set_defaults(handler=_data_fit_noise)
+
+    show = data_commands.add_parser("show", help="render one scene to PNG")
+    show.add_argument(
+        "scene",
+        help="an Argoverse 2 scenario folder or parquet, a CommonRoad .xml, "
+        "or SPLIT:INDEX of the built SUMO dataset (e.g. test:17)",
+    )
+    show.add_argument("-o", "--output", type=Path, default=None, help="PNG path")
+    show.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    show.set_defaults(handler=_data_show)
+
+    train = commands.add_parser("train", help="train one stage: hivt, pop-ssl or pop")
+    train.add_argument("stage", choices=["hivt", "pop-ssl", "pop"])
+    train.add_argument("--preset", choices=["shipped", "tiny"], default="shipped")
+    train.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    train.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="state and metrics (default: runs/<preset>/<stage>)",
+    )
+    train.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="exported checkpoint (default: pop/model/checkpoints/<stage>.pt for "
+        "the shipped preset, <run-dir>/<stage>.pt otherwise)",
+    )
+    train.add_argument(
+        "--teacher",
+        type=Path,
+        default=None,
+        help="stage pop: the hivt checkpoint (default: the shipped one)",
+    )
+    train.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="stage pop: the pop-ssl checkpoint (default: the shipped one)",
+    )
+    train.add_argument("--epochs", type=int, default=None, help="override the preset")
+    train.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
+    train.add_argument(
+        "--sim-only",
+        action="store_true",
+        help="leave out the real NGSIM windows of the train split (the ablation of docs/model.md)",
+    )
+    train.add_argument("--scenes-per-epoch", type=int, default=None, help="override the preset")
+    train.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="scenes per step (per process under torchrun); override the preset",
+    )
+    train.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],  # pop.model.train.DEVICES; torch loads lazily
+        default="auto",
+        help="auto (default): a CUDA GPU when torch sees one, else the CPU; under torchrun "
+        "each process takes cuda:LOCAL_RANK (NCCL) or the CPU (gloo)",
+    )
+    train.set_defaults(handler=_train)
+
+    curves = commands.add_parser("curves", help="validation curves of training runs, a PNG")
+    curves.add_argument("records", type=Path, nargs="+", help="metrics.jsonl files of runs")
+    curves.add_argument("--plot", type=Path, default=Path("docs/training_curves.png"))
+    curves.add_argument(
+        "--copy-to", type=Path, default=None, help="also copy the records here as <run>.jsonl"
+    )
+    curves.set_defaults(handler=_curves)
+
+    ablation = commands.add_parser(
+        "ablation", help="each change of the decoder and the data, on the same scenes"
+    )
+    ablation.add_argument("--before", type=Path, required=True, help="a checkpoint before")
+    ablation.add_argument("--shipped", type=Path, default=Path("pop/model/checkpoints/pop.pt"))
+    ablation.add_argument("--sim-only", type=Path, default=None, help="pop without NGSIM")
+    ablation.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    ablation.add_argument("--av2", type=Path, default=Path("tests/fixtures/av2"))
+    ablation.add_argument("--every", type=int, default=10, help="every N-th SUMO val window")
+    ablation.add_argument("--output", type=Path, default=Path("docs/ablation.md"))
+    ablation.set_defaults(handler=_ablation)
+
+    export = commands.add_parser(
+        "export", help="a served model as a file for other runtimes, with a manifest"
+    )
+    export.add_argument("model", help="a shipped model name (hivt, pop, pop-ssl) or a .pt path")
+    export.add_argument("--format", default="torchscript", help="torchscript")
+    export.add_argument("--out", type=Path, default=Path("exported"), help="output folder")
+    export.set_defaults(handler=_export)
+
+    ev = commands.add_parser("eval", help="accuracy against observation length, docs/results.md")
+    ev.add_argument(
+        "--checkpoints",
+        nargs="+",
+        default=["hivt", "pop-ssl", "pop"],
+        help="shipped model names or .pt paths (default: hivt pop-ssl pop)",
+    )
+    ev.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
+    ev.add_argument("--split", default="test", help="the SUMO section's split (focal agents)")
+    ev.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        help="score every N-th scene of the split (spread over all its runs)",
+    )
+    ev.add_argument(
+        "--av2",
+        type=Path,
+        default=Path("tests/fixtures/av2"),
+        help="folder of Argoverse 2 scenario folders (every scored agent, per type)",
+    )
+    ev.add_argument(
+        "--ngsim-every",
+        type=int,
+        default=1,
+        help="score every N-th NGSIM window of the val split (default: all, about 90 "
+        "windows of some 20 scored agents each in the full build)",
+    )
+    ev.add_argument("--output", type=Path, default=Path("docs/results.md"))
+    ev.add_argument("--plot", type=Path, default=Path("docs/results_min_ade.png"))
+    ev.add_argument("--reliability-plot", type=Path, default=Path("docs/results_reliability.png"))
+    ev.add_argument("--seed", type=int, default=0)
+    ev.set_defaults(handler=_eval)
+
+
+def _data_build(args: argparse.Namespace) -> int:
+    from pop.model.data.sumo.build import PLANS, build_dataset
+
+    data_dir = args.data_dir or default_data_dir()
+    started = time.time()
+    plan = PLANS[args.plan](args.ngsim_dir) if args.plan == "full" else PLANS[args.plan]()
+    manifests = build_dataset(data_dir, plan, workers=args.workers)
+    elapsed = time.time() - started
+    for split, m in manifests.items():
+        per_scene = m["bytes"] / max(m["scenes"], 1)
+        print(
+            f"{split:5s} {m['scenes']:7d} scenes  {m['bytes'] / 1e6:8.1f} MB  "
+            f"{per_scene / 1e3:6.1f} kB/scene  networks: {', '.join(m['networks'])}"
+        )
+    print(f"built in {elapsed:.0f} s into {data_dir}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from pop.model.checkpoint import shipped_checkpoint
+    from pop.model.train import DeviceError, preset, train
+
+    config = preset(args.stage, args.preset)
+    if args.epochs is not None:
+        config = replace(config, epochs=args.epochs)
+    if args.threads is not None:
+        config = replace(config, threads=args.threads)
+    if args.sim_only:
+        config = replace(config, real_windows=False)
+    if args.scenes_per_epoch is not None:
+        config = replace(config, scenes_per_epoch=args.scenes_per_epoch)
+    if args.batch_size is not None:
+        config = replace(config, batch_size=args.batch_size)
+    run_dir = args.run_dir or Path("runs") / args.preset / args.stage
+    if args.out:
+        out = args.out
+    elif args.preset == "shipped":
+        out = shipped_checkpoint(args.stage)
+    else:
+        out = run_dir / f"{args.stage}.pt"
+    teacher = init = None
+    if args.stage == "pop":
+        teacher = args.teacher or shipped_checkpoint("hivt")
+        init = args.init or shipped_checkpoint("pop-ssl")
+    command = (
+        "pop " + " ".join(sys.argv[1:])
+        if sys.argv[0].endswith("pop")
+        else (f"pop train {args.stage} --preset {args.preset}")
+    )
+    try:
+        manifest = train(
+            config,
+            args.data_dir or default_data_dir(),
+            run_dir,
+            out,
+            command,
+            teacher_path=teacher,
+            init_path=init,
+            device=args.device,
+        )
+    except DeviceError as e:  # a usage error, not a crash: the message, no traceback
+        raise SystemExit(f"pop train: {e}") from None
+    t = manifest["training"]
+    print(
+        f"{args.stage}: {manifest['parameters']} parameters, {t['steps']} steps, "
+        f"{t['seconds']:.0f} s, {t['scenes_per_second']:.1f} scenes/s -> {out}"
+    )
+    print(f"val: {json.dumps(manifest['metrics']['val'])}")
+    return 0
+
+
+def _curves(args: argparse.Namespace) -> int:
+    import shutil
+
+    from pop.model.curves import curves_table, plot_curves, read_records, run_name
+
+    runs = {run_name(path): read_records(path) for path in args.records}
+    plot_curves(runs, args.plot)
+    if args.copy_to is not None:
+        args.copy_to.mkdir(parents=True, exist_ok=True)
+        for path in args.records:
+            if path.resolve() != (args.copy_to / f"{run_name(path)}.jsonl").resolve():
+                shutil.copyfile(path, args.copy_to / f"{run_name(path)}.jsonl")
+    print(curves_table(runs))
+    print(f"plot: {args.plot}")
+    return 0
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    import torch
+
+    from pop.model.ablation import run_ablation, write_ablation
+
+    torch.set_num_threads(os.cpu_count() or 1)  # as pop eval: the command owns the threads
+    sections = run_ablation(
+        args.before, args.shipped, args.data_dir or default_data_dir(), args.av2,
+        sim_only=args.sim_only, every=args.every,
+    )  # fmt: skip
+    write_ablation(sections, args.output, " ".join(["pop", *sys.argv[1:]]))
+    print(args.output.read_text())
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from pop.model.export import ExportError, export_model
+
+    try:
+        path = export_model(args.model, args.out, args.format)
+    except ExportError as e:
+        print(f"pop export: {e}", file=sys.stderr)
+        return 2
+    print(f"{path} and its manifest {path.with_suffix('.json')}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    """Three sections: the SUMO split on its focal agents, then every scored agent of the
+    real recordings, AV2 (complete futures) and the NGSIM windows of the val split (whose
+    clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none."""
+    import datetime
+
+    import torch
+
+    from pop.model.baselines import ConstantVelocityPredictor
+    from pop.model.data.av2 import load_av2_scenario
+    from pop.model.data.store import SplitReader
+    from pop.model.evaluate import (
+        NGSIM_MIN_FUTURE_STEPS,
+        NGSIM_SPLIT,
+        SCORED,
+        evaluate,
+        ngsim_shards,
+        plot_min_ade,
+        plot_reliability,
+        results_to_dict,
+        split_scenes,
+        write_results_markdown,
+    )
+    from pop.model.prediction import Predictor
+    from pop.model.predictor import NeuralPredictor
+    from pop.model.train import dataset_fingerprint
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    data_dir = args.data_dir or default_data_dir()
+    neural = [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
+    predictors: list[Predictor] = [ConstantVelocityPredictor(), *neural]
+    subset, count = split_scenes(SplitReader(data_dir, args.split), args.every)
+    sections = {
+        "sumo": evaluate(
+            predictors,
+            subset,
+            total=count,
+            seed=args.seed,
+            dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
+        )
+    }
+    folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
+    sections["av2"] = evaluate(
+        predictors,
+        [load_av2_scenario(p) for p in folders],
+        seed=args.seed,
+        agents=SCORED,
+        dataset=f"Argoverse 2 (real, {len(folders)} scenes in {args.av2})",
+    )
+    header = [
+        "command: `" + " ".join(["pop", "eval", *_argv_tail()]) + "`",
+        f"date: {datetime.date.today().isoformat()}",
+        f"dataset: `{data_dir}/{args.split}` manifest sha256 "
+        f"`{dataset_fingerprint(data_dir, args.split)[:16]}`, {count} scenes (every {args.every})",
+    ]
+    try:
+        val = SplitReader(data_dir, NGSIM_SPLIT)
+    except FileNotFoundError:
+        val = None
+    shards = ngsim_shards(val) if val is not None else []
+    if val is not None and shards:
+        windows, num_windows = split_scenes(val, args.ngsim_every, shards)
+        sections["ngsim"] = evaluate(
+            predictors,
+            windows,
+            total=num_windows,
+            seed=args.seed,
+            agents=SCORED,
+            min_future_steps=NGSIM_MIN_FUTURE_STEPS,
+            dataset=f"NGSIM {NGSIM_SPLIT} windows (real, {len(shards)} recordings)",
+        )
+        header.append(
+            f"NGSIM: `{data_dir}/{NGSIM_SPLIT}` manifest sha256 "
+            f"`{dataset_fingerprint(data_dir, NGSIM_SPLIT)[:16]}`, {num_windows} windows of "
+            f"{len(shards)} recordings (every {args.ngsim_every})"
+        )
+    else:
+        print(f"pop eval: no NGSIM windows in {data_dir}/{NGSIM_SPLIT}: NGSIM section skipped")
+    for p in neural:
+        header.append(
+            f"checkpoint `{p.loaded.path.name}`: sha256 `{p.loaded.manifest['sha256'][:16]}`"
+            f", {p.loaded.manifest.get('parameters', '?')} parameters"
+        )
+    results = list(sections.values())
+    write_results_markdown(results, args.output, header)
+    plot_min_ade(results, args.plot)
+    plot_reliability(results, args.reliability_plot)
+    args.output.with_suffix(".json").write_text(
+        json.dumps({name: results_to_dict(r) for name, r in sections.items()}, indent=1)
+    )
+    print(args.output.read_text())
+    print(f"plots: {args.plot}, {args.reliability_plot}")
+    return 0
+
+
+def _argv_tail() -> list[str]:
+    argv = sys.argv[1:]
+    return argv[1:] if argv[:1] == ["eval"] else argv
+
+
+def _data_stats(args: argparse.Namespace) -> int:
+    from pop.model.data.stats import dataset_stats, format_table, plot_history_lengths
+
+    data_dir = args.data_dir or default_data_dir()
+    stats = dataset_stats(data_dir, args.splits, by_city=args.by_city)
+    if args.av2:
+        from pop.model.data.av2 import load_av2_scenario
+        from pop.model.data.stats import collect
+
+        folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
+        stats += collect("av2 (real)", (load_av2_scenario(p) for p in folders), len(folders))
+    table = format_table(stats)
+    print(table)
+    plot = args.plot or data_dir / "history_lengths.png"
+    plot_history_lengths(stats, plot)
+    print(f"plot: {plot}")
+    if args.markdown:
+        args.markdown.write_text(table + "\n")
+    return 0
+
+
+def _data_compare(args: argparse.Namespace) -> int:
+    from pop.model.data import likeness
+
+    sources = []
+    for split in args.splits:
+        if args.before:
+            sources += likeness.split_sources(args.before, [split], args.max_scenes, " before")
+        sources += likeness.split_sources(
+            args.data_dir or default_data_dir(),
+            [split],
+            args.max_scenes,
+            " after" if args.before else "",
+            missing_ok=args.data_dir is None,
+        )
+    sources.append(likeness.av2_source(args.av2))
+    sources.append(likeness.commonroad_source(args.commonroad))
+    report = likeness.likeness_report(sources)
+    table = likeness.format_markdown(report)
+    print(table)
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(table + "\n")
+    if args.json:
+        likeness.write_json(report, args.json)
+    if args.plot:
+        likeness.plot_likeness(sources, args.plot)
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def _data_fit_noise(args: argparse.Namespace) -> int:
+    from pop.model.data.av2 import load_av2_scenario
+    from pop.model.data.commonroad import load_commonroad
+    from pop.model.data.perception.noise import fit_noise
+
+    sources = {"av2": [load_av2_scenario(d) for d in sorted(args.av2.iterdir()) if d.is_dir()]}
+    for folder in args.commonroad:
+        files = sorted(folder.rglob("*.xml"))
+        sources[f"commonroad:{folder}"] = [load_commonroad(f, whole_clip=True) for f in files]
+    print("| source | type | samples | position noise (m) | heading noise (rad) |")
+    print("|---|---|---|---|---|")
+    for name, scenes in sources.items():
+        for group, stats in fit_noise(scenes).items():
+            print(
+                f"| {name} | {group} | {stats.samples} | {stats.position_m:.5f} | "
+                f"{stats.heading_rad:.5f} |"
+            )
+    return 0
+
+
+def _data_show(args: argparse.Namespace) -> int:
+    from pop.model.data.render import render_scene
+
+    scene = load_scene_spec(args.scene, args.data_dir or default_data_dir())
+    output = args.output or Path(f"{scene.scene_id}.png")
+    render_scene(scene, output)
+    print(
+        f"{scene.source} scene {scene.scene_id}: {len(scene.agents)} agents, "
+        f"{len(scene.lanes)} lanes -> {output}"
+    )
+    return 0
+
+
+def load_scene_spec(spec: str, data_dir: Path) -> Scene:
+    """A scene from a path (AV2 folder/parquet, CommonRoad XML) or ``SPLIT:INDEX``."""
+    path = Path(spec)
+    if path.exists():
+        if path.suffix == ".xml":
+            from pop.model.data.commonroad import load_commonroad
+
+            return load_commonroad(path)
+        from pop.model.data.av2 import load_av2_scenario
+
+        return load_av2_scenario(path)
+    split, sep, index = spec.partition(":")
+    if sep and index.isdigit():
+        from pop.model.data.store import SplitReader
+
+        return SplitReader(data_dir, split)[int(index)]
+    raise SystemExit(f"pop data show: {spec!r} is neither an existing file nor SPLIT:INDEX")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

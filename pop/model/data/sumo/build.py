@@ -1,0 +1,424 @@
+"""Build the dataset: a deterministic plan of SUMO runs per split (and, in the full plan, the
+real NGSIM recordings), executed in parallel processes, one shard per run or recording,
+resumable (finished shards are kept and skipped).
+
+Two plans of SUMO runs exist. ``full`` (the default) sees every window through an observer's
+perception stack (``pop.model.data.sumo.observed``) in traffic with walkers, cyclists, parked cars
+and the sublane model; ``classic`` is the earlier dataset (every vehicle as SUMO knows it, cars
+only, lane centres), kept buildable for comparison. ``tiny`` and ``tiny-classic`` are their
+seconds-long versions for tests."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import shutil
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from pop.model.data.store import ShardScene, save_lane_graph, write_shard
+from pop.model.data.sumo.networks import (
+    load_lane_graph,
+    network_buildings,
+    network_city,
+    network_file,
+)
+from pop.model.data.sumo.observed import ObserverConfig, observed_windows
+from pop.model.data.sumo.simulate import SimulationRun, simulate
+from pop.model.data.sumo.windows import WindowConfig, cut_windows
+
+SPLITS = ("train", "val", "test")
+SENSOR_RANGE_M = (50.0, 120.0)  # drawn per run
+
+
+# shards of real recordings start with it: what tells them from the simulated ones
+NGSIM_SHARD_PREFIX = "ngsim_"
+
+
+@dataclass(frozen=True)
+class Job:
+    split: str
+    run: SimulationRun
+    max_windows: int
+    observed: bool = False  # windows through an observer's perception stack
+
+    @property
+    def shard_name(self) -> str:
+        return f"{self.run.name}.npz"
+
+    @property
+    def network(self) -> str:
+        return self.run.network
+
+
+@dataclass(frozen=True)
+class NgsimJob:
+    """One real NGSIM recording (a CommonRoad XML) cut into windows (``pop.model.data.ngsim``)."""
+
+    split: str
+    xml: Path
+
+    @property
+    def shard_name(self) -> str:
+        return f"{NGSIM_SHARD_PREFIX}{self.xml.stem}.npz"
+
+    @property
+    def network(self) -> str:
+        return f"ngsim-{self.xml.stem}"
+
+
+@dataclass(frozen=True)
+class BuildPlan:
+    name: str
+    jobs: tuple[Job | NgsimJob, ...]
+    window: WindowConfig = field(default_factory=WindowConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+
+
+def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
+    """The shipped dataset, seen through an observer's perception stack: train = Berlin, the
+    A10 and generated networks with walkers, cyclists and parked cars, plus the real NGSIM
+    recordings of ``ngsim_dir`` (default ``pop.model.data.ngsim.default_ngsim_dir()``; none when
+    it is not there) split by their overlap groups; val = held-out seeds of those networks and
+    the NGSIM validation recordings; test = Braunschweig and Ingolstadt, cities that training
+    never sees."""
+    jobs: list[Job | NgsimJob] = []
+
+    def run(split: str, network: str, density: float, seed: int, windows: int, **traffic) -> None:
+        jobs.append(Job(split, SimulationRun(network, density, seed, **traffic), windows, True))
+
+    # 8 minutes each (100 s of warm-up): dense traffic gives enough egos in that time
+    urban = dict(lateral_resolution_m=0.8, stop_share=0.08, duration_s=480.0)
+    for seed in range(18):
+        density: float = (45, 60, 75, 90)[seed % 4]
+        walkers = (20, 30, 40)[seed % 3]
+        run(
+            "train",
+            "berlin-walk",
+            density,
+            seed,
+            4000,
+            pedestrian_density=walkers,
+            bicycle_density=(8, 15)[seed % 2],
+            parked_per_km=(10, 20, 30)[seed % 3],
+            **urban,
+        )
+    for seed in range(3):
+        run("train", "berlin-a10", (15, 30, 45)[seed], seed, 4000, lateral_resolution_m=0.8,
+            duration_s=480.0)  # fmt: skip
+    for k in range(21):
+        kind = ("grid", "spider", "rand")[k % 3]
+        density = 1.5 * GENERATED_DENSITIES[kind][k % 3]
+        run(
+            "train",
+            f"{kind}-{k}-walk",
+            density,
+            k,
+            4000,
+            pedestrian_density=(25, 40)[k % 2],
+            bicycle_density=(5, 12)[k % 2],
+            parked_per_km=(10, 25)[k % 2],
+            **urban,
+        )
+    for seed, density in zip((100, 101), (55, 80), strict=True):
+        run(
+            "val",
+            "berlin-walk",
+            density,
+            seed,
+            2600,
+            pedestrian_density=30,
+            bicycle_density=10,
+            parked_per_km=20,
+            **urban,
+        )
+    for k, kind in enumerate(("grid", "spider")):
+        run(
+            "val",
+            f"{kind}-{100 + k}-walk",
+            1.5 * GENERATED_DENSITIES[kind][1],
+            100 + k,
+            2600,
+            pedestrian_density=30,
+            bicycle_density=10,
+            parked_per_km=20,
+            **urban,
+        )
+    for k, density in enumerate((40, 55, 70)):
+        run(
+            "test",
+            "braunschweig-walk",
+            density,
+            200 + k,
+            2200,
+            pedestrian_density=30,
+            bicycle_density=10,
+            parked_per_km=20,
+            **urban,
+        )
+    for k, density in enumerate((250, 350, 300)):
+        run(
+            "test",
+            "ingolstadt-walk",
+            density,
+            300 + k,
+            2200,
+            pedestrian_density=40,
+            bicycle_density=15,
+            parked_per_km=20,
+            **urban,
+        )
+    jobs += _ngsim_jobs(ngsim_dir)
+    return BuildPlan("full", tuple(jobs))
+
+
+def _ngsim_jobs(ngsim_dir: Path | None) -> list[NgsimJob]:
+    from pop.model.data.ngsim import default_ngsim_dir, ngsim_plan
+
+    source = ngsim_dir or default_ngsim_dir()
+    if source is None or not Path(source).exists():
+        return []
+    return [NgsimJob(split, Path(xml)) for split, xml in ngsim_plan(Path(source))]
+
+
+def classic_plan() -> BuildPlan:
+    """The dataset before the perception plan (issue 10): every vehicle as SUMO knows it,
+    cars only on lane centres. train = Berlin + generated networks, val = held-out seeds of
+    those, test = Braunschweig and Ingolstadt, cities that training never sees."""
+    jobs: list[Job] = []
+    density: float
+    # train: real Berlin streets at four demand levels (the highest congests), the A10
+    # motorway, and 60 generated networks (grid, spider, random), each with its own demand
+    for seed in range(10):
+        for density in (20, 35, 50, 70):
+            jobs.append(Job("train", SimulationRun("berlin", density, seed), 600))
+    for seed in range(5):
+        for density in (15, 30):
+            jobs.append(Job("train", SimulationRun("berlin-a10", density, seed), 600))
+    for kind, densities in GENERATED_DENSITIES.items():
+        for seed in range(20):
+            density = densities[seed % len(densities)]
+            jobs.append(Job("train", SimulationRun(f"{kind}-{seed}", density, seed), 600))
+    # val: the same families, seeds (traffic and generated geometry) never used in train
+    for seed, density in zip(range(100, 104), (25, 45, 60, 70), strict=True):
+        jobs.append(Job("val", SimulationRun("berlin", density, seed), 420))
+    for kind, densities in GENERATED_DENSITIES.items():
+        for k in range(4):
+            seed = 100 + k
+            density = densities[k % len(densities)]
+            jobs.append(Job("val", SimulationRun(f"{kind}-{seed}", density, seed), 420))
+    # test: unseen cities
+    for k, density in enumerate((20, 30, 40, 50, 20, 30, 40, 50)):
+        jobs.append(Job("test", SimulationRun("braunschweig", density, 200 + k), 420))
+    for k, density in enumerate((150, 200, 250, 300, 150, 200, 250, 300)):
+        jobs.append(Job("test", SimulationRun("ingolstadt", density, 300 + k), 420))
+    return BuildPlan("classic", tuple(jobs))
+
+
+# Generated networks differ in size (random ones are the largest), so demand is per kind.
+GENERATED_DENSITIES: dict[str, tuple[float, ...]] = {
+    "grid": (30.0, 60.0, 100.0),
+    "spider": (60.0, 100.0, 160.0),
+    "rand": (20.0, 40.0, 70.0),
+}
+
+
+def tiny_classic_plan(duration_s: float = 80.0) -> BuildPlan:
+    """Seconds-long build of the classic plan for tests: one short run per split."""
+    window = WindowConfig(warmup_s=30.0, stride_frames=10, max_windows=40)
+    return BuildPlan(
+        "tiny-classic",
+        (
+            Job("train", SimulationRun("grid-0", 80.0, 1, duration_s=duration_s), 40),
+            Job("val", SimulationRun("grid-100", 80.0, 2, duration_s=duration_s), 40),
+            Job("test", SimulationRun("ingolstadt", 300.0, 3, duration_s=duration_s), 40),
+        ),
+        window,
+    )
+
+
+def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
+    """Seconds-long build of the full plan for tests: one short run per split, each with
+    walkers, cyclists, parked cars and the sublane model, seen by observers."""
+    traffic = dict(pedestrian_density=60.0, bicycle_density=15.0, lateral_resolution_m=0.8,
+                   stop_share=0.1, parked_per_km=20.0)  # fmt: skip
+    observer = ObserverConfig(warmup_s=30.0, stride_frames=10, lead_in_frames=50,
+                              max_windows=40, max_windows_per_ego=5)  # fmt: skip
+    return BuildPlan(
+        "tiny",
+        (
+            Job(
+                "train",
+                SimulationRun("grid-0-walk", 80.0, 1, duration_s=duration_s, **traffic),
+                40,
+                True,
+            ),
+            Job(
+                "val",
+                SimulationRun("grid-100-walk", 80.0, 2, duration_s=duration_s, **traffic),
+                40,
+                True,
+            ),
+            Job(
+                "test",
+                SimulationRun("ingolstadt-walk", 300.0, 3, duration_s=duration_s, **traffic),
+                40,
+                True,
+            ),
+        ),  # fmt: skip
+        observer=observer,
+    )
+
+
+# each takes its own optional arguments (full_plan: the NGSIM folder)
+PLANS: dict[str, Callable[..., BuildPlan]] = {
+    "full": full_plan,
+    "classic": classic_plan,
+    "tiny": tiny_plan,
+    "tiny-classic": tiny_classic_plan,
+}
+
+
+def build_dataset(
+    data_dir: Path, plan: BuildPlan, workers: int = 2, progress: bool = True
+) -> dict[str, dict]:
+    """Run every job of ``plan`` whose shard is missing, then write each split's manifest."""
+    data_dir = Path(data_dir).resolve()  # SUMO tools run with the run's scratch dir as cwd
+    data_dir.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    todo = [job for job in plan.jobs if not (data_dir / job.split / job.shard_name).exists()]
+    done = len(plan.jobs) - len(todo)
+    summaries: list[dict] = []
+    log = data_dir / "build_log.jsonl"
+    bar = tqdm(total=len(plan.jobs), initial=done, unit="run", disable=not progress,
+               desc=f"pop data build ({plan.name})")  # fmt: skip
+    scenes = 0
+    args = [(job, data_dir, plan) for job in todo]
+    if workers > 1 and len(args) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, maxtasksperchild=8) as pool:
+            for summary in pool.imap_unordered(_run_job, args):
+                scenes += summary["scenes"]
+                _record(log, summary, bar, scenes)
+                summaries.append(summary)
+    else:
+        for a in args:
+            summary = _run_job(a)
+            scenes += summary["scenes"]
+            _record(log, summary, bar, scenes)
+            summaries.append(summary)
+    bar.close()
+    return _write_manifests(data_dir, plan, time.time() - started)
+
+
+def _record(log: Path, summary: dict, bar: tqdm, scenes: int) -> None:
+    with open(log, "a") as f:
+        f.write(json.dumps(summary) + "\n")
+    bar.update(1)
+    bar.set_postfix(scenes=scenes, last=summary["run"])
+
+
+def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
+    job, data_dir, plan = args
+    if isinstance(job, NgsimJob):
+        from pop.model.data.ngsim import build_ngsim_shard
+
+        t0 = time.time()
+        summary = build_ngsim_shard(
+            job.xml, data_dir / job.split / job.shard_name, data_dir / "networks", split=job.split
+        )
+        return {**summary, "split": job.split, "run": job.xml.stem,
+                "total_s": round(time.time() - t0, 2)}  # fmt: skip
+    t0 = time.time()
+    network_dir = data_dir / "networks"
+    net_file = network_file(job.run.network, network_dir)
+    # the observed plan's lane graph has bike lanes, sidewalks and crossings too
+    graph_name = f"{job.run.network}+walkable" if job.observed else job.run.network
+    graph_file = network_dir / f"{graph_name}.npz"
+    lanes = load_lane_graph(net_file, walkable=job.observed)
+    if not graph_file.exists():
+        save_lane_graph(lanes, graph_file)
+    work = data_dir / "tmp" / job.run.name
+    tracks = simulate(job.run, work, network_dir)
+    t_sim = time.time() - t0
+    rng = np.random.default_rng([job.run.seed, _stable_hash(job.run.name)])
+    city = network_city(job.run.network)
+    config: ObserverConfig | WindowConfig
+    if job.observed:
+        sensor = replace(plan.observer.sensor, range_m=round(float(rng.uniform(*SENSOR_RANGE_M))))
+        config = replace(plan.observer, sensor=sensor, max_windows=job.max_windows)
+        buildings = network_buildings(job.run.network, net_file, network_dir, lanes=lanes)
+        windows = observed_windows(tracks, lanes, job.run.name, city, config, rng, buildings)
+    else:
+        config = WindowConfig(**{**asdict(plan.window), "max_windows": job.max_windows})
+        windows = cut_windows(tracks, lanes, job.run.name, city, config, rng)
+    info = {
+        "split": job.split,
+        "run": asdict(job.run),
+        "window": asdict(config),
+        "vehicles": len(tracks.vehicle_ids),
+        "collisions": tracks.num_collisions,
+        "teleports": tracks.num_teleports,
+    }
+    write_shard(
+        data_dir / job.split / job.shard_name,
+        graph_name,
+        [ShardScene(w.scene, w.lane_indices) for w in windows],
+        info,
+    )
+    shutil.rmtree(work, ignore_errors=True)
+    return {
+        "split": job.split,
+        "run": job.run.name,
+        "scenes": len(windows),
+        "vehicles": len(tracks.vehicle_ids),
+        "collisions": tracks.num_collisions,
+        "teleports": tracks.num_teleports,
+        "simulate_s": round(t_sim, 2),
+        "total_s": round(time.time() - t0, 2),
+    }
+
+
+def _observed(jobs: list[Job | NgsimJob]) -> bool:
+    return any(isinstance(j, Job) and j.observed for j in jobs)
+
+
+def _stable_hash(text: str) -> int:
+    # Python's hash() is salted per process; the plan must give the same windows anywhere
+    return zlib.crc32(text.encode())
+
+
+def _write_manifests(data_dir: Path, plan: BuildPlan, elapsed_s: float) -> dict[str, dict]:
+    from pop.model.data.store import Shard
+
+    manifests = {}
+    for split in SPLITS:
+        jobs = [j for j in plan.jobs if j.split == split]
+        if not jobs:
+            continue
+        shards: list[dict[str, Any]] = []
+        for job in jobs:
+            path = data_dir / split / job.shard_name
+            shard = Shard(path, data_dir / "networks")
+            shards.append({"file": job.shard_name, "scenes": len(shard),
+                           "network": job.network, "bytes": path.stat().st_size})  # fmt: skip
+        manifest = {
+            "split": split,
+            "plan": plan.name,
+            "scenes": sum(s["scenes"] for s in shards),
+            "bytes": sum(s["bytes"] for s in shards),
+            "networks": sorted({s["network"] for s in shards}),
+            "window": asdict(plan.observer if _observed(jobs) else plan.window),
+            "last_build_seconds": round(elapsed_s, 1),
+            "shards": shards,
+        }
+        (data_dir / split / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        manifests[split] = manifest
+    return manifests

@@ -1,0 +1,36 @@
+"""What every predictor returns, and the interface the evaluation and the service use."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from pop.model.scene import Scene
+
+
+@dataclass
+class Prediction:
+    """Predictions for some agents of one scene, in the scene's world frame."""
+
+    agent_indices: np.ndarray  # (N,) rows of scene.agents
+    trajectories: np.ndarray  # (N, K, NUM_FUTURE, 2) float32, metres, world frame
+    probabilities: np.ndarray  # (N, K) float32, each row sums to 1, modes sorted descending
+
+    def __post_init__(self) -> None:
+        n = len(self.agent_indices)
+        if self.trajectories.ndim != 4 or self.trajectories.shape[0] != n:
+            raise ValueError(f"trajectories {self.trajectories.shape} for {n} agents")
+        if self.probabilities.shape != self.trajectories.shape[:2]:
+            raise ValueError(
+                f"probabilities {self.probabilities.shape} != {self.trajectories.shape[:2]}"
+            )
+
+
+class Predictor(Protocol):
+    name: str
+
+    def predict(self, scenes: list[Scene], agents: list[np.ndarray]) -> list[Prediction]:
+        """``agents[i]``: rows of ``scenes[i].agents`` to predict (valid at the current step)."""
+        ...

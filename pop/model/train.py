@@ -1,0 +1,652 @@
+"""The training module: the three POP stages, resumable, with progress and JSONL metrics.
+
+    pop train hivt    --preset shipped   # 1. teacher on complete histories
+    pop train pop-ssl --preset shipped   # 2. mask + reconstruction of hidden steps, from scratch
+    pop train pop     --preset shipped   # 3. distillation from the frozen teacher, from stage 2
+
+Each run keeps its state in ``runs/<stage>/`` (``state.pt`` every few hundred steps and at
+each epoch end, ``metrics.jsonl``), so an interrupted run continues where it stopped when the
+same command is given again. The final weights are exported as a checkpoint with its
+manifest (``pop/model/checkpoints/<stage>.pt`` for the shipped preset).
+
+The loop runs on the CPU or on a CUDA GPU (``--device auto|cpu|cuda``; auto takes the GPU
+when there is one). Only the model, the teacher and each step's batch live on the device:
+features are built on the CPU, and ``state.pt`` and the exported checkpoint hold CPU tensors
+(and are read with ``map_location="cpu"``), so a GPU-trained checkpoint serves on the CPU
+service unchanged and a run can resume on another kind of device.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the same command trains data-parallel with
+DistributedDataParallel, over gloo on the CPU and NCCL on GPUs (rank r of a machine uses
+``cuda:LOCAL_RANK``): each step's global batch is ``batch_size × world size`` consecutive
+scenes of the shuffled plan, rank r takes the r-th ``batch_size`` of them, gradients are
+averaged across ranks, and rank 0 alone writes the state, the metrics and the checkpoint;
+every rank resumes from the same ``state.pt`` (a shared run directory), which must come from
+the same world size. Without ``torchrun`` the loop is the single-process one, unchanged.
+
+    torchrun --nproc-per-node 2 -m pop.model.cli train hivt --preset tiny --threads 1
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from pop.model.checkpoint import load_checkpoint, save_checkpoint
+from pop.model.data.store import Shard, SplitReader
+from pop.model.features import (
+    Batch,
+    FeatureConfig,
+    build_features,
+    collate,
+    reconstruction_targets,
+    select_agents,
+)
+from pop.model.losses import (
+    LossWeights,
+    distillation_loss,
+    motion_forecasting_loss,
+    reconstruction_loss,
+)
+from pop.model.network import NetworkConfig, TrajectoryNetwork, count_parameters
+from pop.model.observation import MaskConfig, random_observation
+from pop.model.scene import Scene
+
+STAGES = ("hivt", "pop-ssl", "pop")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str
+    epochs: int = 2
+    batch_size: int = 32
+    lr: float = 5e-4
+    warmup_steps: int = 0  # linear warm-up of the learning rate before the cosine decay
+    weight_decay: float = 1e-4
+    seed: int = 2024
+    scenes_per_epoch: int | None = None  # None = the whole train split
+    val_scenes: int = 600
+    checkpoint_every: int = 200  # steps
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    threads: int = 2
+    # the real NGSIM windows of the train split (shards ``ngsim_*``) beside the simulated ones
+    real_windows: bool = True
+
+    @property
+    def masked(self) -> bool:
+        return self.stage != "hivt"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def preset(stage: str, name: str) -> TrainConfig:
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; choose from {STAGES}")
+    if name == "tiny":
+        return TrainConfig(
+            stage=stage,
+            epochs=2,
+            batch_size=8,
+            scenes_per_epoch=48,
+            val_scenes=16,
+            checkpoint_every=4,
+            network=NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1),
+        )
+    if name == "shipped":
+        # about 45 minutes per stage on this 2-core machine with stages 1 and 2 side by side
+        # (one thread each, ~40 scenes/s each; stage 3 also runs the teacher): 12,000 scenes
+        # per epoch, so that the validation curve gets a point every 375 steps
+        epochs = {"hivt": 9, "pop-ssl": 8, "pop": 6}[stage]
+        return TrainConfig(
+            stage=stage, epochs=epochs, scenes_per_epoch=12_000, lr=7e-4, warmup_steps=150
+        )
+    raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
+
+
+def param_groups(net: nn.Module, weight_decay: float) -> list[dict]:
+    """Decay on the weights of linear layers only (HiVT's split): no decay on biases, norms,
+    embeddings or the free tokens."""
+    decay, no_decay = [], []
+    for module in net.modules():
+        for pname, p in module.named_parameters(recurse=False):
+            if isinstance(module, nn.Linear) and pname == "weight":
+                decay.append(p)
+            else:
+                no_decay.append(p)
+    return [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+
+
+class ScenePlan:
+    """A deterministic, shuffled visit order over a split, read shard group by shard group
+    (random access across shards would reload a shard per scene)."""
+
+    GROUP = 6  # shards mixed together at a time
+
+    def __init__(
+        self,
+        reader: SplitReader,
+        seed: int,
+        epoch: int,
+        limit: int | None,
+        real_windows: bool = True,
+    ):
+        rng = np.random.default_rng([seed, epoch])
+        shard_order = rng.permutation(len(reader.shard_names))
+        if not real_windows:
+            from pop.model.evaluate import ngsim_shards
+
+            real = set(ngsim_shards(reader))
+            shard_order = np.array([k for k in shard_order if int(k) not in real], np.int64)
+        self.items: list[tuple[int, int]] = []
+        for g in range(0, len(shard_order), self.GROUP):
+            group = shard_order[g : g + self.GROUP]
+            items = [(int(k), i) for k in group for i in range(int(reader.counts[k]))]
+            self.items += [items[j] for j in rng.permutation(len(items))]
+        if limit is not None:
+            self.items = self.items[:limit]
+        self.reader = reader
+        self._cache: dict[int, Shard] = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def scenes(self, start: int, stop: int) -> list[Scene]:
+        out = []
+        for k, i in self.items[start:stop]:
+            if k not in self._cache:
+                if len(self._cache) >= self.GROUP * 2:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[k] = self.reader.shard(k)
+            out.append(self._cache[k][i])
+        return out
+
+
+def prepare_batch(
+    scenes: list[Scene], config: TrainConfig, rng: np.random.Generator, teacher_view: bool
+):
+    """(student batch, teacher batch or None). Every agent present now is a target."""
+    student_feats, teacher_feats, recon = [], [], []
+    for scene in scenes:
+        # the focal and the nearest others present now, up to max_agents: all are targets
+        targets = select_agents(scene, np.array([scene.focal_index]), config.features)
+        observed = random_observation(scene, config.mask, rng) if config.masked else scene
+        f = build_features(observed, targets, config.features)
+        student_feats.append(f)
+        if config.stage == "pop-ssl":
+            recon.append(reconstruction_targets(scene, observed, f))
+        if teacher_view:
+            t = build_features(scene, targets, config.features)
+            # the mask never hides the current step, so both see the same agents and lanes
+            assert np.array_equal(t.agent_rows, f.agent_rows)
+            teacher_feats.append(t)
+    student = collate(student_feats, recon if config.stage == "pop-ssl" else None)
+    return student, collate(teacher_feats) if teacher_view else None
+
+
+def to_device(batch: Batch, device: torch.device) -> Batch:
+    """``batch`` with every tensor on ``device``. For the CPU the tensors are the same
+    objects (``Tensor.to`` returns a tensor already on the device as it is)."""
+    moved = {
+        f.name: getattr(batch, f.name).to(device)
+        for f in fields(batch)
+        if getattr(batch, f.name) is not None
+    }
+    return replace(batch, **moved)
+
+
+def to_cpu(state: Any) -> Any:
+    """A state dict (nested dicts, lists, tuples) with every tensor on the CPU, so that
+    ``state.pt`` does not record the device it was written from."""
+    if isinstance(state, torch.Tensor):
+        return state.detach().cpu()
+    if isinstance(state, dict):
+        return {k: to_cpu(v) for k, v in state.items()}
+    if isinstance(state, list | tuple):
+        return type(state)(to_cpu(v) for v in state)
+    return state
+
+
+def compute_losses(net, batch, config: TrainConfig, teacher=None, teacher_batch=None) -> dict:
+    out = net(batch, reconstruct=config.stage == "pop-ssl")
+    losses = motion_forecasting_loss(
+        out, batch.future, batch.future_valid, batch.agent_mask, config.weights
+    )
+    total = losses["mf"]
+    if config.stage == "pop-ssl":
+        losses["recon"] = reconstruction_loss(
+            out, batch.recon_target, batch.recon_mask, batch.agent_mask
+        )
+        total = total + config.weights.beta * losses["recon"]
+    if config.stage == "pop":
+        with torch.no_grad():
+            teacher_out = teacher(teacher_batch)
+        losses["distill"] = distillation_loss(out, teacher_out, batch.agent_mask)
+        total = total + config.weights.lam * losses["distill"]
+    losses["total"] = total
+    return losses
+
+
+VAL_METRICS = ("minADE1", "minFDE1", "minADE6", "minFDE6", "MR6", "brier-minFDE6")
+VAL_VIEWS = {"complete": False, "random": True}
+
+
+@torch.no_grad()
+def focal_outputs(
+    net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig, masked: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The network on the focal agents of ``scenes``, complete or randomly masked (the same
+    draw every call): locations (N, K, 60, 2) in the agent frame, logits (N, K), the truth
+    (N, 60, 2) and its validity (N, 60)."""
+    was_training = net.training
+    net.eval()
+    device = next(net.parameters()).device
+    rng = np.random.default_rng(config.seed + 1)
+    mask = replace(config.mask, complete_share=0.0)
+    parts: list[tuple[np.ndarray, ...]] = []
+    for start in range(0, len(scenes), 64):
+        feats = []
+        for s in scenes[start : start + 64]:
+            obs = random_observation(s, mask, rng) if masked else s
+            feats.append(build_features(obs, np.array([s.focal_index]), config.features))
+        batch = collate(feats)  # on the CPU: the targets are read from it
+        out = net(to_device(batch, device))
+        # collate keeps the targets: build_features was called with its default with_future
+        assert batch.future is not None and batch.future_valid is not None
+        # the agent frame keeps distances, so metrics need no transform back
+        parts.append((
+            out.loc[:, 0].cpu().numpy(), out.logits[:, 0].cpu().numpy(),
+            batch.future[:, 0].numpy(), batch.future_valid[:, 0].numpy(),
+        ))  # fmt: skip
+    net.train(was_training)
+    loc, logits, future, valid = (np.concatenate(p) for p in zip(*parts, strict=True))
+    return loc, logits, future, valid
+
+
+def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> dict:
+    """Focal-agent metrics (K = 1 and 6) on validation scenes, complete and randomly masked."""
+    from pop.model.metrics import MetricAccumulator
+
+    results = {}
+    for view, masked in VAL_VIEWS.items():
+        loc, logits, future, valid = focal_outputs(net, scenes, config, masked)
+        acc = MetricAccumulator()
+        acc.add(loc, _softmax(logits), future, valid)
+        summary = acc.means()
+        results[view] = {k: round(float(summary[k]), 4) for k in VAL_METRICS}
+    return results
+
+
+def fit_temperature(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> float:
+    """The temperature of the mode logits that minimises, over the validation focal agents
+    (both views), the cross-entropy of the mode that turned out best (smallest final
+    displacement): what a planner reads a mode's probability as. A search over log T;
+    the network's current temperature is taken out first."""
+    from pop.model.metrics import displacement_errors
+
+    raw, best = [], []
+    for masked in VAL_VIEWS.values():
+        loc, logits, future, valid = focal_outputs(net, scenes, config, masked)
+        keep = valid.any(-1)
+        _, fde = displacement_errors(loc[keep], future[keep], valid[keep])
+        raw.append(logits[keep] * net.config.temperature)
+        best.append(np.argmin(fde, axis=1))
+    logits, target = np.concatenate(raw).astype(np.float64), np.concatenate(best)
+    if len(target) == 0:
+        return net.config.temperature
+    candidates = np.exp(np.linspace(np.log(0.05), np.log(20.0), 241))
+
+    def nll(t: float) -> float:
+        z = logits / t
+        z = z - z.max(axis=1, keepdims=True)
+        log_p = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+        return float(-log_p[np.arange(len(target)), target].mean())
+
+    return float(min(candidates, key=nll))
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    return z / z.sum(axis=-1, keepdims=True)
+
+
+def learning_rate_factor(step: int, total_steps: int, warmup_steps: int) -> float:
+    """Linear warm-up over ``warmup_steps``, then a cosine decay to 0 at ``total_steps``."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    return 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
+
+
+class DeviceError(ValueError):
+    """The requested ``--device`` cannot be used here; the message names the flag."""
+
+
+def resolve_device(choice: str, local_rank: int = 0) -> torch.device:
+    """The device of ``--device`` for the process with this ``LOCAL_RANK``: auto is CUDA when
+    torch sees a GPU, else the CPU; CUDA is ``cuda:LOCAL_RANK`` (one GPU per process)."""
+    if choice not in DEVICES:
+        raise DeviceError(f"--device {choice!r}: choose from {', '.join(DEVICES)}")
+    if choice == "auto":
+        choice = "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        # a CPU-only build of torch (torch.version.cuda None) looks the same as no GPU: say which
+        raise DeviceError(
+            f"--device cuda: torch {torch.__version__} sees no CUDA GPU "
+            f"(built with CUDA: {torch.version.cuda or 'no'}); "
+            "use --device cpu, or --device auto to take a GPU only when there is one"
+        )
+    count = torch.cuda.device_count()
+    if local_rank >= count:
+        raise DeviceError(
+            f"--device cuda: LOCAL_RANK {local_rank} needs GPU {local_rank}, this machine "
+            f"has {count}: start at most {count} processes per machine (--nproc-per-node)"
+        )
+    return torch.device("cuda", local_rank)
+
+
+@dataclass(frozen=True)
+class World:
+    """This process's place in a ``torchrun`` job (rank 0 of 1 without one) and its device."""
+
+    rank: int = 0
+    size: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def distributed(self) -> bool:
+        return self.size > 1
+
+    @property
+    def writer(self) -> bool:
+        return self.rank == 0
+
+    def share(self, start: int, size: int, total: int) -> tuple[int, int]:
+        """This rank's [start, stop) of the global batch at ``start``: ``size / world size``
+        consecutive items each, and a short last batch split as evenly (a rank left with
+        none there repeats one item, so that every rank steps)."""
+        n = min(start + size, total) - start
+        lo, hi = start + self.rank * n // self.size, start + (self.rank + 1) * n // self.size
+        if hi == lo:
+            lo = start + self.rank % n
+            hi = lo + 1
+        return lo, hi
+
+
+def init_world(device: str = "auto") -> World:
+    """Pick this process's device and, when started by ``torchrun``, join the process group:
+    NCCL between GPUs, gloo between CPU processes."""
+    resolved = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
+    if resolved.type == "cuda":
+        # before any CUDA work, so that NCCL and every implicit allocation use this rank's GPU
+        torch.cuda.set_device(resolved)
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if size <= 1:
+        return World(device=resolved)
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        if resolved.type == "cuda":
+            dist.init_process_group(backend="nccl", device_id=resolved)
+        else:
+            dist.init_process_group(backend="gloo")
+    return World(rank=dist.get_rank(), size=dist.get_world_size(), device=resolved)
+
+
+def dataset_fingerprint(data_dir: Path, split: str) -> str:
+    return hashlib.sha256((Path(data_dir) / split / "manifest.json").read_bytes()).hexdigest()
+
+
+def train(
+    config: TrainConfig,
+    data_dir: Path,
+    run_dir: Path,
+    export_path: Path,
+    command: str,
+    teacher_path: Path | None = None,
+    init_path: Path | None = None,
+    progress: bool = True,
+    device: str = "auto",
+) -> dict:
+    """Run (or resume) one stage and export its checkpoint; returns the manifest.
+
+    ``device`` is ``--device`` (auto, cpu or cuda); it is not part of the configuration, so
+    a run started on one kind of device resumes on another."""
+    world = init_world(device)
+    try:
+        return _train(
+            config,
+            data_dir,
+            run_dir,
+            export_path,
+            command,
+            teacher_path,
+            init_path,
+            progress,
+            world,
+        )
+    finally:
+        if world.distributed:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(
+    config: TrainConfig,
+    data_dir: Path,
+    run_dir: Path,
+    export_path: Path,
+    command: str,
+    teacher_path: Path | None,
+    init_path: Path | None,
+    progress: bool,
+    world: World,
+) -> dict:
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if world.distributed:
+        import torch.distributed as dist
+    reader = SplitReader(data_dir, "train")
+    val_reader = SplitReader(data_dir, "val")
+    stride = max(1, len(val_reader) // max(config.val_scenes, 1))
+    val_scenes = [val_reader[i] for i in range(0, len(val_reader), stride)][: config.val_scenes]
+
+    net = TrajectoryNetwork(config.network)
+    teacher = None
+    if config.stage == "pop":
+        if teacher_path is None or init_path is None:
+            raise ValueError(
+                "stage pop needs the teacher (hivt) and the stage-2 (pop-ssl) checkpoints"
+            )
+        init = load_checkpoint(init_path)
+        net.load_state_dict(init.network.state_dict())
+        # checkpoints load on the CPU; the teacher runs beside the student, on its device
+        teacher = load_checkpoint(teacher_path).network.to(world.device)
+        teacher.eval()  # no dropout in the teacher
+        for p in teacher.parameters():
+            p.requires_grad_(False)
+    # initialised on the CPU (the same weights for a seed on any device), then moved before
+    # the optimiser is built, so that its state is created on the device too
+    net.to(world.device)
+    net.train()
+    opt = torch.optim.AdamW(param_groups(net, config.weight_decay), lr=config.lr)
+    global_batch = config.batch_size * world.size
+    steps_per_epoch = math.ceil(
+        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch, config.real_windows))
+        / global_batch
+    )
+    total_steps = steps_per_epoch * config.epochs
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: learning_rate_factor(s, total_steps, config.warmup_steps)
+    )
+    state_file = run_dir / "state.pt"
+    step, elapsed = 0, 0.0
+    if state_file.exists():
+        state = torch.load(state_file, map_location="cpu", weights_only=True)
+        if state["config"] != json.loads(json.dumps(config.to_dict())):
+            raise ValueError(
+                f"{state_file} was written by another configuration; "
+                "remove the run directory to start over"
+            )
+        if int(state.get("world_size", 1)) != world.size:
+            raise ValueError(
+                f"{state_file} was written by {state.get('world_size', 1)} processes, this run "
+                f"has {world.size}: resume with the same world size or start over"
+            )
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        step, elapsed = int(state["step"]), float(state["elapsed"])
+
+    # DDP averages the gradients across ranks; parameters start equal (broadcast from rank 0)
+    model: torch.nn.Module = net
+    if world.distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # the heads a stage does not train (reconstruction in hivt/pop) get no gradient
+        device_ids = [world.device.index] if world.device.type == "cuda" else None
+        model = DistributedDataParallel(net, device_ids=device_ids, find_unused_parameters=True)
+
+    def save_state() -> None:
+        if not world.writer:
+            return
+        state = {
+            "config": json.loads(json.dumps(config.to_dict())),
+            # CPU tensors: the file resumes on any device (the CPU's are not copied)
+            "model": to_cpu(net.state_dict()),
+            "optimizer": to_cpu(opt.state_dict()),
+            "scheduler": sched.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+        }
+        if world.distributed:
+            state["world_size"] = world.size
+        tmp = state_file.with_name(f".state.{os.getpid()}.tmp")
+        torch.save(state, tmp)
+        tmp.replace(state_file)
+
+    metrics_file = run_dir / "metrics.jsonl"
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        disable=not progress or not world.writer,
+        unit="step",
+        desc=f"pop train {config.stage}",
+    )
+    last_val: dict = {}
+    while step < total_steps:
+        epoch = step // steps_per_epoch
+        plan = ScenePlan(reader, config.seed, epoch, config.scenes_per_epoch, config.real_windows)
+        sums: dict[str, float] = {}
+        count = 0
+        epoch_start = time.time()
+        while step < (epoch + 1) * steps_per_epoch:
+            t0 = time.time()
+            i = step - epoch * steps_per_epoch
+            scenes = plan.scenes(*world.share(i * global_batch, global_batch, len(plan)))
+            seed = [config.seed, epoch, i] + ([world.rank] if world.distributed else [])
+            rng = np.random.default_rng(seed)
+            batch, teacher_batch = prepare_batch(scenes, config, rng, teacher is not None)
+            batch = to_device(batch, world.device)
+            if teacher_batch is not None:
+                teacher_batch = to_device(teacher_batch, world.device)
+            losses = compute_losses(model, batch, config, teacher, teacher_batch)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            step += 1
+            elapsed += time.time() - t0
+            if world.distributed:  # the logged losses are the mean over the ranks
+                names = list(losses)
+                packed = torch.stack([losses[k].detach().float() for k in names])
+                dist.all_reduce(packed)
+                losses = dict(zip(names, packed / world.size, strict=True))
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            count += 1
+            bar.update(1)
+            bar.set_postfix(
+                loss=f"{float(losses['total'].detach()):.3f}",
+                scenes_s=f"{len(scenes) * world.size / (time.time() - t0):.1f}",
+            )
+            if step % config.checkpoint_every == 0:
+                save_state()
+        last_val = validate(net, val_scenes, config)  # every rank: the same net, same scenes
+        record = {
+            "epoch": epoch,
+            "step": step,
+            "lr": sched.get_last_lr()[0],
+            "train": {k: round(v / max(count, 1), 4) for k, v in sums.items()},
+            "val": last_val,
+            "scenes_per_s": round(count * global_batch / (time.time() - epoch_start), 2),
+            "elapsed_s": round(elapsed, 1),
+        }
+        if world.writer:
+            with open(metrics_file, "a") as f:
+                f.write(json.dumps(record) + "\n")
+        save_state()
+    bar.close()
+    # calibration: the logits' temperature is fitted on val, then val is measured with it
+    uncalibrated = last_val or validate(net, val_scenes, config)
+    temperature = fit_temperature(net, val_scenes, config)
+    net.config = replace(net.config, temperature=temperature)
+    last_val = validate(net, val_scenes, config)
+    manifest: dict[str, Any] = {
+        "stage": config.stage,
+        "command": command,
+        "train_config": config.to_dict(),
+        "parameters": count_parameters(net),
+        "training": {
+            "data": "pop data build --plan full: SUMO traffic through an observer's "
+            "perception stack"
+            + (", and real NGSIM windows (CommonRoad)" if config.real_windows else ""),
+            "split": "train (Berlin, the A10, generated networks"
+            + (", NGSIM train groups" if config.real_windows else "")
+            + "); validation on val",
+            "train_manifest_sha256": dataset_fingerprint(data_dir, "train"),
+            "train_scenes_available": len(reader),
+            "scenes_seen": total_steps * global_batch,
+            "steps": total_steps,
+            "seconds": round(elapsed, 1),
+            "scenes_per_second": round(total_steps * global_batch / max(elapsed, 1e-9), 2),
+            "teacher": teacher_path.name if teacher_path else None,  # a file name: no paths
+            "init": init_path.name if init_path else None,
+        },
+        "metrics": {
+            "val": last_val,
+            "val_before_temperature": uncalibrated,
+            "temperature": round(temperature, 4),
+        },
+    }
+    if world.device.type != "cpu":  # like "processes": only what differs from the default
+        manifest["training"]["device"] = f"cuda ({torch.cuda.get_device_name(world.device)})"
+    if world.distributed:
+        manifest["training"]["processes"] = world.size
+        manifest["training"]["batch_per_process"] = config.batch_size
+        if world.writer:
+            manifest = save_checkpoint(export_path, config.stage, net, config.features, manifest)
+        dist.barrier()  # the checkpoint exists when any rank returns
+        return manifest
+    return save_checkpoint(export_path, config.stage, net, config.features, manifest)

@@ -1,0 +1,42 @@
+"""``/livez``, ``/readyz`` and ``/metrics``: for the orchestrator and Prometheus, open to
+every caller (no key, no tenant limits: :mod:`pop.service.http.middleware`)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from pop.service.http.deps import ServiceDep
+
+router = APIRouter()
+
+
+@router.get("/livez")
+async def livez() -> dict[str, str]:
+    return {"status": "alive"}
+
+
+@router.get("/readyz", responses={503: {"description": "models loading or unusable"}})
+async def readyz(service: ServiceDep) -> JSONResponse:
+    registry, store = service.registry, service.store
+    body = {
+        "status": "ready" if registry.ready else ("failed" if registry.loaded else "loading"),
+        "models": {
+            name: {"ready": e.ready, "version": e.version, "error": e.error}
+            for name, e in registry.entries.items()
+        },
+        # the cache degrades gracefully, so it never makes the service unready
+        "track_store": {"kind": store.kind, "reachable": await store.ping()},
+    }
+    return JSONResponse(body, status_code=200 if registry.ready else 503)
+
+
+@router.get(
+    "/metrics",
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+)
+async def prometheus(service: ServiceDep) -> Response:
+    """Prometheus metrics (text exposition format)."""
+    return Response(service.metrics.render(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,549 @@
+"""The request core that both transports share: validation with field paths, the
+track-cache merge, resampling onto the 10 Hz grid that ends at "now", routing, the model
+call (in the inference worker, never on the event loop, through the micro-batcher of
+:mod:`pop.service.inference.batching`), online scoring, and the response. Transports only parse
+their wire format into the schemas and map :mod:`pop.service.errors` to their status codes.
+
+Order of work, so that bad input never reaches the model nor the cache: validate
+everything (limits, times, map) → route → merge into the cache → compute.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+
+from pop.model.metrics import displacement_errors, top_k_modes
+from pop.model.prediction import Prediction
+from pop.model.scene import (
+    NUM_FUTURE,
+    NUM_HISTORY,
+    TIME_STEP,
+    Agents,
+    LaneGraph,
+    Scene,
+    modelled_types,
+)
+from pop.service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
+from pop.service.inference.batching import Job, MicroBatcher
+from pop.service.inference.registry import ModelEntry, ModelRegistry
+from pop.service.ops.auth import DEFAULT_TENANT
+from pop.service.ops.metrics import Metrics, StageTimes
+from pop.service.ops.settings import MODEL_NAMES, Settings
+from pop.service.request.ab import OnlineScorer, Router
+from pop.service.request.parse import ParsedAgent, ParsedRequest
+from pop.service.request.resample import (
+    TIME_TOL_S,
+    VX,
+    VY,
+    T,
+    complete_tracks,
+    history_times,
+    keep_window,
+    resample_tracks,
+)
+from pop.service.request.results import AgentModes, CompareResult, ModelResult, PredictResult
+from pop.service.schemas import (
+    ABReport,
+    AgentDistance,
+    CacheStatus,
+    MapIn,
+    MapInfo,
+    ModelInfo,
+    ModelsResponse,
+    Skipped,
+    type_name,
+)
+from pop.service.state.maps import MapStore, bound_lanes, lane_graph, validate_map
+from pop.service.state.tracks import (
+    NO_CUTOFF,
+    StoredTrack,
+    TrackStore,
+    TrackStoreUnavailable,
+    TrackUpdate,
+)
+
+R = TypeVar("R")
+
+
+@dataclass
+class _Scene:
+    """A request turned into the model's scene, and what the response says about it."""
+
+    scene: Scene
+    now: float | None
+    ids: list[str]  # scene rows
+    tracks: dict[str, np.ndarray]  # completed tracks of the scene's agents
+    targets: list[int]  # rows to predict
+    history_steps: dict[str, int]
+    skipped: list[Skipped]
+
+
+class PredictionCore:
+    """The request logic both transports share; its parts come from the composition root
+    (:func:`pop.service.assembly.assemble`)."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        registry: ModelRegistry,
+        store: TrackStore,
+        maps: MapStore,
+        metrics: Metrics,
+        batcher: MicroBatcher,
+        router: Router,
+        scorer: OnlineScorer,
+    ) -> None:
+        self.settings = settings
+        self.registry = registry
+        self.store = store
+        self.maps = maps
+        self.metrics = metrics
+        self.batcher = batcher
+        self.router = router
+        self.scorer = scorer
+
+    # -- endpoints -------------------------------------------------------------------------
+
+    async def predict(
+        self, request: ParsedRequest, tenant: str, stages: StageTimes
+    ) -> PredictResult:
+        """``stages`` gets the time of validate, cache, scene, queue, model and respond."""
+        started = time.perf_counter()
+        stages.start()
+        updates = self.validate(request, tenant)
+        name = request.model or self.settings.default_model
+        if name == "ab":
+            name = self.router.choose(tenant, request.session_id)
+            self.metrics.ab_routed.labels(name).inc()
+        entry = self.registry.get(name)
+        stages.lap("validate")
+        tracks, cache = await self._merge(request, tenant, updates)
+        stages.lap("cache")
+        job = self._predict_job(request, tenant, entry, tracks, cache, stages)
+        response = await self.batcher.submit(job)
+        stages.add("queue", job.queue_s)
+        for step, seconds in job.compute_s.items():
+            stages.add(step, seconds)
+        self.scorer.record_request(name, time.perf_counter() - started, tenant)
+        stages.start()
+        return response
+
+    async def compare(self, request: ParsedRequest, tenant: str) -> CompareResult:
+        updates = self.validate(request, tenant)
+        entries = [self.registry.get(name) for name in MODEL_NAMES]
+        tracks, cache = await self._merge(request, tenant, updates)
+        return await self._run(self._compare, request, tenant, entries, tracks, cache)
+
+    def models(self) -> ModelsResponse:
+        return ModelsResponse(
+            default_model=self.settings.default_model,
+            ab_weights=self.router.weights,
+            models=[
+                ModelInfo(
+                    name=e.name,
+                    ready=e.ready,
+                    version=e.version,
+                    path=e.file,
+                    error=e.error,
+                    modes=e.modes,
+                    warmup_ms=e.warmup_ms,
+                    manifest_metrics=e.manifest.get("metrics", {}),
+                    stage=e.manifest.get("stage"),
+                )
+                for e in self.registry.entries.values()
+            ],
+        )
+
+    def put_map(
+        self, map_id: str, map_in: MapIn, tenant: str = DEFAULT_TENANT
+    ) -> tuple[MapInfo, bool]:
+        """Register or replace a tenant's map (blocking: indexing a city takes a while);
+        returns its info and whether it is new."""
+        s = self.settings
+        return self.maps.put(map_id, map_in, s.max_map_lanes, s.max_lane_points, tenant)
+
+    def get_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> MapInfo:
+        return self.maps.get(map_id, tenant).info
+
+    def delete_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> None:
+        self.maps.delete(map_id, tenant)
+
+    async def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
+        versions = {name: e.version for name, e in self.registry.entries.items()}
+        return await self.scorer.report(self.router.weights, versions, tenant)
+
+    # -- validation ------------------------------------------------------------------------
+
+    def validate(self, request: ParsedRequest, tenant: str = DEFAULT_TENANT) -> list[TrackUpdate]:
+        """Every check that needs no cache and no model; raises :class:`RequestError`.
+
+        Returns each agent's points as a track, trimmed like a cached track would be.
+        """
+        s = self.settings
+        if len(request.agents) > s.max_agents:
+            raise RequestError.at(
+                "agents", f"at most {s.max_agents} agents, got {len(request.agents)}"
+            )
+        errors: list[FieldError] = []
+        seen: dict[str, int] = {}
+        history_errors = self._history_errors(request)
+        for i, agent in enumerate(request.agents):
+            where = f"agents[{i}]"
+            if agent.id in seen:
+                errors.append(
+                    FieldError(
+                        f"{where}.id", f"duplicate id {agent.id!r} (agents[{seen[agent.id]}])"
+                    )
+                )
+            seen.setdefault(agent.id, i)
+            errors += history_errors.get(i, [])
+        if request.map is not None and request.map_id is not None:
+            errors.append(FieldError("map_id", "give either map or map_id, not both"))
+        if request.map is not None:
+            errors += validate_map(request.map, "map.", s.max_lanes, s.max_lane_points)
+        if errors:
+            raise RequestError(errors[:MAX_REPORTED_ERRORS])
+        if request.map_id is not None:
+            self.maps.get(request.map_id, tenant)  # 404 before the cache is touched
+        return [
+            TrackUpdate(
+                agent_id=agent.id,
+                object_type=agent.object_type,
+                points=keep_window(agent.points, s.max_gap_s, s.max_points),
+            )
+            for agent in request.agents
+        ]
+
+    def _history_errors(self, request: ParsedRequest) -> dict[int, list[FieldError]]:
+        """Per agent with any, its history's errors in point order (per point: velocity, then
+        time), found in a few passes over every agent's points at once. A track's errors
+        are the same, at its values' paths (``agents[i].track.t[j]``, not ``history[j].t``)."""
+        max_points = self.settings.max_points
+        out: dict[int, list[FieldError]] = {}
+        for i, agent in enumerate(request.agents):
+            n = len(agent.points)
+            if n > max_points:
+                out[i] = [
+                    FieldError(_points_field(i, agent), f"at most {max_points} points, got {n}")
+                ]
+            elif not n and request.session_id is None:
+                message = "needs at least one point without a session_id"
+                out[i] = [FieldError(_points_field(i, agent), message)]
+        points = np.concatenate([a.points for a in request.agents])
+        lengths = [len(a.points) for a in request.agents]
+        agent_of = np.repeat(np.arange(len(lengths)), lengths)
+        t = points[:, T]
+        no_vx, no_vy = np.isnan(points[:, VX]), np.isnan(points[:, VY])
+        found = [(g, 0) for g in np.flatnonzero(no_vx != no_vy).tolist()]
+        not_after = (np.diff(t) <= TIME_TOL_S) & (agent_of[1:] == agent_of[:-1])
+        found += [(g, 1) for g in (np.flatnonzero(not_after) + 1).tolist()]
+        if request.timestamp is not None:
+            found += [(g, 2) for g in np.flatnonzero(t > request.timestamp + TIME_TOL_S).tolist()]
+        if not found:
+            return out
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).tolist()
+        for g, kind in sorted(found):  # global index order is agent, then point order
+            i = int(agent_of[g])
+            agent = request.agents[i]
+            if i in out and out[i][0].field == _points_field(i, agent):
+                continue  # a history refused whole reports only that
+            j = g - starts[i]
+            if kind == 0:
+                column = "vy" if no_vy[g] else "vx"
+                error = FieldError(_value_field(i, agent, j, column), "give vx and vy together")
+            elif kind == 1:
+                error = FieldError(
+                    _value_field(i, agent, j, "t"),
+                    f"{float(t[g])} is not after the previous point's t {float(t[g - 1])} "
+                    f"(t must increase strictly, by more than {TIME_TOL_S * 1000:g} ms)",
+                )
+            else:
+                error = FieldError(
+                    _value_field(i, agent, j, "t"),
+                    f"{float(t[g])} is after timestamp {request.timestamp}",
+                )
+            out.setdefault(i, []).append(error)
+        return out
+
+    # -- cache -----------------------------------------------------------------------------
+
+    async def _merge(
+        self, request: ParsedRequest, tenant: str, updates: list[TrackUpdate]
+    ) -> tuple[dict[str, StoredTrack], CacheStatus]:
+        carried = {u.agent_id: StoredTrack(u.object_type, u.points) for u in updates}
+        if request.session_id is None:
+            return carried, "off"
+        hint = _now_hint(request)
+        since = NO_CUTOFF if hint is None else hint - self.settings.max_staleness_s
+        try:
+            merged = await self.store.merge(tenant, request.session_id, updates, since)
+        except TrackStoreUnavailable as e:
+            self.metrics.cache_errors.labels(e.reason).inc()
+            self.metrics.cache.labels("unavailable").inc()
+            return carried, "unavailable"
+        status: CacheStatus = "hit" if merged.held_before else "miss"
+        self.metrics.cache.labels(status).inc()
+        return merged.tracks, status
+
+    # -- compute (inference worker) --------------------------------------------------------
+
+    async def _run(self, fn: Callable[..., R], *args: object) -> R:
+        """``fn(*args)`` in the inference worker, alone (not batched), in queue order."""
+        return await self.batcher.call(functools.partial(fn, *args))
+
+    def _predict_job(
+        self,
+        request: ParsedRequest,
+        tenant: str,
+        entry: ModelEntry,
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
+        stages: StageTimes,
+    ) -> Job[PredictResult]:
+        """The request's model work as a batchable job: scene building, the forward pass
+        (shared with the requests queued beside it) and the response, all in the worker.
+        (Scene and response on the event loop instead, the worker running forward passes
+        only, was measured no faster at 16 clients, with smaller batches: one GIL runs
+        both threads' Python either way, and this keeps the event loop free for I/O.)"""
+        assert entry.predictor is not None  # registry.get() hands out ready entries only
+        built: list[_Scene] = []
+
+        def prepare() -> tuple[Scene, np.ndarray] | None:
+            started = time.perf_counter()
+            built.append(self._build_scene(request, tenant, tracks, cache))
+            stages.add("scene", time.perf_counter() - started)
+            if not built[0].targets:
+                return None
+            return built[0].scene, np.asarray(built[0].targets)
+
+        def finish(prediction: Prediction | None) -> PredictResult:
+            started = time.perf_counter()
+            served = None if prediction is None else _served_modes(prediction, request.num_modes)
+            result = self._respond(request, tenant, entry, built[0], served, cache)
+            stages.add("respond", time.perf_counter() - started)
+            return result
+
+        return Job(entry.name, entry.predictor, prepare, finish)
+
+    def _respond(
+        self,
+        request: ParsedRequest,
+        tenant: str,
+        entry: ModelEntry,
+        built: _Scene,
+        served: tuple[np.ndarray, np.ndarray] | None,
+        cache: CacheStatus,
+    ) -> PredictResult:
+        if request.session_id is not None and built.now is not None:
+            # observe first: a prediction is never scored against the history it came from
+            self.scorer.observe(tenant, request.session_id, built.now, built.tracks)
+            if served is not None:
+                self.scorer.record(
+                    tenant,
+                    request.session_id,
+                    entry.name,
+                    built.now,
+                    [built.ids[r] for r in built.targets],
+                    *served,
+                )
+        return PredictResult(
+            model=entry.name,
+            model_version=entry.version or "",
+            session_id=request.session_id,
+            timestamp=built.now,
+            time_step=TIME_STEP,
+            predictions=_agent_predictions(built, served),
+            skipped=built.skipped,
+            cache=cache,
+        )
+
+    def _compare(
+        self,
+        request: ParsedRequest,
+        tenant: str,
+        entries: list[ModelEntry],
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
+    ) -> CompareResult:
+        built = self._build_scene(request, tenant, tracks, cache)
+        served = {e.name: self._infer(e, built, request.num_modes) for e in entries}
+        distances = []
+        first, second = (served[e.name] for e in entries[:2])
+        if first is not None and second is not None:
+            # the second model's most likely trajectory as the "truth" of the first's
+            ade, fde = displacement_errors(
+                first[0][:, :1], second[0][:, 0], np.ones((len(built.targets), NUM_FUTURE), bool)
+            )
+            distances = [
+                AgentDistance(
+                    agent_id=built.ids[r],
+                    mean_distance_m=float(ade[k, 0]),
+                    final_distance_m=float(fde[k, 0]),
+                )
+                for k, r in enumerate(built.targets)
+            ]
+        return CompareResult(
+            session_id=request.session_id,
+            timestamp=built.now,
+            time_step=TIME_STEP,
+            results={
+                e.name: ModelResult(
+                    model=e.name,
+                    model_version=e.version or "",
+                    predictions=_agent_predictions(built, served[e.name]),
+                )
+                for e in entries
+            },
+            distances=distances,
+            skipped=built.skipped,
+            cache=cache,
+        )
+
+    def _infer(
+        self, entry: ModelEntry, built: _Scene, num_modes: int
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(trajectories (N, k, 60, 2), probabilities (N, k)) of the served modes."""
+        if not built.targets:
+            return None
+        assert entry.predictor is not None  # registry.get() hands out ready entries only
+        started = time.perf_counter()
+        [prediction] = entry.predictor.predict([built.scene], [np.asarray(built.targets)])
+        self.metrics.inference.labels(entry.name).observe(time.perf_counter() - started)
+        return _served_modes(prediction, num_modes)
+
+    def _build_scene(
+        self,
+        request: ParsedRequest,
+        tenant: str,
+        tracks: dict[str, StoredTrack],
+        cache: CacheStatus,
+    ) -> _Scene:
+        s = self.settings
+        named = [a.id for a in request.agents]
+        ids = named + sorted(set(tracks) - set(named))
+        now = _now_hint(request)
+        if now is None:  # only empty histories: the newest cached point of those agents
+            newest = [tracks[a].points[-1, T] for a in named if len(tracks[a].points)]
+            now = max(newest) if newest else None
+        agents = Agents.empty(len(ids))
+        agents.ids = list(ids)
+        completed: dict[str, np.ndarray] = {}
+        if now is not None:
+            limit = now + TIME_TOL_S
+            held = [tracks[a].points for a in ids]
+            # sorted by t: a track whose newest point is not after now is kept whole
+            until_now = [
+                p if not len(p) or p[-1, T] <= limit else p[p[:, T] <= limit] for p in held
+            ]
+            done = complete_tracks(until_now, s.max_gap_s)
+            completed = dict(zip(ids, done, strict=True))
+            grid = resample_tracks(done, history_times(now), s.max_gap_s, s.max_staleness_s)
+            agents.position[:, :NUM_HISTORY] = grid.position
+            agents.heading[:, :NUM_HISTORY] = grid.heading
+            agents.velocity[:, :NUM_HISTORY] = grid.velocity
+            agents.valid[:, :NUM_HISTORY] = grid.valid
+            agents.object_type[:] = [tracks[a].object_type for a in ids]
+        present = agents.valid[:, NUM_HISTORY - 1]
+        targets, skipped = [], []
+        for row, agent in enumerate(request.agents):
+            if not agent.predict:
+                continue
+            if present[row]:
+                targets.append(row)
+            else:
+                skipped.append(
+                    Skipped(agent_id=agent.id, reason=self._absent(tracks[agent.id], now, cache))
+                )
+        scene = Scene(
+            scene_id=request.session_id or "request",
+            source="request",
+            city="",
+            agents=agents,
+            lanes=self._lanes(request, tenant, agents.position[present, NUM_HISTORY - 1]),
+        )
+        return _Scene(
+            scene=scene,
+            now=now,
+            ids=ids,
+            tracks=completed,
+            targets=targets,
+            history_steps=dict(
+                zip(ids, agents.valid[:, :NUM_HISTORY].sum(axis=1).tolist(), strict=True)
+            ),
+            skipped=skipped,
+        )
+
+    def _lanes(self, request: ParsedRequest, tenant: str, positions: np.ndarray) -> LaneGraph:
+        if request.map is not None:
+            graph = lane_graph(request.map)
+        elif request.map_id is not None:
+            graph = self.maps.crop(request.map_id, positions, tenant)
+        else:
+            return LaneGraph.empty()
+        # lanes of kilometres clipped to the agents' surroundings: their cost is bounded
+        return bound_lanes(graph, positions, self.settings.map_crop_m)
+
+    def _absent(self, track: StoredTrack, now: float | None, cache: CacheStatus) -> str:
+        if len(track.points) == 0 or now is None:
+            if cache == "unavailable":
+                return "no history: the request carries none and the track cache is unavailable"
+            return "no history: the request carries none and the session's cache holds none"
+        age = now - track.points[-1, T]
+        return (
+            f"absent now: its newest point is {age:.3f} s before now "
+            f"(at most {self.settings.max_staleness_s:g} s is bridged)"
+        )
+
+
+def _points_field(i: int, agent: ParsedAgent) -> str:
+    """The path of an agent's points as sent: ``agents[i].history`` or ``agents[i].track``."""
+    return f"agents[{i}].{'track' if agent.packed else 'history'}"
+
+
+def _value_field(i: int, agent: ParsedAgent, j: int, column: str) -> str:
+    """The path of one value of point ``j``: ``agents[i].history[j].t`` in a list of points,
+    ``agents[i].track.t[j]`` in a track."""
+    if agent.packed:
+        return f"agents[{i}].track.{column}[{j}]"
+    return f"agents[{i}].history[{j}].{column}"
+
+
+def _now_hint(request: ParsedRequest) -> float | None:
+    """The prediction time as far as the request alone tells: its timestamp, else its newest
+    point (so a replayed request gets the answer it got first, whatever the cache learnt
+    since)."""
+    if request.timestamp is not None:
+        return request.timestamp
+    newest = [float(a.points[-1, T]) for a in request.agents if len(a.points)]
+    return max(newest) if newest else None
+
+
+def _served_modes(prediction: Prediction, num_modes: int) -> tuple[np.ndarray, np.ndarray]:
+    # the served modes' probabilities are renormalised to sum to 1 per agent
+    traj, prob = top_k_modes(prediction.trajectories, prediction.probabilities, num_modes)
+    return traj.astype(np.float64), prob
+
+
+def _agent_predictions(built: _Scene, served: tuple[np.ndarray, np.ndarray] | None) -> AgentModes:
+    if served is None:
+        return AgentModes.none()
+    ids = [built.ids[row] for row in built.targets]
+    sent = built.scene.agents.object_type[built.targets]
+    steps = [built.history_steps[a] for a in ids]
+    return AgentModes.of(ids, steps, _assumed_types(sent), *served)
+
+
+def _assumed_types(object_type: np.ndarray) -> list[str | None]:
+    """Per agent, the name of the type it is predicted as (``pop.model.scene.modelled_types``)
+    where that is not its own, else None: the answer's ``assumed_type``."""
+    modelled = modelled_types(object_type).tolist()
+    return [
+        None if m == t else type_name(m)
+        for t, m in zip(np.asarray(object_type).tolist(), modelled, strict=True)
+    ]

@@ -1,0 +1,171 @@
+"""The gRPC side of the tenant rule (:mod:`pop.service.ops.auth`), as a server interceptor:
+every ``PredictionService`` call authenticated (when keys are configured), held to its
+tenant's limits (:mod:`pop.service.ops.limits`), and its bytes checked to be a message. A
+refused call is answered by a handler that only aborts, so the servicer never runs; the
+health and reflection services pass untouched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from typing import Any
+
+import grpc
+from google.protobuf.message import DecodeError
+
+from pop.service.errors import MalformedRequest, ServiceError
+from pop.service.ops.auth import Tenants
+from pop.service.ops.limits import RateLimited, TenantLimits
+from pop.service.ops.metrics import Metrics
+from pop.service.rpc.status import abort
+
+OPEN_GRPC_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+
+
+class GrpcTenantGate(grpc.aio.ServerInterceptor):
+    """The interceptor of the module's rule; ``metrics`` counts what it refuses."""
+
+    def __init__(
+        self, tenants: Tenants, limits: TenantLimits, metrics: Metrics | None = None
+    ) -> None:
+        self.tenants = tenants
+        self.limits = limits
+        self.metrics = metrics
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:
+        handler = await continuation(details)
+        if handler is None or details.method.startswith(OPEN_GRPC_PREFIXES):
+            return handler
+        metadata = tenant_metadata(details.invocation_metadata or ())
+        try:
+            tenant = self.tenants.resolve(metadata, "metadata")
+            self.limits.take_request(tenant)
+        except ServiceError as e:
+            self._count(e)
+            return _refusing(handler, e)
+        return _guarded(handler, self.limits, tenant, self._count)
+
+    def _count(self, e: ServiceError) -> None:
+        if self.metrics is not None:
+            self.metrics.refused.labels("grpc", e.code).inc()
+
+
+def tenant_metadata(pairs: Iterable[Any]) -> dict[str, str]:
+    """gRPC metadata as the lower-case name → value mapping :meth:`Tenants.resolve` reads."""
+    out: dict[str, str] = {}
+    for key, value in pairs:
+        if isinstance(value, str):  # binary (-bin) metadata carries no key or tenant
+            out.setdefault(key.lower(), value)
+    return out
+
+
+def _refusing(handler: grpc.RpcMethodHandler, e: ServiceError) -> grpc.RpcMethodHandler:
+    async def refuse(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        await abort(context, e)
+
+    kinds = {
+        (False, False): grpc.unary_unary_rpc_method_handler,
+        (False, True): grpc.unary_stream_rpc_method_handler,
+        (True, False): grpc.stream_unary_rpc_method_handler,
+        (True, True): grpc.stream_stream_rpc_method_handler,
+    }
+    make = kinds[(handler.request_streaming, handler.response_streaming)]
+    return make(
+        refuse,
+        request_deserializer=handler.request_deserializer,
+        response_serializer=handler.response_serializer,
+    )
+
+
+class _Malformed:
+    """What the wire carried where a message should have been: bytes that do not parse."""
+
+    def __init__(self, message_type: str, error: str) -> None:
+        self.error = MalformedRequest.at(
+            "", f"not a valid {message_type} message ({error or 'wire format corrupt'})"
+        )
+
+
+def _safe(deserialize: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] | None:
+    """A deserializer that hands undecodable bytes on as :class:`_Malformed` (gRPC's own
+    answer to them would be UNKNOWN), so that the call can say INVALID_ARGUMENT."""
+    if deserialize is None:
+        return None
+    owner = getattr(deserialize, "__self__", None)
+    name = getattr(getattr(owner, "DESCRIPTOR", None), "full_name", "protobuf")
+
+    def parse(data: bytes) -> Any:
+        try:
+            return deserialize(data)
+        except DecodeError as e:
+            return _Malformed(name, str(e))
+
+    return parse
+
+
+def _guarded(
+    handler: grpc.RpcMethodHandler,
+    limits: TenantLimits,
+    tenant: str,
+    count: Callable[[ServiceError], None],
+) -> grpc.RpcMethodHandler:
+    """The servicer's handler behind the malformed-bytes check, streams also behind the
+    tenant's open-stream limit."""
+    kwargs = {
+        "request_deserializer": _safe(handler.request_deserializer),
+        "response_serializer": handler.response_serializer,
+    }
+    if not handler.request_streaming and not handler.response_streaming:
+        unary = handler.unary_unary
+
+        async def checked(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            if isinstance(request, _Malformed):
+                count(request.error)
+                await abort(context, request.error)
+            return await unary(request, context)
+
+        return grpc.unary_unary_rpc_method_handler(checked, **kwargs)
+    if handler.request_streaming and handler.response_streaming:
+        behavior = handler.stream_stream
+
+        async def limited(requests: Any, context: grpc.aio.ServicerContext) -> Any:
+            try:
+                limits.open_stream(tenant)
+            except RateLimited as e:
+                count(e)
+                await abort(context, e)
+                return
+            try:
+                frames = _checked_frames(requests, limits, tenant, count)
+                async for result in behavior(frames, context):
+                    yield result
+            finally:
+                limits.close_stream(tenant)
+
+        return grpc.stream_stream_rpc_method_handler(limited, **kwargs)
+    return handler
+
+
+async def _checked_frames(
+    requests: AsyncIterator[Any],
+    limits: TenantLimits,
+    tenant: str,
+    count: Callable[[ServiceError], None],
+) -> AsyncIterator[Any]:
+    """A stream's frames: each after the first takes a token of the tenant's rate, waiting
+    for it when there is none (the stream slows to the rate; the opening took the first). A
+    frame that does not parse ends the stream with INVALID_ARGUMENT: without its sequence
+    number it cannot be answered on its own."""
+    first = True
+    async for request in requests:
+        if isinstance(request, _Malformed):
+            count(request.error)
+            raise request.error
+        if not first:
+            await limits.frame_token(tenant)
+        first = False
+        yield request

@@ -1,0 +1,313 @@
+"""The public HTTP contract v1 (``../shared/DESIGN.md``) as pydantic models.
+
+Requests are strict (unknown fields, non-finite numbers and unknown types are errors, each
+reported with its field path); limits that come from settings (agents, points, lanes) are
+checked by the request core so that every transport applies the same ones.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Any, Literal, Self
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic_core import PydanticCustomError
+
+from pop.model.scene import LaneType, ObjectType, modelled_types
+
+# float32 scene arrays keep ~1 m resolution at 1e7 m; beyond that coordinates are garbage
+MAX_COORD_M = 1e7
+MAX_SPEED_MPS = 1000.0
+MAX_TIME_S = 1e12
+MAX_HEADING = 100.0  # radians: a few turns of slack, not an unbounded float
+
+
+def type_name(object_type: int) -> str:
+    """The wire name of a ``pop.model.scene.ObjectType``: its lowercase name."""
+    return ObjectType(object_type).name.lower()
+
+
+# the wire names of agent types: the taxonomy's, and "other", what evaluation formats (as
+# ../shared/tools/service_eval.py) call an agent of none of their types: read as unknown
+AGENT_TYPES: dict[str, int] = {type_name(t): int(t) for t in ObjectType} | {
+    "other": int(ObjectType.UNKNOWN)
+}
+# members computed from the model's enums, so that the two cannot drift apart; mypy cannot
+# read an enum whose members are computed, hence the ignores
+AgentType = StrEnum("AgentType", [(name, name) for name in AGENT_TYPES])  # type: ignore[misc]
+LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])  # type: ignore[misc]
+
+Time = Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S)]
+Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Heading = Annotated[float, Field(ge=-MAX_HEADING, le=MAX_HEADING)]
+Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+XY = tuple[Coordinate, Coordinate]
+CacheStatus = Literal["hit", "miss", "off", "unavailable"]
+ModelName = Literal["hivt", "pop"]  # the served models
+Route = Literal["hivt", "pop", "ab"]  # what a request may ask for: a model, or the A/B policy
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def field_error(field: str, kind: str, message: str, **ctx: Any) -> PydanticCustomError:
+    """A model-level validation error that names one of the model's fields: its path is the
+    model's path + ``.field`` (``pop.service.errors.from_pydantic`` reads ``ctx["field"]``)."""
+    return PydanticCustomError(kind, message, {"field": field, **ctx})
+
+
+class Point(_Strict):
+    t: Time = Field(description="seconds")
+    x: Coordinate
+    y: Coordinate
+    heading: Heading | None = Field(
+        None, description="radians CCW from +x; derived from the motion when absent"
+    )
+    vx: Speed | None = Field(None, description="m/s, world frame; with vy, or neither")
+    vy: Speed | None = None
+
+
+TRACK_COLUMNS = ("t", "x", "y", "heading", "vx", "vy")  # a track's columns, in array order
+
+
+class TrackIn(_Strict):
+    """A history as columns, one value per point in each: the same points as a list of
+    ``Point`` and the same rules (strictly increasing t; vx with vy), without one object per
+    point. Optional columns are absent (or null) when not measured."""
+
+    t: list[Time] = Field(description="seconds, strictly increasing")
+    x: list[Coordinate]
+    y: list[Coordinate]
+    heading: list[Heading] | None = Field(
+        None, description="radians CCW from +x; derived from the motion when absent"
+    )
+    vx: list[Speed] | None = Field(None, description="m/s, world frame; with vy, or neither")
+    vy: list[Speed] | None = None
+
+    @model_validator(mode="after")
+    def _one_value_per_time(self) -> Self:
+        n = len(self.t)
+        for name in TRACK_COLUMNS[1:]:
+            column = getattr(self, name)
+            if column is not None and len(column) != n:
+                raise field_error(
+                    name,
+                    "track_length",
+                    "length {got}, but t has length {n}: every column has one value per time",
+                    got=len(column),
+                    n=n,
+                )
+        return self
+
+
+class AgentIn(_Strict):
+    id: str = Field(min_length=1, max_length=64)
+    type: AgentType  # type: ignore[valid-type]
+    history: list[Point] = Field(
+        default_factory=list,
+        description="strictly increasing t, any sampling rate; may be empty when the "
+        "session's cache holds the agent. An agent gives history or track, not both",
+    )
+    track: TrackIn | None = Field(
+        None,
+        description="the history packed as columns (same points, same rules); instead of "
+        "history. Errors name its values as track.<column>[i]",
+    )
+    predict: bool = True
+
+    @model_validator(mode="before")
+    @classmethod
+    def _history_or_track(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "history" in data and data.get("track") is not None:
+            raise field_error("track", "history_and_track", "give history or track, not both")
+        return data
+
+
+class Lane(_Strict):
+    id: str = Field(min_length=1, max_length=64)
+    centerline: list[XY] = Field(min_length=1)
+    left_boundary: list[XY] | None = None
+    right_boundary: list[XY] | None = None
+    type: LaneKind = "vehicle"  # type: ignore[valid-type,assignment]
+    is_intersection: bool = False
+    successors: list[str] = Field(default_factory=list, description="lane ids; unknown ids ignored")
+    predecessors: list[str] = Field(default_factory=list)
+
+
+class MapIn(_Strict):
+    lanes: list[Lane]
+
+
+class PredictRequest(_Strict):
+    model: Route | None = Field(None, description="default set by POP_DEFAULT_MODEL")
+    session_id: str | None = Field(None, min_length=1, max_length=128)
+    timestamp: Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S)] | None = Field(
+        None, description='prediction time "now" (s); default the newest t of the request'
+    )
+    agents: list[AgentIn] = Field(min_length=1)
+    map: MapIn | None = None
+    map_id: str | None = Field(None, min_length=1, max_length=128)
+    num_modes: int = Field(6, ge=1, le=6)
+    packed_trajectories: bool = Field(
+        False,
+        description='true: every mode\'s trajectory comes as columns {"x": [...], "y": [...]} '
+        "(60 values each) instead of a list of [x, y] pairs",
+        # a dumped request (the viewer's scene documents) says it only when asked for
+        exclude_if=lambda packed: not packed,
+    )
+
+
+# a response point is [x, y]: a list (not a tuple) so that the core can hand over the
+# model's array.tolist() as it is
+XYOut = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class TrajectoryColumns(BaseModel):
+    """A trajectory as columns (``packed_trajectories: true``): point i is (x[i], y[i])."""
+
+    x: list[float]
+    y: list[float]
+
+
+class Mode(BaseModel):
+    probability: float
+    trajectory: list[XYOut] | TrajectoryColumns = Field(
+        description="60 world-frame points at time_step after now: [x, y] pairs, or columns "
+        "when the request asked for packed_trajectories"
+    )
+
+
+def _assumed_type_description() -> str:
+    """What ``assumed_type`` means, with the substitutions of ``pop.model.scene.modelled_types``."""
+    sent = np.arange(len(ObjectType))
+    modelled = modelled_types(sent)
+    substituted = modelled != sent
+    substitutions = "; ".join(
+        f"{', '.join(type_name(t) for t in sent[substituted & (modelled == m)])} as {type_name(m)}"
+        for m in np.unique(modelled[substituted])
+    )
+    trained = ", ".join(type_name(t) for t in sent[~substituted])
+    return (
+        "The type the agent was predicted as, when not the type it was sent with: the models "
+        f"are trained on {trained} only, and predict the other types as the trained type that "
+        f"moves most alike ({substitutions}). Null when predicted as the type sent."
+    )
+
+
+class AgentPrediction(BaseModel):
+    agent_id: str
+    history_steps: int = Field(description="valid 10 Hz steps of the 5 s window the model saw")
+    assumed_type: AgentType | None = Field(  # type: ignore[valid-type]
+        None, description=_assumed_type_description()
+    )
+    modes: list[Mode]
+
+
+class Skipped(BaseModel):
+    agent_id: str
+    reason: str
+
+
+class PredictResponse(BaseModel):
+    model: str
+    model_version: str
+    session_id: str | None
+    timestamp: float | None = Field(description='"now"; null when no agent had any point')
+    time_step: float
+    predictions: list[AgentPrediction]
+    skipped: list[Skipped] = Field(default_factory=list)
+    cache: CacheStatus
+
+
+class ModelPredictions(BaseModel):
+    model: str
+    model_version: str
+    predictions: list[AgentPrediction]
+
+
+class AgentDistance(BaseModel):
+    agent_id: str
+    mean_distance_m: float = Field(description="mean over the 60 steps, top modes of both")
+    final_distance_m: float
+
+
+class CompareResponse(BaseModel):
+    session_id: str | None
+    timestamp: float | None = Field(description='"now"; null when no agent had any point')
+    time_step: float
+    results: dict[str, ModelPredictions]
+    distances: list[AgentDistance]
+    skipped: list[Skipped] = Field(default_factory=list)
+    cache: CacheStatus
+
+
+class MapInfo(BaseModel):
+    map_id: str
+    lanes: int
+    points: int
+    bounds: tuple[float, float, float, float] | None = Field(
+        description="min x, min y, max x, max y"
+    )
+
+
+class ModelInfo(BaseModel):
+    name: str
+    ready: bool
+    version: str | None
+    path: str = Field(description="the checkpoint's file name (no directory)")
+    error: str | None = Field(description="why the model is not served, in the service's words")
+    modes: int | None
+    warmup_ms: float | None
+    manifest_metrics: dict
+    stage: str | None
+
+
+class ModelsResponse(BaseModel):
+    default_model: str
+    ab_weights: dict[str, float]
+    models: list[ModelInfo]
+
+
+class LatencyMs(BaseModel):
+    p50: float | None
+    p90: float | None
+    p99: float | None
+
+
+class ArmReport(BaseModel):
+    model: str
+    model_version: str | None
+    weight: float
+    requests: int
+    scored_predictions: int
+    pending_predictions: int
+    unscorable_predictions: int = Field(description="horizon passed with no observed step")
+    mean_min_ade: float | None
+    mean_min_fde: float | None
+    mean_top_ade: float | None
+    mean_top_fde: float | None
+    latency_ms: LatencyMs
+
+
+class ABReport(BaseModel):
+    weights: dict[str, float]
+    arms: list[ArmReport]
+    scope: Literal["local", "shared", "unavailable"] = Field(
+        "local",
+        description="local: this process's requests (no REDIS_URL); shared: every replica's "
+        "on the same Redis; unavailable: Redis could not be reached, so this replica's own",
+    )
+
+
+class ErrorDetail(BaseModel):
+    field: str
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: str
+    message: str
+    field: str
+    details: list[ErrorDetail]

@@ -1,0 +1,5 @@
+import sys
+
+from pop.sim.cli import main
+
+sys.exit(main())
