@@ -194,6 +194,36 @@ def test_a_frozen_redis_times_out_and_the_thawed_history_is_what_it_holds(regist
         no_5xx(server)
 
 
+def test_the_viewers_session_view_degrades_while_redis_is_frozen_or_gone(registry, redis):
+    """Issue 20, finding 3: GET /ui/api/sessions/{id} answered 500 (with a traceback, and a
+    reset keep-alive connection) whenever the track store did not answer."""
+    sid = "viewed"
+    with serve(registry, redis_url=redis.url, redis_timeout_s=0.2, redis_retry_s=RETRY_S) as server:
+        for k in range(3):
+            server.predict(body(0.1 * k, sid))
+        view = server.http.get(f"/ui/api/sessions/{sid}")
+        assert view.status_code == 200 and view.json()["cache"] == "hit"
+        assert len(view.json()["agents"]) == 1
+        errors_before = server.metric("pop_cache_errors_total", reason="timeout")
+
+        os.kill(redis._proc.pid, signal.SIGSTOP)
+        try:
+            frozen = server.http.get(f"/ui/api/sessions/{sid}")
+            assert frozen.status_code == 200, frozen.text
+            assert frozen.json()["cache"] == "unavailable" and frozen.json()["agents"] == []
+            # the same keep-alive connection serves the next request
+            assert server.http.get("/livez").status_code == 200
+            assert server.metric("pop_cache_errors_total", reason="timeout") > errors_before
+        finally:
+            os.kill(redis._proc.pid, signal.SIGCONT)
+
+        redis.stop()  # gone: connection refused, then the retry back-off
+        for _ in range(3):
+            gone = server.http.get(f"/ui/api/sessions/{sid}")
+            assert gone.status_code == 200 and gone.json()["cache"] == "unavailable"
+        no_5xx(server)
+
+
 def test_a_missing_model_file_keeps_the_service_unready_and_names_it(checkpoint_dir, tmp_path):
     from pop.model.checkpoint import shipped_checkpoint
     from pop.service.assembly import assemble

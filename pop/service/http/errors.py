@@ -11,12 +11,18 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
+from starlette.responses import Response
 from starlette.types import Send
 
 from pop.service.errors import ServiceError, from_pydantic
 from pop.service.schemas import ErrorDetail, ErrorResponse
 
 log = logging.getLogger(__name__)
+
+# nginx's "client closed request": the client went away before its body arrived; no answer
+# can reach it, and it is no error of the service's (metrics, logs)
+CLIENT_CLOSED_REQUEST = 499
 
 
 def error_body(e: ServiceError) -> dict:
@@ -68,6 +74,11 @@ def add_error_handlers(app: FastAPI) -> None:
         code, message = f"http_{e.status_code}", str(e.detail)
         body = ErrorResponse(error=code, message=message, field="", details=[])
         return JSONResponse(body.model_dump(), status_code=e.status_code, headers=e.headers)
+
+    @app.exception_handler(ClientDisconnect)
+    async def client_disconnected(request: Request, e: ClientDisconnect) -> Response:
+        log.info("client disconnected before its request was read: %s", request.url.path)
+        return Response(status_code=CLIENT_CLOSED_REQUEST)  # uvicorn drops it: nobody listens
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, e: Exception) -> JSONResponse:

@@ -180,6 +180,18 @@ class PredictionCore:
 
     # -- validation ------------------------------------------------------------------------
 
+    async def session_tracks(
+        self, tenant: str, session_id: str
+    ) -> tuple[dict[str, StoredTrack], CacheStatus]:
+        """A session's cached tracks, read only, and what the cache said: with the store
+        unavailable none, flagged and counted as a predict's merge is, never an error."""
+        try:
+            tracks = await self.store.session(tenant, session_id)
+        except TrackStoreUnavailable as e:
+            self.metrics.cache_errors.labels(e.reason).inc()
+            return {}, "unavailable"
+        return tracks, "hit" if tracks else "miss"
+
     def validate(self, request: ParsedRequest, tenant: str = DEFAULT_TENANT) -> list[TrackUpdate]:
         """Every check that needs no cache and no model; raises :class:`RequestError`.
 

@@ -74,11 +74,17 @@ def _refusing(handler: grpc.RpcMethodHandler, e: ServiceError) -> grpc.RpcMethod
         (True, True): grpc.stream_stream_rpc_method_handler,
     }
     make = kinds[(handler.request_streaming, handler.response_streaming)]
+    # the bytes are not read at all: a refused caller's garbage must get the refusal
+    # (UNAUTHENTICATED, RESOURCE_EXHAUSTED), not gRPC's UNKNOWN for a failed deserializer
     return make(
         refuse,
-        request_deserializer=handler.request_deserializer,
+        request_deserializer=_unread,
         response_serializer=handler.response_serializer,
     )
+
+
+def _unread(data: bytes) -> None:
+    return None
 
 
 class _Malformed:

@@ -32,7 +32,7 @@ from pop.service.errors import RequestError
 from pop.service.http.deps import CoreDep, TenantDep
 from pop.service.request.core import PredictionCore
 from pop.service.request.resample import T
-from pop.service.schemas import XY, ErrorResponse, MapIn, Mode, Point
+from pop.service.schemas import XY, CacheStatus, ErrorResponse, MapIn, Mode, Point
 from pop.service.state.tracks import StoredTrack
 from pop.service.ui.scenes import (
     SceneDocument,
@@ -93,6 +93,10 @@ class SessionPrediction(BaseModel):
 
 class SessionView(BaseModel):
     session_id: str
+    cache: CacheStatus = Field(
+        description="hit: the session has tracks; miss: none; unavailable: the track store "
+        "did not answer, so no tracks are shown (the predictions are)"
+    )
     timestamp: float | None = Field(description="newest point of any track; null: no track")
     agents: list[SessionAgent]
     predictions: list[SessionPrediction] = Field(
@@ -154,9 +158,10 @@ async def session(
     tenant: TenantDep,
     map_id: Annotated[str | None, Query(min_length=1, max_length=128)] = None,
 ) -> SessionView:
-    """A session's cached tracks and newest predictions (read only: no TTL refresh)."""
-    tracks = await core.store.session(tenant, session_id)
-    return _session_view(core, tenant, session_id, tracks, map_id)
+    """A session's cached tracks and newest predictions (read only: no TTL refresh). With
+    the track store unavailable: no tracks, ``cache: "unavailable"``, the predictions still."""
+    tracks, cache = await core.session_tracks(tenant, session_id)
+    return _session_view(core, tenant, session_id, tracks, map_id, cache)
 
 
 def mount_ui(app: FastAPI) -> None:
@@ -204,6 +209,7 @@ def _session_view(
     session_id: str,
     tracks: dict[str, StoredTrack],
     map_id: str | None,
+    cache: CacheStatus,
 ) -> SessionView:
     agents = [
         SessionAgent(
@@ -235,6 +241,7 @@ def _session_view(
     ]
     return SessionView(
         session_id=session_id,
+        cache=cache,
         timestamp=max(newest) if newest else None,
         agents=agents,
         predictions=predictions,

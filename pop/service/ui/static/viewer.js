@@ -354,10 +354,13 @@ async function pollLive() {
     render();
     const byModel = Object.entries(counts).map(([m, n]) => `${m} ${n}`).join(", ") || "none yet";
     const t = view.timestamp === null ? "–" : view.timestamp.toFixed(1);
-    setStatus("live-status", view.agents.length
-      ? `${view.agents.length} agents, newest t = ${t} s · predictions: ${byModel} · `
-        + `updated ${new Date().toLocaleTimeString()}`
-      : `no live track in session "${session}" (yet); waiting…`);
+    setStatus("live-status", view.cache === "unavailable"
+      ? `the track store did not answer: no tracks to show · predictions: ${byModel} · `
+        + `retrying, ${new Date().toLocaleTimeString()}`
+      : view.agents.length
+        ? `${view.agents.length} agents, newest t = ${t} s · predictions: ${byModel} · `
+          + `updated ${new Date().toLocaleTimeString()}`
+        : `no live track in session "${session}" (yet); waiting…`);
   } catch (error) {
     setStatus("live-status", `live view failed: ${error.message}`, true);
   }
