@@ -55,10 +55,10 @@ class Job(Generic[R]):
     finish: Callable[[Prediction | None], R]
     queued_at: float = field(default_factory=time.perf_counter)
     future: asyncio.Future = field(init=False, repr=False)  # set when submitted
-    queue_s: float = field(default=0.0, init=False)  # waited for the worker
-    # its batch's model work in seconds per step (the predictor's timings: features,
-    # network, world), the whole batch's for every job in it
-    compute_s: dict[str, float] = field(default_factory=dict, init=False)
+    dispatched_at: float = field(default=0.0, init=False)  # the worker took it: queue's end
+    # its batch's model work per step (the predictor's timings: features, network, world) as
+    # (step, start, end) perf_counter times, the whole batch's for every job in it
+    steps: list[tuple[str, float, float]] = field(default_factory=list, init=False)
 
 
 @dataclass
@@ -154,8 +154,8 @@ class MicroBatcher:
         else:
             jobs = [job for job in items if isinstance(job, Job)]  # _take: all jobs then
             for job in jobs:
-                job.queue_s = now - job.queued_at
-                self.metrics.queue_time.labels(job.model).observe(job.queue_s)
+                job.dispatched_at = now
+                self.metrics.queue_time.labels(job.model).observe(now - job.queued_at)
             work = loop.run_in_executor(self.executor, _run_batch, jobs, self.metrics)
         work.add_done_callback(lambda done: self._done(loop, items, done, now))
 
@@ -242,8 +242,9 @@ def _run_batch(jobs: Sequence[Job], metrics: Metrics) -> list[tuple[bool, Any]]:
         seconds = time.perf_counter() - started
         metrics.compute_time.labels(model).observe(seconds)
         metrics.batch_size.labels(model).observe(len(inputs))
+        laid = _laid_end_to_end(started, steps)
         for i, _, _ in inputs:
-            jobs[i].compute_s = steps
+            jobs[i].steps = laid
             metrics.inference.labels(model).observe(seconds)
     for i, job in enumerate(jobs):
         if outcomes[i] is not None:
@@ -253,3 +254,16 @@ def _run_batch(jobs: Sequence[Job], metrics: Metrics) -> list[tuple[bool, Any]]:
         except Exception as e:
             outcomes[i] = (False, e)
     return outcomes  # type: ignore[return-value]
+
+
+def _laid_end_to_end(started: float, steps: dict[str, float]) -> list[tuple[str, float, float]]:
+    """The predictor's seconds per step as (step, start, end) from ``started`` on, in the
+    order it ran them. A batch larger than the predictor's own batch runs the steps once per
+    chunk: then each is the sum of its chunks', which keeps every step's time right and the
+    whole inside the forward pass, not each chunk's place in it."""
+    laid = []
+    at = started
+    for step, seconds in steps.items():
+        laid.append((step, at, at + seconds))
+        at += seconds
+    return laid

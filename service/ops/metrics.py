@@ -168,15 +168,15 @@ class Metrics:
 
 
 class StageTimes:
-    """One predict request's seconds per stage (:data:`STAGES`), observed into
-    ``pop_stage_duration_seconds`` once the answer is rendered. Stages are timed by
-    ``perf_counter`` pairs: nothing per agent."""
+    """One predict request's stages (:data:`STAGES`), each as its ``perf_counter`` start and
+    end: observed into ``pop_stage_duration_seconds`` once the answer is rendered, and the
+    request's stage spans when traces are on (:mod:`service.ops.tracing`). Nothing per agent."""
 
-    __slots__ = ("transport", "seconds", "_mark")
+    __slots__ = ("transport", "spans", "_mark")
 
     def __init__(self, transport: str) -> None:
         self.transport = transport
-        self.seconds: dict[str, float] = {}
+        self.spans: list[tuple[str, float, float]] = []  # (stage, start, end), any order
         self._mark = time.perf_counter()
 
     def start(self) -> None:
@@ -186,11 +186,19 @@ class StageTimes:
     def lap(self, stage: str) -> None:
         """The time since :meth:`start` (or the previous lap) goes to ``stage``."""
         now = time.perf_counter()
-        self.add(stage, now - self._mark)
+        self.add(stage, self._mark, now)
         self._mark = now
 
-    def add(self, stage: str, seconds: float) -> None:
-        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
+    def add(self, stage: str, start: float, end: float) -> None:
+        self.spans.append((stage, start, end))
+
+    @property
+    def seconds(self) -> dict[str, float]:
+        """Seconds per stage, a stage recorded twice summed."""
+        out: dict[str, float] = {}
+        for stage, start, end in self.spans:
+            out[stage] = out.get(stage, 0.0) + end - start
+        return out
 
     def observe(self, metrics: Metrics) -> None:
         for stage, seconds in self.seconds.items():

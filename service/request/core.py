@@ -119,9 +119,9 @@ class PredictionCore:
         stages.lap("cache")
         job = self._predict_job(request, tenant, entry, tracks, cache, stages)
         response = await self.batcher.submit(job)
-        stages.add("queue", job.queue_s)
-        for step, seconds in job.compute_s.items():
-            stages.add(step, seconds)
+        stages.add("queue", job.queued_at, job.dispatched_at)
+        for step, start, end in job.steps:
+            stages.add(step, start, end)
         self.scorer.record_request(name, time.perf_counter() - started, tenant)
         stages.start()
         return response
@@ -309,7 +309,7 @@ class PredictionCore:
         def prepare() -> tuple[Scene, np.ndarray] | None:
             started = time.perf_counter()
             built.append(self._build_scene(request, tenant, tracks, cache))
-            stages.add("scene", time.perf_counter() - started)
+            stages.add("scene", started, time.perf_counter())
             if not built[0].targets:
                 return None
             return built[0].scene, np.asarray(built[0].targets)
@@ -318,7 +318,7 @@ class PredictionCore:
             started = time.perf_counter()
             served = None if prediction is None else _served_modes(prediction, request.num_modes)
             result = self._respond(request, tenant, entry, built[0], served, cache)
-            stages.add("respond", time.perf_counter() - started)
+            stages.add("respond", started, time.perf_counter())
             return result
 
         return Job(entry.name, entry.predictor, prepare, finish)
