@@ -1,9 +1,11 @@
 """Processes of the tests' own and the waiting around them: free loopback ports, polling,
 a ``redis-server`` (``RedisProcess``, ``start_redis``), the real server in a thread
-(``LiveServer``, ``serve``) and ``pop serve`` as a process (``ServeProcess``)."""
+(``LiveServer``, ``serve``), its inference worker held busy so that batches form
+(``worker_held``, ``wait_queued``), and ``pop serve`` as a process (``ServeProcess``)."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import shutil
 import socket
@@ -149,6 +151,32 @@ class LiveServer:
                 ):
                     return sample.value
         return 0.0
+
+
+@contextlib.contextmanager
+def worker_held(server: LiveServer) -> Iterator[None]:
+    """The server's inference worker blocked until the block exits."""
+    release, running = threading.Event(), threading.Event()
+
+    def block() -> None:
+        running.set()
+        release.wait(30)
+
+    loop = server.server.grpc.loop
+    held = asyncio.run_coroutine_threadsafe(server.service.batcher.call(block), loop)
+    assert running.wait(10)
+    try:
+        yield
+    finally:
+        release.set()
+        held.result(10)
+
+
+def wait_queued(server: LiveServer, n: int) -> None:
+    deadline = time.monotonic() + 20
+    while server.service.batcher.queued < n:
+        assert time.monotonic() < deadline, f"{server.service.batcher.queued} queued"
+        time.sleep(0.01)
 
 
 class ServeProcess:

@@ -1,16 +1,15 @@
 """Micro-batching against real servers on loopback with the real checkpoints: coalesced
 requests get the predictions they get unbatched, a full queue refuses at once (HTTP 503 with
 ``Retry-After``, gRPC RESOURCE_EXHAUSTED, a stream frame's error), and the batch metrics
-appear. The worker is held busy by a blocking call so that batches form deterministically."""
+appear. The worker is held busy by a blocking call (``worker_held``) so that batches form
+deterministically."""
 
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 
 import grpc
 import httpx
@@ -22,34 +21,8 @@ from pop.v1 import prediction_pb2_grpc as pb_grpc
 from service.inference.batching import Job, MicroBatcher
 from service.ops.metrics import STAGES, Metrics
 from tests.helpers.messages import request_message
-from tests.helpers.processes import LiveServer, serve
+from tests.helpers.processes import LiveServer, serve, wait_queued, worker_held
 from tests.helpers.scenes import av2_agents, av2_map
-
-
-@contextmanager
-def worker_held(server: LiveServer) -> Iterator[None]:
-    """The server's inference worker blocked until the block exits."""
-    release, running = threading.Event(), threading.Event()
-
-    def block() -> None:
-        running.set()
-        release.wait(30)
-
-    loop = server.server.grpc.loop
-    held = asyncio.run_coroutine_threadsafe(server.service.batcher.call(block), loop)
-    assert running.wait(10)
-    try:
-        yield
-    finally:
-        release.set()
-        held.result(10)
-
-
-def wait_queued(server: LiveServer, n: int) -> None:
-    deadline = time.monotonic() + 20
-    while server.service.batcher.queued < n:
-        assert time.monotonic() < deadline, f"{server.service.batcher.queued} queued"
-        time.sleep(0.01)
 
 
 def bodies(scene, n: int) -> list[dict]:
