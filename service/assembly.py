@@ -18,12 +18,15 @@ import logging
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+from opentelemetry.sdk.trace.export import SpanExporter
+
 from service.inference.batching import MicroBatcher
 from service.inference.registry import ModelRegistry
 from service.ops.auth import Tenants
 from service.ops.limits import TenantLimits
 from service.ops.metrics import Metrics
 from service.ops.settings import Settings, SettingsError
+from service.ops.tracing import Tracing, from_settings
 from service.request.ab import OnlineScorer, Router
 from service.request.core import PredictionCore
 from service.state.maps import MapStore
@@ -50,6 +53,7 @@ class Service:
     tenants: Tenants
     limits: TenantLimits
     core: PredictionCore
+    tracing: Tracing | None  # None: POP_TRACES=off
     _loading: asyncio.Task[None] | None = field(default=None, repr=False)
 
     async def start(self) -> None:
@@ -59,12 +63,16 @@ class Service:
         self.scorer.start()  # publishes the A/B tallies every second (service/request/ab.py)
 
     async def stop(self) -> None:
-        """After both transports have drained: the last A/B tallies, the store, the worker."""
+        """After both transports have drained: the last A/B tallies, the store, the worker,
+        the last spans."""
         if self._loading is not None:
             self._loading.cancel()  # a load still running in the worker thread just finishes
         await self.scorer.close()
         await self.store.close()
         self.executor.shutdown(wait=False, cancel_futures=True)
+        if self.tracing is not None:
+            # off the loop: exporting waits for the collector (up to the exporter's timeout)
+            await asyncio.to_thread(self.tracing.shutdown)
 
     async def _load_models(self) -> None:
         if not self.registry.loaded:
@@ -78,15 +86,18 @@ def assemble(
     *,
     registry: ModelRegistry | None = None,
     store: TrackStore | None = None,
+    span_exporter: SpanExporter | None = None,
 ) -> Service:
     """Every part, from ``settings`` (default: the environment). Tests may hand in a loaded
-    registry (shared by several services) or a store. Raises :class:`SettingsError` for
-    settings that cannot work (a malformed REDIS_URL, unreadable API keys, ...)."""
+    registry (shared by several services), a store, or where the spans go when traces are
+    on (instead of OTLP). Raises :class:`SettingsError` for settings that cannot work (a
+    malformed REDIS_URL, unreadable API keys, an OTLP endpoint that is no URL, ...)."""
     settings = settings or Settings.from_env()
     # first what can refuse the settings, so that nothing is started for a service that
     # cannot run
     tenants, limits = Tenants(settings), TenantLimits(settings)
     store = store or make_store(settings)
+    tracing = from_settings(settings, span_exporter)
     metrics = Metrics()
     registry = registry or ModelRegistry(settings)
     maps = MapStore(settings.map_crop_m, settings.max_maps)
@@ -122,6 +133,7 @@ def assemble(
         tenants=tenants,
         limits=limits,
         core=core,
+        tracing=tracing,
     )
 
 

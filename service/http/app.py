@@ -16,7 +16,13 @@ from starlette.types import Scope
 
 from service.assembly import Service
 from service.http.errors import add_error_handlers
-from service.http.middleware import BodyLimit, RequestMetrics, TenantGate, is_open_path
+from service.http.middleware import (
+    BodyLimit,
+    RequestMetrics,
+    RequestTraces,
+    TenantGate,
+    is_open_path,
+)
 from service.http.openapi import publish_bodies, publish_security
 from service.http.routes import maps, models, predictions, probes
 from service.ops.settings import Settings
@@ -33,6 +39,8 @@ def create_app(service: Service) -> FastAPI:
     app.state.service = service  # for the routes' dependencies (service/http/deps.py)
     # added innermost first: metrics see every answer, the gate refuses before the body limit
     app.add_middleware(BodyLimit, limit_for=_body_limit(service.settings))
+    if service.tracing is not None:  # off: not even a middleware's call per request
+        app.add_middleware(RequestTraces, tracing=service.tracing)
     app.add_middleware(
         TenantGate, tenants=service.tenants, limits=service.limits, metrics=service.metrics
     )

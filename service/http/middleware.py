@@ -1,6 +1,7 @@
 """ASGI middleware of the HTTP app, outermost first: request metrics, the tenant gate (keys,
-tenant, per-tenant limits: :mod:`service.ops.auth`, :mod:`service.ops.limits`), the body
-limit. Each refuses before any body is read."""
+tenant, per-tenant limits: :mod:`service.ops.auth`, :mod:`service.ops.limits`), the request
+traces when they are on (:mod:`service.ops.tracing`), the body limit. Each refuses before
+any body is read."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from service.ops.auth import Tenants
 from service.ops.limits import TenantLimits
 from service.ops.metrics import Metrics
 from service.ops.request_ids import request_id
+from service.ops.tracing import AGENTS, MODEL, REQUEST_ID, TRANSPORT, Tracing
 
 REQUEST_ID_HEADER = request_ids.HEADER.encode()
 
@@ -25,6 +27,7 @@ OPEN_PATHS = frozenset(
 )
 OPEN_PREFIXES = ("/ui/static/",)
 OPEN_PAGES = frozenset({"/ui", "/ui/"})  # the viewer's page; its API (/ui/api/...) is not open
+TRACED_PATHS = frozenset({"/v1/predict", "/v1/compare"})  # POST: the predict family
 
 
 def is_open_path(path: str) -> bool:
@@ -132,3 +135,54 @@ class RequestMetrics:
             )
             self.metrics.requests.labels(*labels).inc()
             self.metrics.latency.labels(*labels).observe(time.perf_counter() - started)
+
+
+class RequestTraces:
+    """A server span per predict-family request, named by its route (``POST /v1/predict``),
+    with the stage spans of what the route left in the request's state (``stages``, beside
+    ``model`` and ``agents``); an error answer (4xx, 5xx) is the span's error status.
+    Installed only when traces are on; inside the tenant gate, so that refused calls make no
+    span (they are counted in ``pop_refused_total``), as on gRPC."""
+
+    def __init__(self, app: ASGIApp, tracing: Tracing) -> None:
+        self.app = app
+        self.tracing = tracing
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path")
+        if scope["type"] != "http" or scope["method"] != "POST" or path not in TRACED_PATHS:
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
+        call = self.tracing.begin(
+            f"POST {path}",
+            headers,
+            {
+                "http.request.method": "POST",
+                "http.route": path,
+                TRANSPORT: "http",
+                REQUEST_ID: request_ids.current.get(),  # RequestMetrics, outside, gave it
+            },
+        )
+        status = 500
+
+        async def recorded(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recorded)
+        finally:
+            state = scope.get("state", {})
+            self.tracing.end(
+                call,
+                state.get("stages"),
+                str(status) if status >= 400 else None,
+                {
+                    "http.response.status_code": status,
+                    MODEL: state.get("model"),
+                    AGENTS: state.get("agents"),
+                },
+            )

@@ -17,6 +17,7 @@ from service.schemas import ModelName, Route
 
 MODEL_NAMES: tuple[str, ...] = get_args(ModelName)
 LOG_FORMATS = ("text", "json")
+TRACES = ("off", "otlp")
 ROUTES: tuple[str, ...] = get_args(Route)
 
 
@@ -78,6 +79,9 @@ class Settings:
     tenant_burst: int | None = None  # bucket size; default: max(1, ceil(rps))
     tenant_max_streams: int | None = None  # open gRPC streams per tenant
     log_format: str = "text"  # "json": one JSON object a line (service/ops/logs.py)
+    # "otlp": OpenTelemetry spans of the predict-family calls (service/ops/tracing.py), sent
+    # where the standard OTEL_EXPORTER_OTLP_* variables say
+    traces: str = "off"
     # TLS for both servers (service/ops/tls.py): HTTPS and a secure gRPC port; with a client
     # CA, every client must show a certificate it signed (mutual TLS)
     tls_cert_file: Path | None = None  # PEM: the server's certificate (chain)
@@ -87,6 +91,8 @@ class Settings:
     def __post_init__(self) -> None:
         if self.log_format not in LOG_FORMATS:
             raise SettingsError(f"POP_LOG_FORMAT={self.log_format!r}: use one of {LOG_FORMATS}")
+        if self.traces not in TRACES:
+            raise SettingsError(f"POP_TRACES={self.traces!r}: use one of {TRACES}")
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise SettingsError("POP_TLS_CERT_FILE and POP_TLS_KEY_FILE: give both or neither")
         if self.tls_client_ca_file is not None and self.tls_cert_file is None:

@@ -8,16 +8,14 @@ import asyncio
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
-from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
 from service.assembly import Service
 from service.ops.settings import Settings
 from service.ops.tls import TlsFiles
 from service.rpc.gate import GrpcTenantGate
-from service.rpc.servicer import PredictionServicer
+from service.rpc.servicer import SERVICE_NAME, PredictionServicer
 
-SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PredictionService"].full_name
 HEALTH_POLL_S = 0.05
 # clients may ping an idle connection this often (the SDK pings every 30 s: clients.sdk.grpc);
 # a client pinging faster gets GOAWAY "too_many_pings" after two strikes
@@ -55,7 +53,9 @@ class GrpcServer:
     def __init__(self, service: Service, host: str, port: int) -> None:
         settings = service.settings
         self.registry = service.registry
-        self.servicer = PredictionServicer(service.core, service.tenants, service.metrics, settings)
+        self.servicer = PredictionServicer(
+            service.core, service.tenants, service.metrics, settings, service.tracing
+        )
         self.health = health.aio.HealthServicer()
         self.options = server_options(settings)
         self.server = grpc.aio.server(

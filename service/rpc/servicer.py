@@ -1,7 +1,8 @@
 """The gRPC servicer of ``PredictionService``: a thin adapter over the request core, like the
 HTTP routes. Messages are converted by :mod:`service.rpc.convert`, errors end calls through
 :mod:`service.rpc.status` (the one table), and every call is counted and timed under the
-code it ended with. Keys, tenants and limits were applied before by
+code it ended with; with traces on, Predict, Compare and each StreamPredict frame are a span
+(:mod:`service.ops.tracing`). Keys, tenants and limits were applied before by
 :class:`service.rpc.gate.GrpcTenantGate`.
 """
 
@@ -25,6 +26,7 @@ from service.ops.auth import Tenants
 from service.ops.metrics import Metrics, StageTimes
 from service.ops.request_ids import request_id
 from service.ops.settings import Settings
+from service.ops.tracing import AGENTS, MODEL, REQUEST_ID, TRANSPORT, CallTrace, Tracing
 from service.request.core import PredictionCore
 from service.request.results import PredictResult
 from service.rpc.convert import (
@@ -44,15 +46,22 @@ from service.rpc.status import abort, cancelled_code, status_code
 log = logging.getLogger(__name__)
 
 SHUTDOWN_MESSAGE = "server shutting down: reconnect (the session's tracks stay in the cache)"
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PredictionService"].full_name
+TRACED_CALLS = frozenset({"Predict", "Compare"})  # StreamPredict: a span per frame instead
 
 R = TypeVar("R")
 
 
 class _Outcome:
-    """The status a call ended with, for the metrics."""
+    """The status a call ended with, for the metrics; its request id; and what its method
+    learnt for its span (model, agents, stages)."""
 
-    def __init__(self) -> None:
+    def __init__(self, request_id: str) -> None:
         self.code = grpc.StatusCode.OK
+        self.request_id = request_id
+        self.model: str | None = None
+        self.agents: int | None = None
+        self.stages: StageTimes | None = None
 
 
 @contextlib.asynccontextmanager
@@ -61,12 +70,14 @@ async def _call_status(
 ) -> AsyncIterator[_Outcome]:
     """Around every call: its request id (the client's ``x-request-id`` or a new one) in the
     logs and in the answer's initial metadata; the service's errors become status codes,
-    anything else INTERNAL; the call is counted and timed under the code it ended with."""
+    anything else INTERNAL; the call is counted and timed under the code it ended with, and
+    with traces on Predict and Compare are a span."""
     started = time.perf_counter()
-    outcome = _Outcome()
     given = dict(context.invocation_metadata() or ()).get(request_ids.HEADER)
     rid = request_id(given if isinstance(given, str) else None)
     request_ids.current.set(rid)
+    outcome = _Outcome(rid)
+    traced = servicer._begin(method, "grpc", context, rid) if method in TRACED_CALLS else None
     try:
         await context.send_initial_metadata(((request_ids.HEADER, rid),))
         yield outcome
@@ -85,6 +96,10 @@ async def _call_status(
         await context.abort(outcome.code, "internal error")
     finally:
         servicer._observe(method, outcome.code, time.perf_counter() - started)
+        if traced is not None:
+            code = outcome.code
+            error = None if code == grpc.StatusCode.OK else code.name
+            servicer._end(traced, outcome.stages, outcome.model, outcome.agents, error, code)
 
 
 def _rpc(
@@ -102,12 +117,18 @@ def _rpc(
 
 class PredictionServicer(pb_grpc.PredictionServiceServicer):
     def __init__(
-        self, core: PredictionCore, tenants: Tenants, metrics: Metrics, settings: Settings
+        self,
+        core: PredictionCore,
+        tenants: Tenants,
+        metrics: Metrics,
+        settings: Settings,
+        tracing: Tracing | None = None,
     ) -> None:
         self.core = core
         self.tenants = tenants
         self.metrics = metrics
         self.settings = settings
+        self.tracing = tracing  # None: traces off
         self.open_streams = 0
         self._draining = asyncio.Event()
 
@@ -118,23 +139,29 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
 
     # -- unary -----------------------------------------------------------------------------
 
-    @_rpc
-    async def Predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
-        self._check_size(request)
-        stages = StageTimes("grpc")
-        parsed = predict_request(request)
-        stages.lap("parse")
-        response = await self.core.predict(parsed, self._tenant(context), stages)
-        answer = predict_response(response)
-        stages.lap("render")
-        stages.observe(self.metrics)
-        return answer
+    # Predict and Compare note what their span says on the call's outcome: not through _rpc
 
-    @_rpc
+    async def Predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
+        async with _call_status(self, "Predict", context) as call:
+            self._check_size(request)
+            stages = call.stages = StageTimes("grpc")
+            parsed = predict_request(request)
+            stages.lap("parse")
+            call.agents = len(parsed.agents)
+            response = await self.core.predict(parsed, self._tenant(context), stages)
+            call.model = response.model
+            answer = predict_response(response)
+            stages.lap("render")
+            stages.observe(self.metrics)
+            return answer
+
     async def Compare(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
-        self._check_size(request)
-        response = await self.core.compare(predict_request(request), self._tenant(context))
-        return compare_response(response)
+        async with _call_status(self, "Compare", context) as call:
+            self._check_size(request)
+            parsed = predict_request(request)
+            call.model, call.agents = "compare", len(parsed.agents)
+            response = await self.core.compare(parsed, self._tenant(context))
+            return compare_response(response)
 
     @_rpc
     async def ListModels(self, request: pb.ListModelsRequest, context: grpc.aio.ServicerContext):
@@ -177,7 +204,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
         try:
             async with _call_status(self, "StreamPredict", context) as outcome:
                 tenant = self._tenant(context)
-                async for result in self._answer(frames, tenant, stream):
+                async for result in self._answer(frames, tenant, stream, context, outcome):
                     yield result
                 if self._draining.is_set():
                     outcome.code = grpc.StatusCode.UNAVAILABLE
@@ -187,10 +214,16 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
             metrics.grpc_streams_open.dec()
 
     async def _answer(
-        self, frames: AsyncIterator[pb.StreamFrame], tenant: str, stream: _StreamState
+        self,
+        frames: AsyncIterator[pb.StreamFrame],
+        tenant: str,
+        stream: _StreamState,
+        context: grpc.aio.ServicerContext,
+        call: _Outcome,
     ) -> AsyncIterator[pb.StreamResult]:
         """Frames in, results out, one at a time and in order, until the client closes its
-        side or the server drains."""
+        side or the server drains; with traces on, each frame is a span (a stream may live
+        for hours), its parent the caller's context of the stream."""
         incoming = aiter(frames)
         drained = asyncio.ensure_future(self._draining.wait())
         try:
@@ -205,10 +238,14 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 except StopAsyncIteration:
                     return
                 received = time.perf_counter()
+                traced = self._begin("StreamPredict", "grpc_stream", context, call.request_id)
                 result = pb.StreamResult(sequence=frame.sequence)
+                stages = StageTimes("grpc_stream")
+                model: str | None = None
+                error: str | None = None
                 try:
-                    stages = StageTimes("grpc_stream")
                     response = await self._frame(frame, tenant, stream, stages)
+                    model = response.model
                     result.response.CopyFrom(predict_response(response))
                     stages.lap("render")
                     stages.observe(self.metrics)
@@ -217,7 +254,14 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                     # this frame is refused and the stream goes on (a full queue too: its
                     # points are merged into the cache, and the next frame may find room)
                     result.error.CopyFrom(frame_error(e))
-                    outcome = "error"
+                    outcome, error = "error", e.code
+                except BaseException as e:
+                    error = type(e).__name__  # it ends the stream (with _call_status's code)
+                    raise
+                finally:
+                    if traced is not None:  # a frame has its result, not a status code
+                        agents = len(frame.request.agents)
+                        self._end(traced, stages, model, agents, error, None)
                 self.metrics.grpc_frames.labels(outcome).inc()
                 result.server_ms = (time.perf_counter() - received) * 1000
                 yield result
@@ -265,6 +309,41 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
         size = message.ByteSize()
         if size > limit:
             raise TooLarge.at(where, f"{size} bytes, more than POP_MAX_BODY_BYTES={limit}")
+
+    def _begin(
+        self, method: str, transport: str, context: grpc.aio.ServicerContext, rid: str
+    ) -> CallTrace | None:
+        """The span of a call (of a stream: of one frame), None with traces off."""
+        if self.tracing is None:
+            return None
+        return self.tracing.begin(
+            f"{SERVICE_NAME}/{method}",
+            tenant_metadata(context.invocation_metadata() or ()),
+            {
+                "rpc.system": "grpc",
+                "rpc.service": SERVICE_NAME,
+                "rpc.method": method,
+                TRANSPORT: transport,
+                REQUEST_ID: rid,
+            },
+        )
+
+    def _end(
+        self,
+        traced: CallTrace,
+        stages: StageTimes | None,
+        model: str | None,
+        agents: int | None,
+        error: str | None,
+        code: grpc.StatusCode | None,
+    ) -> None:
+        assert self.tracing is not None  # _begin made ``traced``
+        attributes = {
+            "rpc.grpc.status_code": None if code is None else code.value[0],
+            MODEL: model,
+            AGENTS: agents,
+        }
+        self.tracing.end(traced, stages, error, attributes)
 
     def _observe(self, method: str, code: grpc.StatusCode, seconds: float) -> None:
         metrics = self.metrics

@@ -26,8 +26,10 @@ async def predict(request: Request, core: CoreDep, tenant: TenantDep) -> Respons
     """Multimodal trajectories for the agents with ``predict: true``."""
     body = await request.body()
     stages = StageTimes("http")
+    request.state.stages = stages  # the request's stage spans (RequestTraces, when on)
     parsed = parse_json(body)
     stages.lap("parse")
+    request.state.agents = len(parsed.agents)
     result = await core.predict(parsed, tenant, stages)
     request.state.model = result.model  # the model label of the request metrics
     content = result.json(parsed.packed_trajectories)
@@ -47,5 +49,6 @@ async def compare(request: Request, core: CoreDep, tenant: TenantDep) -> Respons
     likely trajectories (``model`` is ignored)."""
     request.state.model = "compare"
     parsed = parse_json(await request.body())
+    request.state.agents = len(parsed.agents)
     result = await core.compare(parsed, tenant)
     return Response(result.json(parsed.packed_trajectories), media_type="application/json")
