@@ -13,11 +13,9 @@ from pop.service.assembly import Service
 from pop.service.ops.settings import Settings
 from pop.service.ops.tls import TlsFiles
 from pop.service.rpc.gate import GrpcTenantGate
-from pop.service.rpc.servicer import PredictionServicer
-from pop.v1 import prediction_pb2 as pb
+from pop.service.rpc.servicer import SERVICE_NAME, PredictionServicer
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
-SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PredictionService"].full_name
 HEALTH_POLL_S = 0.05
 # clients may ping an idle connection this often (the SDK pings every 30 s: pop.client.grpc);
 # a client pinging faster gets GOAWAY "too_many_pings" after two strikes
@@ -55,7 +53,9 @@ class GrpcServer:
     def __init__(self, service: Service, host: str, port: int) -> None:
         settings = service.settings
         self.registry = service.registry
-        self.servicer = PredictionServicer(service.core, service.tenants, service.metrics, settings)
+        self.servicer = PredictionServicer(
+            service.core, service.tenants, service.metrics, settings, service.tracing
+        )
         self.health = health.aio.HealthServicer()
         self.options = server_options(settings)
         self.server = grpc.aio.server(
