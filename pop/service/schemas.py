@@ -11,7 +11,7 @@ from enum import StrEnum
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, StrictInt, model_validator
 from pydantic_core import PydanticCustomError
 
 from pop.model.scene import LaneType, ObjectType, modelled_types
@@ -38,10 +38,13 @@ AGENT_TYPES: dict[str, int] = {type_name(t): int(t) for t in ObjectType} | {
 AgentType = StrEnum("AgentType", [(name, name) for name in AGENT_TYPES])  # type: ignore[misc]
 LaneKind = StrEnum("LaneKind", [(t.name.lower(), t.name.lower()) for t in LaneType])  # type: ignore[misc]
 
-Time = Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S)]
-Coordinate = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
-Heading = Annotated[float, Field(ge=-MAX_HEADING, le=MAX_HEADING)]
-Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+# Numbers of a request are JSON numbers, booleans JSON booleans (Strict): "2.5" or true for a
+# coordinate, "yes" or 1 for a flag are errors naming the field, never converted. The
+# containers stay lax: gRPC hands its packed columns on as arrays
+Time = Annotated[float, Strict(), Field(ge=-MAX_TIME_S, le=MAX_TIME_S)]
+Coordinate = Annotated[float, Strict(), Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Heading = Annotated[float, Strict(), Field(ge=-MAX_HEADING, le=MAX_HEADING)]
+Speed = Annotated[float, Strict(), Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
 XY = tuple[Coordinate, Coordinate]
 CacheStatus = Literal["hit", "miss", "off", "unavailable"]
 ModelName = Literal["hivt", "pop"]  # the served models
@@ -115,7 +118,7 @@ class AgentIn(_Strict):
         description="the history packed as columns (same points, same rules); instead of "
         "history. Errors name its values as track.<column>[i]",
     )
-    predict: bool = True
+    predict: StrictBool = True
 
     @model_validator(mode="before")
     @classmethod
@@ -131,7 +134,7 @@ class Lane(_Strict):
     left_boundary: list[XY] | None = None
     right_boundary: list[XY] | None = None
     type: LaneKind = "vehicle"  # type: ignore[valid-type,assignment]
-    is_intersection: bool = False
+    is_intersection: StrictBool = False
     successors: list[str] = Field(default_factory=list, description="lane ids; unknown ids ignored")
     predecessors: list[str] = Field(default_factory=list)
 
@@ -143,14 +146,14 @@ class MapIn(_Strict):
 class PredictRequest(_Strict):
     model: Route | None = Field(None, description="default set by POP_DEFAULT_MODEL")
     session_id: str | None = Field(None, min_length=1, max_length=128)
-    timestamp: Annotated[float, Field(ge=-MAX_TIME_S, le=MAX_TIME_S)] | None = Field(
+    timestamp: Time | None = Field(
         None, description='prediction time "now" (s); default the newest t of the request'
     )
     agents: list[AgentIn] = Field(min_length=1)
     map: MapIn | None = None
     map_id: str | None = Field(None, min_length=1, max_length=128)
-    num_modes: int = Field(6, ge=1, le=6)
-    packed_trajectories: bool = Field(
+    num_modes: StrictInt = Field(6, ge=1, le=6)
+    packed_trajectories: StrictBool = Field(
         False,
         description='true: every mode\'s trajectory comes as columns {"x": [...], "y": [...]} '
         "(60 values each) instead of a list of [x, y] pairs",

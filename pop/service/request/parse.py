@@ -7,9 +7,11 @@ the judge of it. :func:`parse_body` first tries a columnar reader that takes onl
 shape: the exact key sets, ``int``/``float`` numbers (never ``bool``), known strings, every
 number within its schema bounds. That is a subset of what the schema accepts, and on it the
 result is the one the schema gives. Anything else goes to ``PredictRequest.model_validate``,
-which either accepts it (lax forms such as ``"1.5"``) or names the bad field. So a client's
-error messages come from one place, and the usual request never builds ~1,600 point objects
-(docs/performance.md: that parse was 4–6 ms of a standard request; this one takes ~1 ms).
+which names the bad field (its numbers and booleans are strict too: ``"1.5"`` or ``true``
+for a coordinate is an error, as here) or accepts the rest of the schema's forms. So a
+client's error messages come from one place, and the usual request never builds ~1,600
+point objects (docs/performance.md: that parse was 4–6 ms of a standard request; this one
+takes ~1 ms).
 
 An agent's points come as a list of points (``history``) or as columns (``track``:
 ``{"t": [...], "x": [...], ...}``); both end in the same (n, 6) array, the columns as

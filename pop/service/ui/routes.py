@@ -24,7 +24,7 @@ import numpy as np
 from fastapi import APIRouter, FastAPI, File, Path, Query, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, Strict
 
 from pop.model.metrics import agent_metrics
 from pop.model.scene import ObjectType
@@ -50,7 +50,7 @@ MAX_SCORED_MODES = 64
 
 class ScoredMode(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    probability: float = Field(ge=0.0)
+    probability: Annotated[float, Strict()] = Field(ge=0.0)
     trajectory: list[XY]
 
 
