@@ -5,11 +5,17 @@
 writes ``pop.torchscript.pt`` (``torch.jit.save`` of the frozen trace the service runs: the
 same operators, loadable by ``torch.jit.load`` in Python or ``torch::jit::load`` in C++)
 and ``pop.torchscript.json``, a manifest: the source checkpoint and its sha256, the file's
-own sha256, torch's version, and the inputs and outputs by name, dtype and shape. The
-inputs are the tensors of :class:`model.features.Batch` in ``BATCH_FIELDS`` order, made by
-:func:`model.features.build_features` and :func:`model.features.collate`; the outputs are in
-each agent's frame, and :meth:`model.predictor.NeuralPredictor.predict` shows the step back
-to the world (rotate by the heading now, add the position now and the origin).
+own sha256, torch's version, the format's version, and the inputs and outputs by name,
+dtype and shape. The inputs are the tensors of :class:`model.features.Batch` in
+``BATCH_FIELDS`` order, made by :func:`model.features.build_features` and
+:func:`model.features.collate`; the outputs are in each agent's frame, and
+:meth:`model.predictor.NeuralPredictor.predict` shows the step back to the world (rotate by
+the heading now, add the position now and the origin; for the scales,
+:func:`model.predictor.world_covariances`).
+
+Format versions: 1 returned (loc, logits); 2 returns (loc, logits, scale). A file is loaded
+only with a manifest of this version (:func:`load_exported`), so that a caller never unpacks
+the wrong number of outputs: an older file is exported again.
 
 ONNX is not offered: the ONNX exporter and a runtime to test it against are not in this
 project's dependencies (docs/performance.md measured ONNX Runtime slower than the trace).
@@ -28,6 +34,7 @@ from model.checkpoint import load_checkpoint, sha256_of, shipped_checkpoint
 from model.predictor import BATCH_FIELDS, trace_network
 
 FORMATS = ("torchscript",)
+FORMAT_VERSION = 2  # the outputs' layout (the module's doc); a manifest without one is 1
 # per input of BATCH_FIELDS: dtype, shape (B scenes, A agents, L lane vectors, N blocks,
 # S agents per block, M agents a block attends to, K lane vectors a block attends to)
 INPUTS = {
@@ -50,6 +57,11 @@ INPUTS = {
 OUTPUTS = {
     "loc": ("float32", "B, A, K_modes, 60, 2", "each agent's frame now, metres from its position"),
     "logits": ("float32", "B, A, K_modes", "mode scores; softmax gives the probabilities"),
+    "scale": (
+        "float32",
+        "B, A, K_modes, 60, 2",
+        "Laplace scale b of loc per axis of each agent's frame, metres (variance 2 b²)",
+    ),
 }
 
 
@@ -73,6 +85,7 @@ def export_model(model: str | Path, out_dir: Path, fmt: str = "torchscript") -> 
     os.replace(partial, target)
     manifest = {
         "format": fmt,
+        "format_version": FORMAT_VERSION,
         "file": target.name,
         "sha256": sha256_of(target),
         "model": loaded.name,
@@ -94,10 +107,17 @@ def export_model(model: str | Path, out_dir: Path, fmt: str = "torchscript") -> 
 
 
 def load_exported(path: Path) -> torch.jit.ScriptModule:
-    """An exported TorchScript file, checked against its manifest's sha256 first."""
+    """An exported TorchScript file, checked against its manifest first: its sha256, and
+    its format version (an older file returns fewer outputs)."""
     manifest = json.loads(Path(path).with_suffix(".json").read_text())
     if sha256_of(Path(path)) != manifest["sha256"]:
         raise ExportError(f"{path}: its sha256 differs from its manifest's")
+    version = manifest.get("format_version", 1)
+    if version != FORMAT_VERSION:
+        raise ExportError(
+            f"{path}: format_version {version}, this version reads {FORMAT_VERSION} "
+            f"(outputs {', '.join(OUTPUTS)}): export it again"
+        )
     with warnings.catch_warnings():
         # torch 2.13 marks TorchScript deprecated; it is what the service runs
         warnings.simplefilter("ignore", DeprecationWarning)

@@ -10,6 +10,9 @@ Public API
     Per agent and mode: ADE over the valid future steps, FDE at the last valid step.
 ``top_k_modes(trajectories, probabilities, k) -> tuple[np.ndarray, np.ndarray]``
     The ``k`` most probable modes, probabilities renormalised to sum to 1.
+``top_k_order(probabilities, k) -> np.ndarray``; ``take_modes(values, order) -> np.ndarray``
+    The order ``top_k_modes`` keeps the modes in, and any other per-mode array (N, K, T, C)
+    picked in it (e.g. a prediction's covariances, kept beside its trajectories).
 ``agent_metrics(trajectories, probabilities, ground_truth, valid, k,
                 miss_threshold=MISS_THRESHOLD_M) -> dict[str, np.ndarray]``
     Per agent ``minADE``, ``minFDE``, ``MR``, ``brier-minFDE`` and ``best_mode``;
@@ -128,8 +131,18 @@ def displacement_errors(
     return ade, fde
 
 
-def _top_k_order(probabilities: np.ndarray, k: int) -> np.ndarray:
+def top_k_order(probabilities: np.ndarray, k: int) -> np.ndarray:
+    """(..., k) indices of the ``k`` most probable modes, most probable first (stable)."""
     return np.argsort(-np.clip(probabilities, 0.0, None), axis=-1, kind="stable")[..., :k]
+
+
+def take_modes(values: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``values`` (..., K, T, C) at the modes of ``order`` (..., k): (..., k, T, C)."""
+    values = np.asarray(values)
+    # whole (T, C) rows by fancy index: take_along_axis would broadcast the index to every value
+    rows = order.reshape(-1, order.shape[-1])
+    picked = values.reshape(-1, *values.shape[-3:])[np.arange(len(rows))[:, None], rows]
+    return picked.reshape(*order.shape, *values.shape[-2:])
 
 
 def top_k_modes(
@@ -141,14 +154,10 @@ def top_k_modes(
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
-    traj = np.asarray(trajectories)
     prob = np.clip(np.asarray(probabilities, np.float64), 0.0, None)
-    order = _top_k_order(prob, k)
+    order = top_k_order(prob, k)
     prob = np.take_along_axis(prob, order, axis=-1)
-    # whole (T, 2) rows by fancy index: take_along_axis would broadcast the index to every value
-    rows = order.reshape(-1, order.shape[-1])
-    picked = traj.reshape(-1, *traj.shape[-3:])[np.arange(len(rows))[:, None], rows]
-    traj = picked.reshape(*order.shape, *traj.shape[-2:])
+    traj = take_modes(trajectories, order)
     total = prob.sum(axis=-1, keepdims=True)
     # all-zero probabilities carry no ranking information: treat the kept modes as equal
     uniform = np.full_like(prob, 1.0 / prob.shape[-1])
@@ -172,7 +181,7 @@ def agent_metrics(
     (index into the original modes, -1 where excluded).
     """
     traj, prob, gt, ok, single = _as_batch(trajectories, probabilities, ground_truth, valid)
-    order = _top_k_order(prob, k)
+    order = top_k_order(prob, k)
     top_traj, top_prob = top_k_modes(traj, prob, k)
     ade, fde = displacement_errors(top_traj, gt, ok)
     has_future = np.asarray(ok.any(axis=1))
@@ -199,7 +208,7 @@ def _calibration(
     probability and whether that mode is the best one; batched inputs (see _as_batch)."""
     _, top_prob = top_k_modes(traj, prob, k)
     best = np.asarray(agent_metrics(traj, prob, gt, ok, k)["best_mode"])  # original index
-    order = _top_k_order(prob, k)
+    order = top_k_order(prob, k)
     has_future = best >= 0
     is_best = (order == best[:, None]) & has_future[:, None]
     rows = np.arange(len(best))

@@ -17,6 +17,9 @@ class Prediction:
     agent_indices: np.ndarray  # (N,) rows of scene.agents
     trajectories: np.ndarray  # (N, K, NUM_FUTURE, 2) float32, metres, world frame
     probabilities: np.ndarray  # (N, K) float32, each row sums to 1, modes sorted descending
+    # (N, K, NUM_FUTURE, 3) float32, m²: each point's covariance in the world frame as xx, xy,
+    # yy, in the modes' order; None unless asked for (the predictor's ``uncertainty``)
+    covariances: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.agent_indices)
@@ -26,6 +29,9 @@ class Prediction:
             raise ValueError(
                 f"probabilities {self.probabilities.shape} != {self.trajectories.shape[:2]}"
             )
+        wanted = (*self.trajectories.shape[:3], 3)
+        if self.covariances is not None and self.covariances.shape != wanted:
+            raise ValueError(f"covariances {self.covariances.shape} != {wanted}")
 
 
 class Predictor(Protocol):

@@ -3,7 +3,8 @@
     predictor = NeuralPredictor.from_checkpoint("pop")          # a shipped model, or a path
     [prediction] = predictor.predict([scene], [np.array([focal])])
 
-Trajectories come back in the scene's world frame, modes sorted by probability.
+Trajectories come back in the scene's world frame, modes sorted by probability; with
+``uncertainty=True`` each point's covariance too (:func:`world_covariances`).
 
 By default the network runs as a frozen TorchScript trace (``jit=True``): the same operators
 as eager PyTorch, with the Python dispatch of ~1,000 small operators per forward removed
@@ -106,12 +107,14 @@ class NeuralPredictor:
             path = shipped_checkpoint(str(name_or_path))
         return cls(load_checkpoint(path), threads=threads, jit=jit)
 
-    def forward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """(loc (B, A, K, 60, 2), logits (B, A, K)) of the network on ``batch``."""
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(loc (B, A, K, 60, 2), logits (B, A, K), scale (B, A, K, 60, 2)) of the network
+        on ``batch``: the Laplace locations and scales in each agent's frame, and the mode
+        scores."""
         if self.traced is not None:
             return self.traced(*(getattr(batch, name) for name in BATCH_FIELDS))
         output = self.network(batch)
-        return output.loc, output.logits
+        return output.loc, output.logits, output.scale
 
     @property
     def version(self) -> str:
@@ -122,22 +125,31 @@ class NeuralPredictor:
         scenes: list[Scene],
         agents: list[np.ndarray],
         timings: dict[str, float] | None = None,
+        uncertainty: bool = False,
     ) -> list[Prediction]:
         """Per scene the prediction of its ``agents`` rows. ``timings`` gets the seconds of
         the three steps added under "features" (building and padding the inputs), "network"
-        (the forward pass) and "world" (back to the world frame, modes sorted)."""
+        (the forward pass) and "world" (back to the world frame, modes sorted).
+        ``uncertainty``: every prediction carries its points' covariances as well (off by
+        default: they are the world step's biggest array)."""
         out: list[Prediction] = []
         spent = timings if timings is not None else {}
         for start in range(0, len(scenes), self.batch_size):
             chunk = range(start, min(start + self.batch_size, len(scenes)))
             out.extend(
-                self._predict_batch([scenes[i] for i in chunk], [agents[i] for i in chunk], spent)
+                self._predict_batch(
+                    [scenes[i] for i in chunk], [agents[i] for i in chunk], spent, uncertainty
+                )
             )
         return out
 
     @torch.inference_mode()
     def _predict_batch(
-        self, scenes: list[Scene], agents: list[np.ndarray], spent: dict[str, float]
+        self,
+        scenes: list[Scene],
+        agents: list[np.ndarray],
+        spent: dict[str, float],
+        uncertainty: bool,
     ) -> list[Prediction]:
         started = time.perf_counter()
         feats = [
@@ -146,9 +158,10 @@ class NeuralPredictor:
         ]
         batch = collate(feats)
         built = time.perf_counter()
-        loc, logits = self.forward(batch)
+        loc, logits, scale = self.forward(batch)
         ran = time.perf_counter()
         local_traj = loc.numpy()  # (B, A, K, 60, 2)
+        local_scale = scale.numpy()
         prob = torch.softmax(logits, dim=-1).numpy()
         results = []
         for i, (f, wanted) in enumerate(zip(feats, agents, strict=True)):
@@ -163,11 +176,15 @@ class NeuralPredictor:
             at = f.position[:n, -1] + f.origin  # (n, 2) float64
             world[..., 0] = c * local[..., 0] - s * local[..., 1] + at[:, None, None, 0]
             world[..., 1] = s * local[..., 0] + c * local[..., 1] + at[:, None, None, 1]
+            covariances = (
+                world_covariances(local_scale[i, rows, order], heading) if uncertainty else None
+            )
             results.append(
                 Prediction(
                     agent_indices=np.asarray(wanted, np.int64),
                     trajectories=world,
                     probabilities=p[rows, order].astype(np.float32),
+                    covariances=covariances,
                 )
             )
         done = time.perf_counter()
@@ -177,16 +194,32 @@ class NeuralPredictor:
         return results
 
 
+def world_covariances(scale: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Laplace scales (N, K, T, 2) in each agent's frame → (N, K, T, 3) float32 world-frame
+    covariances xx, xy, yy (m²). A Laplace of scale b has variance 2 b², and the two axes are
+    independent in the agent's frame: Σ = R diag(var_x, var_y) Rᵀ, R the rotation by the
+    agent's ``heading`` now (N,), the one that takes its trajectory to the world."""
+    var = 2.0 * np.square(scale.astype(np.float64))
+    var_x, var_y = var[..., 0], var[..., 1]
+    c, s = np.cos(heading)[:, None, None], np.sin(heading)[:, None, None]
+    out = np.empty((*var.shape[:-1], 3), np.float32)
+    out[..., 0] = c * c * var_x + s * s * var_y
+    out[..., 1] = c * s * (var_x - var_y)
+    out[..., 2] = s * s * var_x + c * c * var_y
+    return out
+
+
 class _Outputs(torch.nn.Module):
-    """The network on the batch's tensors, returning what prediction needs (trace-able)."""
+    """The network on the batch's tensors, returning what prediction needs (trace-able):
+    loc, logits, then scale (appended in export format 2, so the first two are format 1's)."""
 
     def __init__(self, network: TrajectoryNetwork):
         super().__init__()
         self.network = network
 
-    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         output = self.network(Batch(*tensors))
-        return output.loc, output.logits
+        return output.loc, output.logits, output.scale
 
 
 def example_batch(scenes: int = 2, agents: int = 3, lanes: int = 5, seed: int = 0) -> Batch:

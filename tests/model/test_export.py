@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.export import ExportError, export_model, load_exported
+from model.export import FORMAT_VERSION, ExportError, export_model, load_exported
 from model.features import build_features, collate
 from model.predictor import BATCH_FIELDS, NeuralPredictor
 from model.scene import CURRENT_STEP
@@ -37,7 +37,8 @@ def test_the_manifest_names_the_source_the_file_and_every_tensor(exported) -> No
     served = NeuralPredictor.from_checkpoint("pop")
     assert manifest["source_checkpoint"]["sha256"] == served.loaded.manifest["sha256"]
     assert [i["name"] for i in manifest["inputs"]] == list(BATCH_FIELDS)
-    assert [o["name"] for o in manifest["outputs"]] == ["loc", "logits"]
+    assert [o["name"] for o in manifest["outputs"]] == ["loc", "logits", "scale"]
+    assert manifest["format_version"] == FORMAT_VERSION == 2
     assert "/" not in manifest["file"] and "/" not in manifest["source_checkpoint"]["file"]
 
 
@@ -46,10 +47,11 @@ def test_the_exported_file_predicts_what_the_service_predicts(exported, av2_scen
     from_file = NeuralPredictor(served.loaded, network=load_exported(exported))
     scenes = [av2_scene, synthetic_scene(32, 50, 100), synthetic_scene(150, 20, 100, seed=3)]
     targets = [np.flatnonzero(s.agents.valid[:, CURRENT_STEP]) for s in scenes]
-    for got, want in zip(from_file.predict(scenes, targets), served.predict(scenes, targets),
-                         strict=True):  # fmt: skip
+    got_all = from_file.predict(scenes, targets, uncertainty=True)
+    for got, want in zip(got_all, served.predict(scenes, targets, uncertainty=True), strict=True):
         np.testing.assert_allclose(got.trajectories, want.trajectories, atol=1e-4)
         np.testing.assert_allclose(got.probabilities, want.probabilities, atol=1e-6)
+        np.testing.assert_allclose(got.covariances, want.covariances, rtol=1e-4)
 
 
 def test_a_fresh_process_runs_the_file_on_its_own(exported, tmp_path, av2_scene) -> None:
@@ -61,18 +63,19 @@ def test_a_fresh_process_runs_the_file_on_its_own(exported, tmp_path, av2_scene)
     torch.save(inputs, tmp_path / "inputs.pt")
     script = (
         "import sys, torch; m = torch.jit.load(sys.argv[1]); x = torch.load(sys.argv[2]);"
-        "loc, logits = m(*x); torch.save([loc, logits], sys.argv[3])"
+        "loc, logits, scale = m(*x); torch.save([loc, logits, scale], sys.argv[3])"
     )
     subprocess.run(
         [sys.executable, "-c", script, str(exported), str(tmp_path / "inputs.pt"),
          str(tmp_path / "outputs.pt")],
         cwd=tmp_path, check=True, timeout=120,
     )  # fmt: skip
-    loc, logits = torch.load(tmp_path / "outputs.pt")
+    loc, logits, scale = torch.load(tmp_path / "outputs.pt")
     with torch.inference_mode():
-        want_loc, want_logits = served.forward(batch)
+        want_loc, want_logits, want_scale = served.forward(batch)
     torch.testing.assert_close(loc, want_loc, atol=1e-4, rtol=0)
     torch.testing.assert_close(logits, want_logits, atol=1e-5, rtol=0)
+    torch.testing.assert_close(scale, want_scale, atol=1e-4, rtol=0)
 
 
 def test_a_tampered_file_or_an_unknown_format_is_refused(exported, tmp_path) -> None:
@@ -83,3 +86,12 @@ def test_a_tampered_file_or_an_unknown_format_is_refused(exported, tmp_path) -> 
     copy.with_suffix(".json").write_text(exported.with_suffix(".json").read_text())
     with pytest.raises(ExportError, match="sha256"):
         load_exported(copy)
+    # an intact file of format 1 (two outputs; its manifest has no format_version)
+    older = tmp_path / "older" / exported.name
+    older.parent.mkdir()
+    older.write_bytes(exported.read_bytes())
+    manifest = json.loads(exported.with_suffix(".json").read_text())
+    del manifest["format_version"]
+    older.with_suffix(".json").write_text(json.dumps(manifest))
+    with pytest.raises(ExportError, match="format_version 1, this version reads 2"):
+        load_exported(older)

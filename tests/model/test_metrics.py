@@ -15,7 +15,9 @@ from model.metrics import (
     calibration_metrics,
     displacement_errors,
     metric_names,
+    take_modes,
     top_k_modes,
+    top_k_order,
 )
 
 T = 60
@@ -127,6 +129,20 @@ def test_top_k_is_by_probability_and_renormalised() -> None:
     assert int(out["best_mode"]) == 4
     assert float(out["brier-minFDE"]) == pytest.approx(4.0 + (1 - 0.1 / 0.95) ** 2)
     assert float(agent_metrics(modes, probs, gt, _all_valid(), k=7)["minFDE"]) == 0.0
+
+
+def test_any_per_mode_array_is_taken_in_the_top_k_order() -> None:
+    """A prediction's other per-mode arrays (covariances: N, K, T, 3) stay with their modes."""
+    rng = np.random.default_rng(0)
+    probs = rng.random((4, 6))
+    modes = rng.normal(size=(4, 6, T, 2))
+    tagged = np.broadcast_to(np.arange(6.0)[None, :, None, None], (4, 6, T, 3))  # mode index
+    order = top_k_order(probs, 3)
+    traj, _ = top_k_modes(modes, probs, 3)
+    np.testing.assert_array_equal(take_modes(modes, order), traj)
+    picked = take_modes(tagged, order)
+    assert picked.shape == (4, 3, T, 3)
+    np.testing.assert_array_equal(picked[:, :, 0, 0], np.argsort(-probs, axis=1)[:, :3])
 
 
 def test_fewer_modes_than_k_and_ties() -> None:

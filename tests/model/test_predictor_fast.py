@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from model.features import build_features, collate
 from model.predictor import NeuralPredictor, example_batch
 from model.scene import CURRENT_STEP
 from tests.helpers.paths import REPO
@@ -30,10 +31,11 @@ def test_the_trace_gives_the_eager_outputs_at_any_size(pair, sizes) -> None:
     batch = example_batch(*sizes, seed=sum(sizes))
     batch.agent_mask[0, sizes[1] // 2 :] = False  # padded agents, as collate makes them
     with torch.inference_mode():
-        loc, logits = fast.forward(batch)
+        loc, logits, scale = fast.forward(batch)
         ref = plain.network(batch)
     torch.testing.assert_close(loc, ref.loc, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(logits, ref.logits, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(scale, ref.scale, atol=1e-5, rtol=1e-5)
 
 
 def test_fast_predictions_match_plain_ones(pair, av2_scene) -> None:
@@ -46,11 +48,49 @@ def test_fast_predictions_match_plain_ones(pair, av2_scene) -> None:
         synthetic_scene(150, 20, 100, seed=3),  # cut into blocks
     ]
     targets = [np.flatnonzero(s.agents.valid[:, CURRENT_STEP]) for s in scenes]
-    batched = fast.predict(scenes, targets)
+    batched = fast.predict(scenes, targets, uncertainty=True)
     for i, (s, t) in enumerate(zip(scenes, targets, strict=True)):
-        [one_fast] = fast.predict([s], [t])
-        [one_plain] = plain.predict([s], [t])
+        [one_fast] = fast.predict([s], [t], uncertainty=True)
+        [one_plain] = plain.predict([s], [t], uncertainty=True)
         for got in (one_fast, batched[i]):
             np.testing.assert_array_equal(got.agent_indices, one_plain.agent_indices)
             np.testing.assert_allclose(got.trajectories, one_plain.trajectories, atol=1e-3)
             np.testing.assert_allclose(got.probabilities, one_plain.probabilities, atol=1e-5)
+            np.testing.assert_allclose(got.covariances, one_plain.covariances, rtol=1e-3, atol=1e-6)
+        assert fast.predict([s], [t])[0].covariances is None  # only when asked
+
+
+def test_covariances_are_the_networks_scales_in_the_world_frame(pair, av2_scene) -> None:
+    """Each point's covariance is the eager network's Laplace scale b of the same agent, mode
+    and step (variance 2 b² per axis of the agent's frame) rotated by the agent's heading
+    now, the modes in the prediction's order; in a scene cut into blocks too."""
+    fast, plain = pair
+    for scene in (av2_scene, synthetic_scene(150, 20, 100, seed=3)):
+        targets = np.flatnonzero(scene.agents.valid[:, CURRENT_STEP])
+        [got] = fast.predict([scene], [targets], uncertainty=True)
+        f = build_features(scene, targets, plain.loaded.features, with_future=False)
+        with torch.inference_mode():
+            out = plain.network(collate([f]))
+        n = len(targets)
+        scale = out.scale[0, :n].numpy().astype(np.float64)  # (n, K, 60, 2)
+        loc = out.loc[0, :n].numpy().astype(np.float64)
+        prob = torch.softmax(out.logits[0, :n], -1).numpy()
+        order = np.argsort(-prob, axis=1, kind="stable")
+        heading = f.heading[:n, -1].astype(np.float64)
+        for i in range(n):
+            c, s = np.cos(heading[i]), np.sin(heading[i])
+            rotation = np.array([[c, -s], [s, c]])
+            for rank, mode in enumerate(order[i]):
+                # the mode is the one whose trajectory it sits beside
+                world = loc[i, mode] @ rotation.T + f.position[i, -1] + f.origin
+                np.testing.assert_allclose(got.trajectories[i, rank], world, atol=1e-3)
+                variance = 2.0 * scale[i, mode] ** 2  # (60, 2)
+                sigma = rotation @ (variance[:, :, None] * np.eye(2)) @ rotation.T
+                xx, xy, yy = got.covariances[i, rank].transpose()
+                np.testing.assert_allclose(xx, sigma[:, 0, 0], rtol=1e-3, atol=1e-6)
+                np.testing.assert_allclose(xy, sigma[:, 0, 1], rtol=1e-3, atol=1e-6)
+                np.testing.assert_allclose(yy, sigma[:, 1, 1], rtol=1e-3, atol=1e-6)
+        # symmetric by construction; positive semi-definite: xx, yy >= 0 and xx yy >= xy²
+        xx, xy, yy = np.moveaxis(got.covariances.astype(np.float64), -1, 0)
+        assert (xx > 0).all() and (yy > 0).all()
+        assert (xx * yy - xy**2 >= -1e-9 * xx * yy).all()
