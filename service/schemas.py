@@ -8,13 +8,14 @@ checked by the request core so that every transport applies the same ones.
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, Literal, Self, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic_core import PydanticCustomError
 
 from model.scene import LaneType, ObjectType, modelled_types
+from service.request.planner import AGENT_ID_NAMESPACE, MIN_HEADING_STEP_M, TYPE_LABELS
 
 # float32 scene arrays keep ~1 m resolution at 1e7 m; beyond that coordinates are garbage
 MAX_COORD_M = 1e7
@@ -44,6 +45,12 @@ Heading = Annotated[float, Field(ge=-MAX_HEADING, le=MAX_HEADING)]
 Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
 XY = tuple[Coordinate, Coordinate]
 CacheStatus = Literal["hit", "miss", "off", "unavailable"]
+# the extra per-point outputs a request may ask for, and the shapes an answer may take
+PointOutput = Literal["heading", "covariance"]
+AnswerShape = Literal["modes", "autoware"]
+POINT_OUTPUTS: tuple[PointOutput, ...] = get_args(PointOutput)
+ANSWER_SHAPES: tuple[AnswerShape, ...] = get_args(AnswerShape)
+DEFAULT_ANSWER_SHAPE: AnswerShape = "modes"
 ModelName = Literal["hivt", "pop"]  # the served models
 Route = Literal["hivt", "pop", "ab"]  # what a request may ask for: a model, or the A/B policy
 
@@ -157,6 +164,36 @@ class PredictRequest(_Strict):
         # a dumped request (the viewer's scene documents) says it only when asked for
         exclude_if=lambda packed: not packed,
     )
+    point_outputs: list[PointOutput] = Field(
+        default_factory=list,
+        description='extra values of every point of every mode: "heading" (radians CCW from '
+        '+x, world frame, along the path) and "covariance" (the point\'s 2×2 covariance in the '
+        "world frame, m²: xx, xy, yy). Order and repeats do not matter. docs/answers.md",
+        exclude_if=lambda outputs: not outputs,
+    )
+    answer_shape: AnswerShape = Field(
+        DEFAULT_ANSWER_SHAPE,
+        description='"modes": predictions as agents and modes; "autoware": as '
+        "autoware_perception_msgs/msg/PredictedObjects (objects, each with its predicted "
+        "paths as poses; no predictions). /v1/predict only. docs/answers.md",
+        exclude_if=lambda shape: shape == DEFAULT_ANSWER_SHAPE,
+    )
+
+    @model_validator(mode="after")
+    def _options_agree(self) -> Self:
+        problem = answer_options_problem(self.answer_shape, self.packed_trajectories)
+        if problem is not None:
+            raise field_error("packed_trajectories", "answer_options", problem)
+        return self
+
+
+def answer_options_problem(answer_shape: str, packed_trajectories: bool) -> str | None:
+    """Why the answer options exclude each other, or None: the one rule, that the schema
+    reports at ``packed_trajectories`` and the fast reader (service/request/parse.py)
+    leaves to the schema."""
+    if answer_shape == "autoware" and packed_trajectories:
+        return "the autoware answer has poses, no trajectories to pack: leave it out"
+    return None
 
 
 # a response point is [x, y]: a list (not a tuple) so that the core can hand over the
@@ -171,11 +208,37 @@ class TrajectoryColumns(BaseModel):
     y: list[float]
 
 
+# a point's covariance in the world frame, m²: [xx, xy, yy] (the matrix is [[xx, xy], [xy, yy]])
+CovarianceOut = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class CovarianceColumns(BaseModel):
+    """Covariances as columns (``packed_trajectories: true``): point i's is xx[i], xy[i], yy[i]."""
+
+    xx: list[float]
+    xy: list[float]
+    yy: list[float]
+
+
 class Mode(BaseModel):
     probability: float
     trajectory: list[XYOut] | TrajectoryColumns = Field(
         description="60 world-frame points at time_step after now: [x, y] pairs, or columns "
         "when the request asked for packed_trajectories"
+    )
+    heading: list[float] | None = Field(
+        None,
+        description='with point_outputs "heading" only: per point the direction of the step '
+        "that reaches it (the first from the agent's position now), radians CCW from +x in "
+        f"(-π, π]; a step shorter than {MIN_HEADING_STEP_M * 100:g} cm keeps the heading "
+        "before it (the first, the agent's heading now)",
+    )
+    covariance: list[CovarianceOut] | CovarianceColumns | None = Field(
+        None,
+        description='with point_outputs "covariance" only: per point its world-frame '
+        "covariance [xx, xy, yy] in m² (columns with packed_trajectories): the network's "
+        "Laplace scale b per axis of the agent's frame (variance 2 b²), rotated by the "
+        "agent's heading now; the standard deviation along x is √xx, along y √yy",
     )
 
 
@@ -210,13 +273,121 @@ class Skipped(BaseModel):
     reason: str
 
 
+# -- the autoware answer shape: autoware_perception_msgs/msg/PredictedObjects, field by field
+# (docs/answers.md); the geometry_msgs, builtin_interfaces and unique_identifier_msgs it uses
+
+
+class RosPoint(BaseModel):
+    """geometry_msgs/Point: metres, world frame (z = 0: the service is planar)."""
+
+    x: float
+    y: float
+    z: float
+
+
+class RosQuaternion(BaseModel):
+    """geometry_msgs/Quaternion of a yaw θ: (0, 0, sin θ/2, cos θ/2)."""
+
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class RosPose(BaseModel):
+    """geometry_msgs/Pose."""
+
+    position: RosPoint
+    orientation: RosQuaternion
+
+
+class RosPoseWithCovariance(BaseModel):
+    """geometry_msgs/PoseWithCovariance without its covariance, which the service is not
+    sent (a client copies its tracker's)."""
+
+    pose: RosPose
+
+
+class RosDuration(BaseModel):
+    """builtin_interfaces/Duration."""
+
+    sec: int
+    nanosec: int
+
+
+class RosUUID(BaseModel):
+    """unique_identifier_msgs/UUID: 16 bytes, as numbers 0–255."""
+
+    uuid: list[int] = Field(min_length=16, max_length=16)
+
+
+def _label_description() -> str:
+    """``label``'s meaning, from the one table of ``service.request.planner.TYPE_LABELS``."""
+    labels = "; ".join(
+        f"{type_name(t)} {int(label)} ({label.name})" for t, label in TYPE_LABELS.items()
+    )
+    return f"an ObjectClassification constant, of the agent's type as sent: {labels}"
+
+
+class ObjectClassification(BaseModel):
+    """autoware_perception_msgs/ObjectClassification: the label of the agent's type."""
+
+    label: int = Field(description=_label_description())
+    probability: float
+
+
+class PredictedPath(BaseModel):
+    """autoware_perception_msgs/PredictedPath: one mode."""
+
+    path: list[RosPose] = Field(
+        description="61 poses: the agent's pose now, then its mode's 60 points at time_step "
+        "after now, each oriented along the path (the heading of point_outputs)"
+    )
+    time_step: RosDuration
+    confidence: float = Field(description="the mode's probability")
+    covariance: list[CovarianceOut] | None = Field(
+        None,
+        description='not in the message; with point_outputs "covariance" only: per pose its '
+        "world-frame covariance [xx, xy, yy] in m² (the first, now, is zero)",
+    )
+
+
+class PredictedObjectKinematics(BaseModel):
+    """autoware_perception_msgs/PredictedObjectKinematics without the initial twist and
+    acceleration, which the service is not sent."""
+
+    initial_pose_with_covariance: RosPoseWithCovariance
+    predicted_paths: list[PredictedPath]
+
+
+class PredictedObject(BaseModel):
+    """autoware_perception_msgs/PredictedObject without existence_probability and shape,
+    which the service is not sent; and the agent's id as the request gave it."""
+
+    agent_id: str = Field(description="not in the message: the request's agent id")
+    object_id: RosUUID = Field(
+        description="an agent id that reads as a UUID (32 hex digits; dashes, braces or "
+        "urn:uuid: allowed) is those 16 bytes; another id, its UUID version 5 in the "
+        f"namespace {AGENT_ID_NAMESPACE}"
+    )
+    classification: list[ObjectClassification]
+    kinematics: PredictedObjectKinematics
+
+
 class PredictResponse(BaseModel):
     model: str
     model_version: str
     session_id: str | None
     timestamp: float | None = Field(description='"now"; null when no agent had any point')
     time_step: float
-    predictions: list[AgentPrediction]
+    predictions: list[AgentPrediction] = Field(
+        default_factory=list, description='absent with answer_shape "autoware"'
+    )
+    objects: list[PredictedObject] | None = Field(
+        None,
+        description='answer_shape "autoware" only: the predictions as '
+        "autoware_perception_msgs/msg/PredictedObjects' objects",
+    )
     skipped: list[Skipped] = Field(default_factory=list)
     cache: CacheStatus
 

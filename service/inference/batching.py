@@ -53,6 +53,9 @@ class Job(Generic[R]):
     predictor: Predictor
     prepare: Callable[[], tuple[Scene, np.ndarray] | None]
     finish: Callable[[Prediction | None], R]
+    # the request answers covariances: its batch's pass computes them (for every job in it:
+    # one pass, and the others' answers leave them out)
+    uncertainty: bool = False
     queued_at: float = field(default_factory=time.perf_counter)
     future: asyncio.Future = field(init=False, repr=False)  # set when submitted
     queue_s: float = field(default=0.0, init=False)  # waited for the worker
@@ -232,7 +235,10 @@ def _run_batch(jobs: Sequence[Job], metrics: Metrics) -> list[tuple[bool, Any]]:
         steps: dict[str, float] = {}
         try:
             out = jobs[0].predictor.predict(
-                [s for _, s, _ in inputs], [t for _, _, t in inputs], steps
+                [s for _, s, _ in inputs],
+                [t for _, _, t in inputs],
+                steps,
+                uncertainty=any(jobs[i].uncertainty for i, _, _ in inputs),
             )
         except Exception as e:
             for i, _, _ in inputs:

@@ -25,8 +25,10 @@ class Predictor(Protocol):
         scenes: list[Scene],
         agents: list[np.ndarray],
         timings: dict[str, float] | None = None,
+        uncertainty: bool = False,
     ) -> list[Prediction]:
         """Per scene the prediction of its ``agents`` rows, in scene order; blocking (the
         service runs it in its one inference worker). ``timings`` gets seconds added per
-        step of the model's work (for NeuralPredictor: features, network, world)."""
+        step of the model's work (for NeuralPredictor: features, network, world);
+        ``uncertainty``: every prediction carries its covariances (``Prediction``)."""
         ...

@@ -14,11 +14,11 @@ import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 
-from model.metrics import displacement_errors, top_k_modes
+from model.metrics import displacement_errors, take_modes, top_k_modes, top_k_order
 from model.prediction import Prediction
 from model.scene import NUM_FUTURE, NUM_HISTORY, TIME_STEP, Agents, LaneGraph, Scene, modelled_types
 from service.errors import MAX_REPORTED_ERRORS, FieldError, RequestError
@@ -29,6 +29,7 @@ from service.ops.metrics import Metrics, StageTimes
 from service.ops.settings import MODEL_NAMES, Settings
 from service.request.ab import OnlineScorer, Router
 from service.request.parse import ParsedAgent, ParsedRequest
+from service.request.planner import AgentsNow, path_headings
 from service.request.resample import (
     TIME_TOL_S,
     VX,
@@ -39,8 +40,15 @@ from service.request.resample import (
     keep_window,
     resample_tracks,
 )
-from service.request.results import AgentModes, CompareResult, ModelResult, PredictResult
+from service.request.results import (
+    COVARIANCE_DECIMALS,
+    AgentModes,
+    CompareResult,
+    ModelResult,
+    PredictResult,
+)
 from service.schemas import (
+    DEFAULT_ANSWER_SHAPE,
     ABReport,
     AgentDistance,
     CacheStatus,
@@ -74,6 +82,18 @@ class _Scene:
     targets: list[int]  # rows to predict
     history_steps: dict[str, int]
     skipped: list[Skipped]
+    # per scene row its resampled position (R, 2) and heading (R,) now, float64 (the scene
+    # holds float32): where a path of the answer starts
+    position_now: np.ndarray
+    heading_now: np.ndarray
+
+
+class _Served(NamedTuple):
+    """One model's served modes of the predicted agents."""
+
+    trajectories: np.ndarray  # (N, k, 60, 2) float64
+    probabilities: np.ndarray  # (N, k), renormalised
+    covariances: np.ndarray | None  # (N, k, 60, 3) when asked
 
 
 class PredictionCore:
@@ -127,6 +147,12 @@ class PredictionCore:
         return response
 
     async def compare(self, request: ParsedRequest, tenant: str) -> CompareResult:
+        if request.answer_shape != DEFAULT_ANSWER_SHAPE:
+            raise RequestError.at(
+                "answer_shape",
+                f"{request.answer_shape!r}: compare answers the {DEFAULT_ANSWER_SHAPE!r} shape "
+                "only (point_outputs apply); ask /v1/predict for another",
+            )
         updates = self.validate(request, tenant)
         entries = [self.registry.get(name) for name in MODEL_NAMES]
         tracks, cache = await self._merge(request, tenant, updates)
@@ -316,12 +342,14 @@ class PredictionCore:
 
         def finish(prediction: Prediction | None) -> PredictResult:
             started = time.perf_counter()
-            served = None if prediction is None else _served_modes(prediction, request.num_modes)
+            served = None if prediction is None else _served_modes(prediction, request)
             result = self._respond(request, tenant, entry, built[0], served, cache)
             stages.add("respond", time.perf_counter() - started)
             return result
 
-        return Job(entry.name, entry.predictor, prepare, finish)
+        return Job(
+            entry.name, entry.predictor, prepare, finish, uncertainty=request.wants_covariances
+        )
 
     def _respond(
         self,
@@ -329,7 +357,7 @@ class PredictionCore:
         tenant: str,
         entry: ModelEntry,
         built: _Scene,
-        served: tuple[np.ndarray, np.ndarray] | None,
+        served: _Served | None,
         cache: CacheStatus,
     ) -> PredictResult:
         if request.session_id is not None and built.now is not None:
@@ -342,7 +370,8 @@ class PredictionCore:
                     entry.name,
                     built.now,
                     [built.ids[r] for r in built.targets],
-                    *served,
+                    served.trajectories,
+                    served.probabilities,
                 )
         return PredictResult(
             model=entry.name,
@@ -350,9 +379,10 @@ class PredictionCore:
             session_id=request.session_id,
             timestamp=built.now,
             time_step=TIME_STEP,
-            predictions=_agent_predictions(built, served),
+            predictions=_agent_predictions(built, served, request),
             skipped=built.skipped,
             cache=cache,
+            answer_shape=request.answer_shape,
         )
 
     def _compare(
@@ -364,13 +394,15 @@ class PredictionCore:
         cache: CacheStatus,
     ) -> CompareResult:
         built = self._build_scene(request, tenant, tracks, cache)
-        served = {e.name: self._infer(e, built, request.num_modes) for e in entries}
+        served = {e.name: self._infer(e, built, request) for e in entries}
         distances = []
         first, second = (served[e.name] for e in entries[:2])
         if first is not None and second is not None:
             # the second model's most likely trajectory as the "truth" of the first's
             ade, fde = displacement_errors(
-                first[0][:, :1], second[0][:, 0], np.ones((len(built.targets), NUM_FUTURE), bool)
+                first.trajectories[:, :1],
+                second.trajectories[:, 0],
+                np.ones((len(built.targets), NUM_FUTURE), bool),
             )
             distances = [
                 AgentDistance(
@@ -388,7 +420,7 @@ class PredictionCore:
                 e.name: ModelResult(
                     model=e.name,
                     model_version=e.version or "",
-                    predictions=_agent_predictions(built, served[e.name]),
+                    predictions=_agent_predictions(built, served[e.name], request),
                 )
                 for e in entries
             },
@@ -397,17 +429,17 @@ class PredictionCore:
             cache=cache,
         )
 
-    def _infer(
-        self, entry: ModelEntry, built: _Scene, num_modes: int
-    ) -> tuple[np.ndarray, np.ndarray] | None:
-        """(trajectories (N, k, 60, 2), probabilities (N, k)) of the served modes."""
+    def _infer(self, entry: ModelEntry, built: _Scene, request: ParsedRequest) -> _Served | None:
+        """The served modes of one model."""
         if not built.targets:
             return None
         assert entry.predictor is not None  # registry.get() hands out ready entries only
         started = time.perf_counter()
-        [prediction] = entry.predictor.predict([built.scene], [np.asarray(built.targets)])
+        [prediction] = entry.predictor.predict(
+            [built.scene], [np.asarray(built.targets)], uncertainty=request.wants_covariances
+        )
         self.metrics.inference.labels(entry.name).observe(time.perf_counter() - started)
-        return _served_modes(prediction, num_modes)
+        return _served_modes(prediction, request)
 
     def _build_scene(
         self,
@@ -426,6 +458,7 @@ class PredictionCore:
         agents = Agents.empty(len(ids))
         agents.ids = list(ids)
         completed: dict[str, np.ndarray] = {}
+        position_now, heading_now = np.zeros((len(ids), 2)), np.zeros(len(ids))
         if now is not None:
             limit = now + TIME_TOL_S
             held = [tracks[a].points for a in ids]
@@ -441,6 +474,7 @@ class PredictionCore:
             agents.velocity[:, :NUM_HISTORY] = grid.velocity
             agents.valid[:, :NUM_HISTORY] = grid.valid
             agents.object_type[:] = [tracks[a].object_type for a in ids]
+            position_now, heading_now = grid.position[:, -1], grid.heading[:, -1]
         present = agents.valid[:, NUM_HISTORY - 1]
         targets, skipped = [], []
         for row, agent in enumerate(request.agents):
@@ -469,6 +503,8 @@ class PredictionCore:
                 zip(ids, agents.valid[:, :NUM_HISTORY].sum(axis=1).tolist(), strict=True)
             ),
             skipped=skipped,
+            position_now=position_now,
+            heading_now=heading_now,
         )
 
     def _lanes(self, request: ParsedRequest, tenant: str, positions: np.ndarray) -> LaneGraph:
@@ -516,19 +552,37 @@ def _now_hint(request: ParsedRequest) -> float | None:
     return max(newest) if newest else None
 
 
-def _served_modes(prediction: Prediction, num_modes: int) -> tuple[np.ndarray, np.ndarray]:
+def _served_modes(prediction: Prediction, request: ParsedRequest) -> _Served:
     # the served modes' probabilities are renormalised to sum to 1 per agent
+    num_modes = request.num_modes
     traj, prob = top_k_modes(prediction.trajectories, prediction.probabilities, num_modes)
-    return traj.astype(np.float64), prob
+    covariances = None
+    if request.wants_covariances:
+        assert prediction.covariances is not None  # the job asked the model for them
+        order = top_k_order(prediction.probabilities, num_modes)
+        covariances = np.round(
+            take_modes(prediction.covariances, order).astype(np.float64), COVARIANCE_DECIMALS
+        )
+    return _Served(traj.astype(np.float64), prob, covariances)
 
 
-def _agent_predictions(built: _Scene, served: tuple[np.ndarray, np.ndarray] | None) -> AgentModes:
+def _agent_predictions(built: _Scene, served: _Served | None, request: ParsedRequest) -> AgentModes:
     if served is None:
         return AgentModes.none()
     ids = [built.ids[row] for row in built.targets]
     sent = built.scene.agents.object_type[built.targets]
     steps = [built.history_steps[a] for a in ids]
-    return AgentModes.of(ids, steps, _assumed_types(sent), *served)
+    modes = AgentModes.of(
+        ids, steps, _assumed_types(sent), served.trajectories, served.probabilities
+    )
+    if request.wants_headings:
+        rows = built.targets
+        now = AgentsNow.of(built.position_now[rows], built.heading_now[rows], sent.tolist())
+        modes.headings = path_headings(modes.trajectories, now)  # the answer's rounded points
+        if request.answer_shape == "autoware":
+            modes.now = now
+    modes.covariances = served.covariances
+    return modes
 
 
 def _assumed_types(object_type: np.ndarray) -> list[str | None]:

@@ -35,16 +35,22 @@ from service.ops.settings import ROUTES
 from service.request.resample import NUM_COLUMNS
 from service.schemas import (
     AGENT_TYPES,
+    ANSWER_SHAPES,
+    DEFAULT_ANSWER_SHAPE,
     MAX_COORD_M,
     MAX_HEADING,
     MAX_SPEED_MPS,
     MAX_TIME_S,
+    POINT_OUTPUTS,
     TRACK_COLUMNS,
     AgentIn,
+    AnswerShape,
     MapIn,
     Point,
+    PointOutput,
     PredictRequest,
     TrackIn,
+    answer_options_problem,
 )
 
 REQUEST_KEYS = frozenset(PredictRequest.model_fields)
@@ -62,6 +68,7 @@ COLUMN_BOUNDS = np.array([MAX_TIME_S, MAX_COORD_M, MAX_COORD_M, MAX_HEADING] + [
 # an agent's points from a transport: tuples (None where not given), or an (n, 6) array
 Rows = list[tuple] | np.ndarray
 DEFAULT_NUM_MODES = PredictRequest.model_fields["num_modes"].default
+KNOWN_POINT_OUTPUTS = frozenset(POINT_OUTPUTS)
 
 
 @dataclass
@@ -83,6 +90,17 @@ class ParsedRequest:
     map_id: str | None = None
     num_modes: int = DEFAULT_NUM_MODES
     packed_trajectories: bool = False  # answer each mode's trajectory as x and y columns
+    point_outputs: frozenset[PointOutput] = frozenset()  # extra values of every point
+    answer_shape: AnswerShape = DEFAULT_ANSWER_SHAPE
+
+    @property
+    def wants_headings(self) -> bool:
+        """Headings are answered, or orient the autoware shape's poses."""
+        return "heading" in self.point_outputs or self.answer_shape == "autoware"
+
+    @property
+    def wants_covariances(self) -> bool:
+        return "covariance" in self.point_outputs
 
 
 def parse_json(body: bytes) -> ParsedRequest:
@@ -131,6 +149,8 @@ def from_schema(request: PredictRequest) -> ParsedRequest:
         map_id=request.map_id,
         num_modes=request.num_modes,
         packed_trajectories=request.packed_trajectories,
+        point_outputs=frozenset(request.point_outputs),
+        answer_shape=request.answer_shape,
     )
 
 
@@ -168,6 +188,14 @@ def _plain(body: Any, rows: list[Rows] | None) -> ParsedRequest:
         raise _NotPlain
     packed_trajectories = body.get("packed_trajectories", False)
     if type(packed_trajectories) is not bool:
+        raise _NotPlain
+    point_outputs = body.get("point_outputs", [])
+    if type(point_outputs) is not list or not set(point_outputs) <= KNOWN_POINT_OUTPUTS:
+        raise _NotPlain
+    answer_shape = body.get("answer_shape", DEFAULT_ANSWER_SHAPE)
+    if answer_shape not in ANSWER_SHAPES:
+        raise _NotPlain
+    if answer_options_problem(answer_shape, packed_trajectories) is not None:
         raise _NotPlain
     raw_map = body.get("map")
     map_in = None
@@ -207,6 +235,8 @@ def _plain(body: Any, rows: list[Rows] | None) -> ParsedRequest:
         map_id=map_id,
         num_modes=num_modes,
         packed_trajectories=packed_trajectories,
+        point_outputs=frozenset(point_outputs),
+        answer_shape=answer_shape,
     )
 
 

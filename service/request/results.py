@@ -8,7 +8,10 @@ network's forward pass (docs/performance.md). The core keeps the model's arrays
 (:class:`AgentModes`); HTTP renders them with orjson (:meth:`PredictResult.json`: each
 trajectory as [x, y] pairs, or as x and y columns for a request with
 ``packed_trajectories``) and gRPC packs them straight into its repeated fields
-(``service/rpc/convert.py``).
+(``service/rpc/convert.py``). A request's ``point_outputs`` add each mode's headings and
+covariances (absent otherwise, so that the default answer stays as it was), and its
+``answer_shape: "autoware"`` answers ``objects`` instead of ``predictions``
+(:mod:`service.request.planner` makes their arrays).
 """
 
 from __future__ import annotations
@@ -19,10 +22,20 @@ from typing import Any
 import numpy as np
 import orjson
 
-from service.schemas import AgentDistance, CacheStatus, Skipped
+from service.request.planner import (
+    CLASSIFICATION_PROBABILITY,
+    TIME_STEP_NS,
+    AgentsNow,
+    autoware_paths,
+    label_of,
+    object_uuid,
+)
+from service.schemas import DEFAULT_ANSWER_SHAPE, AgentDistance, AnswerShape, CacheStatus, Skipped
 
 TRAJECTORY_DECIMALS = 4  # 0.1 mm: far below any model's error, a third of the JSON size
+COVARIANCE_DECIMALS = 2 * TRAJECTORY_DECIMALS  # m², so (0.1 mm)²
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+COVARIANCE_COLUMNS = ("xx", "xy", "yy")
 
 
 @dataclass
@@ -34,6 +47,11 @@ class AgentModes:
     assumed_types: list[str | None]  # the type predicted as, where not the one sent
     trajectories: np.ndarray  # (N, K, 60, 2) float64, world frame, rounded
     probabilities: np.ndarray  # (N, K), summing to 1 per agent
+    # asked for (point_outputs), else None: (N, K, 60) radians, world frame (also what
+    # orients the autoware shape's poses); (N, K, 60, 3) xx, xy, yy m², world frame
+    headings: np.ndarray | None = None
+    covariances: np.ndarray | None = None
+    now: AgentsNow | None = None  # the agents now: the autoware shape's start, else None
 
     @classmethod
     def of(
@@ -63,6 +81,8 @@ class AgentModes:
                 [{"x": x, "y": y} for x, y in zip(xk, yk, strict=True)]
                 for xk, yk in zip(xs, ys, strict=True)
             ]
+        if self.headings is not None or self.covariances is not None:
+            return self._json_with_point_outputs(probabilities, trajectories, packed)
         return [
             {
                 "agent_id": agent_id,
@@ -78,6 +98,89 @@ class AgentModes:
             )
         ]
 
+    def _json_with_point_outputs(
+        self, probabilities: list[list[float]], trajectories: Any, packed: bool
+    ) -> list[dict[str, Any]]:
+        """:meth:`json_value` with each mode's ``heading`` and ``covariance`` where asked."""
+        n, k = self.probabilities.shape
+        extras: list[list[dict[str, Any]]] = [[{} for _ in range(k)] for _ in range(n)]
+        if self.headings is not None:
+            for i in range(n):
+                for m in range(k):
+                    extras[i][m]["heading"] = self.headings[i, m]
+        if self.covariances is not None:
+            if packed:  # columns, each C-contiguous, as the trajectories' are
+                columns = [np.ascontiguousarray(self.covariances[..., c]) for c in range(3)]
+                for i in range(n):
+                    for m in range(k):
+                        extras[i][m]["covariance"] = dict(
+                            zip(COVARIANCE_COLUMNS, (c[i, m] for c in columns), strict=True)
+                        )
+            else:
+                for i in range(n):
+                    for m in range(k):
+                        extras[i][m]["covariance"] = self.covariances[i, m]
+        return [
+            {
+                "agent_id": agent_id,
+                "history_steps": steps,
+                "assumed_type": assumed,
+                "modes": [
+                    {"probability": p, "trajectory": trajectories[i][m], **extras[i][m]}
+                    for m, p in enumerate(probabilities[i])
+                ],
+            }
+            for i, (agent_id, steps, assumed) in enumerate(
+                zip(self.agent_ids, self.history_steps, self.assumed_types, strict=True)
+            )
+        ]
+
+    def objects_json(self) -> list[dict[str, Any]]:
+        """The ``objects`` list of the autoware shape (docs/answers.md)."""
+        if not self.agent_ids:
+            return []
+        assert self.headings is not None and self.now is not None  # the core made them
+        paths = autoware_paths(self.trajectories, self.headings, self.now, self.covariances)
+        probabilities = self.probabilities.tolist()
+        time_step = {"sec": 0, "nanosec": TIME_STEP_NS}
+        out = []
+        for i, agent_id in enumerate(self.agent_ids):
+            path_list: list[dict[str, Any]] = []
+            for m, confidence in enumerate(probabilities[i]):
+                path: dict[str, Any] = {
+                    "path": [_pose(*pose) for pose in paths.poses[i, m].tolist()],
+                    "time_step": time_step,
+                    "confidence": confidence,
+                }
+                if paths.covariances is not None:
+                    path["covariance"] = paths.covariances[i, m]
+                path_list.append(path)
+            out.append(
+                {
+                    "agent_id": agent_id,
+                    "object_id": {"uuid": list(object_uuid(agent_id))},
+                    "classification": [
+                        {
+                            "label": label_of(self.now.object_types[i]),
+                            "probability": CLASSIFICATION_PROBABILITY,
+                        }
+                    ],
+                    "kinematics": {
+                        "initial_pose_with_covariance": {"pose": _pose(*paths.initial[i].tolist())},
+                        "predicted_paths": path_list,
+                    },
+                }
+            )
+        return out
+
+
+def _pose(x: float, y: float, qz: float, qw: float) -> dict[str, Any]:
+    """A geometry_msgs/Pose of the plane: z = 0, a yaw quaternion."""
+    return {
+        "position": {"x": x, "y": y, "z": 0.0},
+        "orientation": {"x": 0.0, "y": 0.0, "z": qz, "w": qw},
+    }
+
 
 @dataclass
 class PredictResult:
@@ -91,22 +194,24 @@ class PredictResult:
     predictions: AgentModes
     skipped: list[Skipped]
     cache: CacheStatus
+    answer_shape: AnswerShape = DEFAULT_ANSWER_SHAPE
 
     def json(self, packed: bool = False) -> bytes:
         """The JSON answer; ``packed``: trajectories as x and y columns."""
-        return orjson.dumps(
-            {
-                "model": self.model,
-                "model_version": self.model_version,
-                "session_id": self.session_id,
-                "timestamp": self.timestamp,
-                "time_step": self.time_step,
-                "predictions": self.predictions.json_value(packed),
-                "skipped": [s.model_dump() for s in self.skipped],
-                "cache": self.cache,
-            },
-            option=JSON_OPTIONS,
-        )
+        answer: dict[str, Any] = {
+            "model": self.model,
+            "model_version": self.model_version,
+            "session_id": self.session_id,
+            "timestamp": self.timestamp,
+            "time_step": self.time_step,
+        }
+        if self.answer_shape == "autoware":
+            answer["objects"] = self.predictions.objects_json()
+        else:
+            answer["predictions"] = self.predictions.json_value(packed)
+        answer["skipped"] = [s.model_dump() for s in self.skipped]
+        answer["cache"] = self.cache
+        return orjson.dumps(answer, option=JSON_OPTIONS)
 
 
 @dataclass

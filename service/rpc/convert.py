@@ -5,7 +5,10 @@ Messages become the plain values of the HTTP bodies and are read by the same par
 transports accept, reject and answer alike. A packed ``Track`` goes to that parser as its
 columns, and ``repeated Point`` histories as tuples. Answers are packed from the core's
 arrays (:mod:`service.request.results`) without per-point objects; they are the same with
-``packed_trajectories`` (``Mode.trajectory`` is packed already: see the .proto).
+``packed_trajectories`` (``Mode.trajectory`` is packed already: see the .proto). The
+``point_outputs`` of a mode (``Mode.heading``, ``Mode.covariance``) and the paths of the
+autoware shape (``PredictResponse.objects``) are written the same way: each record laid out
+once as bytes, its numbers copied in from the arrays of :mod:`service.request.planner`.
 """
 
 from __future__ import annotations
@@ -28,13 +31,23 @@ from service.errors import (
 )
 from service.ops.settings import ROUTES
 from service.request.parse import REQUIRED_COLUMNS, ParsedRequest, parse_body, parse_plain
+from service.request.planner import (
+    CLASSIFICATION_PROBABILITY,
+    TIME_STEP_NS,
+    autoware_paths,
+    label_of,
+    object_uuid,
+)
 from service.request.results import AgentModes, CompareResult, PredictResult
 from service.rpc.status import status_code
 from service.schemas import TRACK_COLUMNS, ABReport, MapIn, MapInfo, ModelsResponse, Skipped
 
 PREDICTIONS_FIELD = pb.PredictResponse.DESCRIPTOR.fields_by_name["predictions"].number
 MODEL_PREDICTIONS_FIELD = pb.ModelPredictions.DESCRIPTOR.fields_by_name["predictions"].number
-REQUEST_FIELDS = ("model", "session_id", "timestamp", "num_modes", "packed_trajectories")
+OBJECTS_FIELD = pb.PredictResponse.DESCRIPTOR.fields_by_name["objects"].number
+REQUEST_FIELDS = (
+    "model", "session_id", "timestamp", "num_modes", "packed_trajectories", "answer_shape",
+)  # fmt: skip
 
 # -- messages → schemas ------------------------------------------------------------------
 
@@ -49,6 +62,8 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
     for name in REQUEST_FIELDS:
         if message.HasField(name):
             body[name] = getattr(message, name)
+    if message.point_outputs:  # repeated: no presence, and empty means none, as in JSON
+        body["point_outputs"] = list(message.point_outputs)
     source = message.WhichOneof("map_source")
     if source == "map":
         body["map"] = _map(message.map, f"{prefix}map.", errors)
@@ -240,31 +255,61 @@ def _present(**fields: Any) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if v is not None}
 
 
+# a part of a record: the same bytes in every record, or (*lead, size) uint8, each its own
+Part = bytes | np.ndarray
+
+
+def _records(lead: tuple[int, ...], parts: Sequence[Part]) -> np.ndarray:
+    """(*lead, size) uint8: one record per index of ``lead``, its ``parts`` end to end."""
+    sizes = [len(p) if isinstance(p, bytes) else p.shape[-1] for p in parts]
+    out = np.empty((*lead, sum(sizes)), np.uint8)
+    at = 0
+    for part, size in zip(parts, sizes, strict=True):
+        out[..., at : at + size] = (
+            np.frombuffer(part, np.uint8) if isinstance(part, bytes) else part
+        )
+        at += size
+    return out
+
+
+def _doubles(values: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
+    """(*lead, ...) numbers as (*lead, 8 m) bytes: little-endian doubles, the wire's."""
+    return np.ascontiguousarray(values, "<f8").reshape(*lead, -1).view(np.uint8)
+
+
+def _packed(field: int, values: np.ndarray, lead: tuple[int, ...]) -> list[Part]:
+    """A packed ``repeated double`` field of the same length in every record."""
+    data = _doubles(values, lead)
+    return [_key(field, 2) + _varint(data.shape[-1]), data]
+
+
+def _framed(field: int, records: np.ndarray) -> np.ndarray:
+    """Records (..., size) as the length-delimited field ``field`` of their parent."""
+    return _records(records.shape[:-1], [_key(field, 2) + _varint(records.shape[-1]), records])
+
+
+def _key(field: int, wire_type: int) -> bytes:
+    return _varint(field << 3 | wire_type)
+
+
 def _predictions(modes: AgentModes, field_number: int) -> bytes:
     """The repeated ``AgentPrediction`` field ``field_number`` of the answer, encoded: every
     ``Mode`` of every agent laid out in one array (probability, then the packed trajectory
-    x0, y0, x1, y1, ... as little-endian doubles, the protobuf wire format), each agent's
-    other fields encoded by protobuf. Parsed into the answer by ``MergeFromString`` (in C):
-    the same message as built mode by mode, without one Python object per mode."""
+    x0, y0, x1, y1, ... as little-endian doubles, the protobuf wire format, then the headings
+    and covariances where asked), each agent's other fields encoded by protobuf. Parsed into
+    the answer by ``MergeFromString`` (in C): the same message as built mode by mode, without
+    one Python object per mode."""
     n, k = modes.probabilities.shape
     if n == 0:
         return b""
-    trajectories = np.ascontiguousarray(modes.trajectories, "<f8").reshape(n, k, -1)
-    points = trajectories.shape[2] * 8
-    # Mode: 1 probability (fixed64), 2 trajectory (packed, length-delimited)
-    head = bytes([_TAG_PROBABILITY])
-    middle = bytes([_TAG_TRAJECTORY]) + _varint(points)
-    body = len(head) + 8 + len(middle) + points
-    prefix = bytes([_TAG_MODES]) + _varint(body)  # AgentPrediction.modes = 3
-    layout = [len(prefix) + len(head), 8, len(middle), points]
-    block = np.empty((n, k, sum(layout)), np.uint8)
-    ends = np.cumsum(layout)
-    block[:, :, : ends[0]] = np.frombuffer(prefix + head, np.uint8)
-    block[:, :, ends[0] : ends[1]] = (
-        np.ascontiguousarray(modes.probabilities, "<f8").reshape(n, k, 1).view(np.uint8)
-    )
-    block[:, :, ends[1] : ends[2]] = np.frombuffer(middle, np.uint8)
-    block[:, :, ends[2] :] = trajectories.view(np.uint8)
+    lead = (n, k)
+    mode: list[Part] = [_key(_MODE_PROBABILITY, 1), _doubles(modes.probabilities, lead)]
+    mode += _packed(_MODE_TRAJECTORY, modes.trajectories, lead)
+    if modes.headings is not None:
+        mode += _packed(_MODE_HEADING, modes.headings, lead)
+    if modes.covariances is not None:
+        mode += _packed(_MODE_COVARIANCE, modes.covariances, lead)
+    block = _framed(_AGENT_MODES, _records(lead, mode))
     tag = bytes([field_number << 3 | 2])
     out = []
     for i, (agent_id, steps, assumed) in enumerate(
@@ -278,9 +323,86 @@ def _predictions(modes: AgentModes, field_number: int) -> bytes:
     return b"".join(out)
 
 
-_TAG_PROBABILITY = 1 << 3 | 1  # Mode.probability = 1, fixed64
-_TAG_TRAJECTORY = 2 << 3 | 2  # Mode.trajectory = 2, packed
-_TAG_MODES = 3 << 3 | 2  # AgentPrediction.modes = 3, length-delimited
+def _number(message: Any, name: str) -> int:
+    """The field number of ``message``'s field ``name``, read from the .proto's descriptor."""
+    return message.DESCRIPTOR.fields_by_name[name].number
+
+
+_MODE_PROBABILITY, _MODE_TRAJECTORY, _MODE_HEADING, _MODE_COVARIANCE = (
+    _number(pb.Mode, name) for name in ("probability", "trajectory", "heading", "covariance")
+)
+_AGENT_MODES = _number(pb.AgentPrediction, "modes")
+_PATH_CONFIDENCE = _number(pb.PredictedPath, "confidence")
+_PATH_COVARIANCE = _number(pb.PredictedPath, "covariance")
+_KINEMATICS_PATHS = _number(pb.PredictedObjectKinematics, "predicted_paths")
+_OBJECT_KINEMATICS = _number(pb.PredictedObject, "kinematics")
+
+
+def _pose_element() -> tuple[np.ndarray, np.ndarray]:
+    """One element of ``PredictedPath.path`` on the wire with every number of its pose
+    written (x, y, z, then the quaternion x, y, z, w: seven doubles, zeros included): its
+    bytes, and where each number's 8 bytes lie in it."""
+    numbers = np.arange(1.0, 8.0)  # distinct, so that each is found where it lies
+    x, y, z, qx, qy, qz, qw = numbers.tolist()
+    pose = pb.RosPose(
+        position=pb.RosPoint(x=x, y=y, z=z),
+        orientation=pb.RosQuaternion(x=qx, y=qy, z=qz, w=qw),
+    )
+    data = pb.PredictedPath(path=[pose]).SerializeToString()
+    offsets = np.array([data.index(v.tobytes()) for v in numbers.astype("<f8")])
+    return np.frombuffer(data, np.uint8), offsets[:, None] + np.arange(8)
+
+
+_POSE_ELEMENT, _POSE_NUMBERS = _pose_element()
+_TIME_STEP = pb.PredictedPath(time_step=pb.RosDuration(nanosec=TIME_STEP_NS)).SerializeToString()
+
+
+def _objects(modes: AgentModes) -> bytes:
+    """``PredictResponse.objects`` (the autoware shape), encoded: every ``PredictedPath``
+    of every agent laid out in one array (its poses with all seven numbers each, the time
+    step, the confidence, the covariances where asked), each object's other fields encoded
+    by protobuf; the message built object by object, without one Python object per pose."""
+    n, k = modes.probabilities.shape
+    if n == 0:
+        return b""
+    assert modes.headings is not None and modes.now is not None  # the core made them
+    paths = autoware_paths(modes.trajectories, modes.headings, modes.now, modes.covariances)
+    lead = (n, k)
+    numbers = np.zeros((*paths.poses.shape[:3], 7))  # x, y, z, quaternion x, y, z, w
+    numbers[..., [0, 1, 5, 6]] = paths.poses
+    poses = np.empty((*numbers.shape[:3], len(_POSE_ELEMENT)), np.uint8)
+    poses[...] = _POSE_ELEMENT
+    poses[..., _POSE_NUMBERS] = _doubles(numbers, numbers.shape[:3]).reshape(*numbers.shape, 8)
+    path: list[Part] = [poses.reshape(n, k, -1), _TIME_STEP]
+    path += [_key(_PATH_CONFIDENCE, 1), _doubles(modes.probabilities, lead)]
+    if paths.covariances is not None:
+        path += _packed(_PATH_COVARIANCE, paths.covariances, lead)
+    block = _framed(_KINEMATICS_PATHS, _records(lead, path))
+    tag = _key(OBJECTS_FIELD, 2)
+    out = []
+    for i, agent_id in enumerate(modes.agent_ids):
+        x, y, qz, qw = paths.initial[i].tolist()
+        initial = pb.PredictedObjectKinematics(
+            initial_pose_with_covariance=pb.RosPoseWithCovariance(
+                pose=pb.RosPose(
+                    position=pb.RosPoint(x=x, y=y), orientation=pb.RosQuaternion(z=qz, w=qw)
+                )
+            )
+        ).SerializeToString()
+        kinematics = initial + block[i].tobytes()
+        head = pb.PredictedObject(
+            agent_id=agent_id,
+            object_id=pb.RosUUID(uuid=object_uuid(agent_id)),
+            classification=[
+                pb.ObjectClassification(
+                    label=label_of(modes.now.object_types[i]),
+                    probability=CLASSIFICATION_PROBABILITY,
+                )
+            ],
+        ).SerializeToString()
+        encoded = head + _key(_OBJECT_KINEMATICS, 2) + _varint(len(kinematics)) + kinematics
+        out += [tag, _varint(len(encoded)), encoded]
+    return b"".join(out)
 
 
 def _varint(value: int) -> bytes:
@@ -305,7 +427,10 @@ def predict_response(r: PredictResult) -> pb.PredictResponse:
         cache=r.cache,
         **_present(session_id=r.session_id, timestamp=r.timestamp),
     )
-    response.MergeFromString(_predictions(r.predictions, PREDICTIONS_FIELD))
+    if r.answer_shape == "autoware":
+        response.MergeFromString(_objects(r.predictions))
+    else:
+        response.MergeFromString(_predictions(r.predictions, PREDICTIONS_FIELD))
     return response
 
 

@@ -8,7 +8,10 @@ import re
 from pop.v1 import prediction_pb2 as pb
 
 COLUMNS = ("t", "x", "y", "heading", "vx", "vy")
-REQUEST_FIELDS = ("model", "session_id", "timestamp", "map_id", "num_modes", "packed_trajectories")
+REQUEST_FIELDS = (
+    "model", "session_id", "timestamp", "map_id", "num_modes", "packed_trajectories",
+    "point_outputs", "answer_shape",
+)  # fmt: skip
 
 
 def flat(points: list) -> list[float]:

@@ -80,7 +80,7 @@ class Map(_message.Message):
     def __init__(self, lanes: _Optional[_Iterable[_Union[Lane, _Mapping]]] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("model", "session_id", "timestamp", "agents", "map", "map_id", "num_modes", "packed_trajectories")
+    __slots__ = ("model", "session_id", "timestamp", "agents", "map", "map_id", "num_modes", "packed_trajectories", "point_outputs", "answer_shape")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
@@ -89,6 +89,8 @@ class PredictRequest(_message.Message):
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     NUM_MODES_FIELD_NUMBER: _ClassVar[int]
     PACKED_TRAJECTORIES_FIELD_NUMBER: _ClassVar[int]
+    POINT_OUTPUTS_FIELD_NUMBER: _ClassVar[int]
+    ANSWER_SHAPE_FIELD_NUMBER: _ClassVar[int]
     model: str
     session_id: str
     timestamp: float
@@ -97,15 +99,21 @@ class PredictRequest(_message.Message):
     map_id: str
     num_modes: int
     packed_trajectories: bool
-    def __init__(self, model: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., map: _Optional[_Union[Map, _Mapping]] = ..., map_id: _Optional[str] = ..., num_modes: _Optional[int] = ..., packed_trajectories: _Optional[bool] = ...) -> None: ...
+    point_outputs: _containers.RepeatedScalarFieldContainer[str]
+    answer_shape: str
+    def __init__(self, model: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., map: _Optional[_Union[Map, _Mapping]] = ..., map_id: _Optional[str] = ..., num_modes: _Optional[int] = ..., packed_trajectories: _Optional[bool] = ..., point_outputs: _Optional[_Iterable[str]] = ..., answer_shape: _Optional[str] = ...) -> None: ...
 
 class Mode(_message.Message):
-    __slots__ = ("probability", "trajectory")
+    __slots__ = ("probability", "trajectory", "heading", "covariance")
     PROBABILITY_FIELD_NUMBER: _ClassVar[int]
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
+    HEADING_FIELD_NUMBER: _ClassVar[int]
+    COVARIANCE_FIELD_NUMBER: _ClassVar[int]
     probability: float
     trajectory: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, probability: _Optional[float] = ..., trajectory: _Optional[_Iterable[float]] = ...) -> None: ...
+    heading: _containers.RepeatedScalarFieldContainer[float]
+    covariance: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, probability: _Optional[float] = ..., trajectory: _Optional[_Iterable[float]] = ..., heading: _Optional[_Iterable[float]] = ..., covariance: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class AgentPrediction(_message.Message):
     __slots__ = ("agent_id", "history_steps", "modes", "assumed_type")
@@ -128,7 +136,7 @@ class Skipped(_message.Message):
     def __init__(self, agent_id: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class PredictResponse(_message.Message):
-    __slots__ = ("model", "model_version", "session_id", "timestamp", "time_step", "predictions", "skipped", "cache")
+    __slots__ = ("model", "model_version", "session_id", "timestamp", "time_step", "predictions", "skipped", "cache", "objects")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
@@ -137,6 +145,7 @@ class PredictResponse(_message.Message):
     PREDICTIONS_FIELD_NUMBER: _ClassVar[int]
     SKIPPED_FIELD_NUMBER: _ClassVar[int]
     CACHE_FIELD_NUMBER: _ClassVar[int]
+    OBJECTS_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_version: str
     session_id: str
@@ -145,7 +154,98 @@ class PredictResponse(_message.Message):
     predictions: _containers.RepeatedCompositeFieldContainer[AgentPrediction]
     skipped: _containers.RepeatedCompositeFieldContainer[Skipped]
     cache: str
-    def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., time_step: _Optional[float] = ..., predictions: _Optional[_Iterable[_Union[AgentPrediction, _Mapping]]] = ..., skipped: _Optional[_Iterable[_Union[Skipped, _Mapping]]] = ..., cache: _Optional[str] = ...) -> None: ...
+    objects: _containers.RepeatedCompositeFieldContainer[PredictedObject]
+    def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., time_step: _Optional[float] = ..., predictions: _Optional[_Iterable[_Union[AgentPrediction, _Mapping]]] = ..., skipped: _Optional[_Iterable[_Union[Skipped, _Mapping]]] = ..., cache: _Optional[str] = ..., objects: _Optional[_Iterable[_Union[PredictedObject, _Mapping]]] = ...) -> None: ...
+
+class RosPoint(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class RosQuaternion(_message.Message):
+    __slots__ = ("x", "y", "z", "w")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    W_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    w: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., w: _Optional[float] = ...) -> None: ...
+
+class RosPose(_message.Message):
+    __slots__ = ("position", "orientation")
+    POSITION_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_FIELD_NUMBER: _ClassVar[int]
+    position: RosPoint
+    orientation: RosQuaternion
+    def __init__(self, position: _Optional[_Union[RosPoint, _Mapping]] = ..., orientation: _Optional[_Union[RosQuaternion, _Mapping]] = ...) -> None: ...
+
+class RosPoseWithCovariance(_message.Message):
+    __slots__ = ("pose",)
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    pose: RosPose
+    def __init__(self, pose: _Optional[_Union[RosPose, _Mapping]] = ...) -> None: ...
+
+class RosDuration(_message.Message):
+    __slots__ = ("sec", "nanosec")
+    SEC_FIELD_NUMBER: _ClassVar[int]
+    NANOSEC_FIELD_NUMBER: _ClassVar[int]
+    sec: int
+    nanosec: int
+    def __init__(self, sec: _Optional[int] = ..., nanosec: _Optional[int] = ...) -> None: ...
+
+class RosUUID(_message.Message):
+    __slots__ = ("uuid",)
+    UUID_FIELD_NUMBER: _ClassVar[int]
+    uuid: bytes
+    def __init__(self, uuid: _Optional[bytes] = ...) -> None: ...
+
+class ObjectClassification(_message.Message):
+    __slots__ = ("label", "probability")
+    LABEL_FIELD_NUMBER: _ClassVar[int]
+    PROBABILITY_FIELD_NUMBER: _ClassVar[int]
+    label: int
+    probability: float
+    def __init__(self, label: _Optional[int] = ..., probability: _Optional[float] = ...) -> None: ...
+
+class PredictedPath(_message.Message):
+    __slots__ = ("path", "time_step", "confidence", "covariance")
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    TIME_STEP_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    COVARIANCE_FIELD_NUMBER: _ClassVar[int]
+    path: _containers.RepeatedCompositeFieldContainer[RosPose]
+    time_step: RosDuration
+    confidence: float
+    covariance: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, path: _Optional[_Iterable[_Union[RosPose, _Mapping]]] = ..., time_step: _Optional[_Union[RosDuration, _Mapping]] = ..., confidence: _Optional[float] = ..., covariance: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class PredictedObjectKinematics(_message.Message):
+    __slots__ = ("initial_pose_with_covariance", "predicted_paths")
+    INITIAL_POSE_WITH_COVARIANCE_FIELD_NUMBER: _ClassVar[int]
+    PREDICTED_PATHS_FIELD_NUMBER: _ClassVar[int]
+    initial_pose_with_covariance: RosPoseWithCovariance
+    predicted_paths: _containers.RepeatedCompositeFieldContainer[PredictedPath]
+    def __init__(self, initial_pose_with_covariance: _Optional[_Union[RosPoseWithCovariance, _Mapping]] = ..., predicted_paths: _Optional[_Iterable[_Union[PredictedPath, _Mapping]]] = ...) -> None: ...
+
+class PredictedObject(_message.Message):
+    __slots__ = ("agent_id", "object_id", "classification", "kinematics")
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
+    CLASSIFICATION_FIELD_NUMBER: _ClassVar[int]
+    KINEMATICS_FIELD_NUMBER: _ClassVar[int]
+    agent_id: str
+    object_id: RosUUID
+    classification: _containers.RepeatedCompositeFieldContainer[ObjectClassification]
+    kinematics: PredictedObjectKinematics
+    def __init__(self, agent_id: _Optional[str] = ..., object_id: _Optional[_Union[RosUUID, _Mapping]] = ..., classification: _Optional[_Iterable[_Union[ObjectClassification, _Mapping]]] = ..., kinematics: _Optional[_Union[PredictedObjectKinematics, _Mapping]] = ...) -> None: ...
 
 class ModelPredictions(_message.Message):
     __slots__ = ("model", "model_version", "predictions")

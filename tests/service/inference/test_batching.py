@@ -170,7 +170,7 @@ def test_an_idle_worker_dispatches_at_once_and_a_busy_one_coalesces() -> None:
         def __init__(self) -> None:
             self.calls: list[int] = []
 
-        def predict(self, scenes, agents, timings=None):
+        def predict(self, scenes, agents, timings=None, uncertainty=False):
             self.calls.append(len(scenes))
             time.sleep(0.05)
             return [f"p{s}" for s in scenes]

@@ -44,6 +44,8 @@ def small_body() -> dict[str, Any]:
         "session_id": "s",
         "timestamp": 10.0,
         "num_modes": 3,
+        "point_outputs": ["heading", "covariance"],
+        "answer_shape": "modes",
         "agents": [
             {
                 "id": "a",
@@ -82,7 +84,8 @@ def _errors(e: ServiceError) -> list[tuple[str, str]]:
 def same(a: ParsedRequest | list, b: ParsedRequest | list) -> bool:
     if isinstance(a, list) or isinstance(b, list):
         return a == b
-    head = ("model", "session_id", "timestamp", "map", "map_id", "num_modes")
+    head = ("model", "session_id", "timestamp", "map", "map_id", "num_modes",
+            "packed_trajectories", "point_outputs", "answer_shape")  # fmt: skip
     if any(getattr(a, k) != getattr(b, k) for k in head) or len(a.agents) != len(b.agents):
         return False
     return all(
@@ -106,7 +109,8 @@ def test_plain_bodies_take_the_columnar_reader_and_read_as_the_schema_does() -> 
 ODD_VALUES: list[Any] = [
     "1.5", "x", True, False, None, float("nan"), float("inf"), -float("inf"), 1e13, -1e13,
     101.0, 7, 0, -1, 6.0, [], {}, [1.0], "", "a" * 65, "a" * 129, "VEHICLE", "vehicle",
-    "pedestrian", "ab", "hivt", 10**30,
+    "pedestrian", "ab", "hivt", 10**30, "heading", "covariance", "autoware", "modes",
+    ["heading"], ["heading", "speed"],
 ]  # fmt: skip
 
 
@@ -152,6 +156,42 @@ def test_every_mutation_is_parsed_or_refused_as_the_schema_does(seed: int) -> No
         assert same(got, expected), (body, got, expected)
         fast += parse_plain(body) is not None
     assert fast > 20  # the mutations that stay plain (e.g. 7 for 7.0) took the fast reader
+
+
+def test_the_answer_options_are_read_and_refused_as_the_schema_does() -> None:
+    """point_outputs and answer_shape: known values read alike, others refused at their
+    path, and the autoware shape refuses packed trajectories (at packed_trajectories)."""
+    base = small_body()
+    cases = {
+        "heading": ({"point_outputs": ["heading", "heading"]}, None),
+        "none": ({"point_outputs": []}, None),
+        "autoware": ({"answer_shape": "autoware", "packed_trajectories": False}, None),
+        "unknown output": ({"point_outputs": ["heading", "speed"]}, "point_outputs[1]"),
+        "not a list": ({"point_outputs": "heading"}, "point_outputs"),
+        "unknown shape": ({"answer_shape": "ros"}, "answer_shape"),
+        "packed autoware": (
+            {"answer_shape": "autoware", "packed_trajectories": True},
+            "packed_trajectories",
+        ),
+    }
+    for name, (change, field) in cases.items():
+        body = {**base, **change}
+        got, expected = ours(body), reference(body)
+        assert same(got, expected), (name, got, expected)
+        if field is None:
+            assert isinstance(got, ParsedRequest) and parse_plain(body) is not None, name
+        else:
+            assert isinstance(got, list) and got[0][0] == field, (name, got)
+    parsed = parse_body({**base, "answer_shape": "autoware", "point_outputs": ["covariance"]})
+    assert parsed.point_outputs == {"covariance"} and parsed.answer_shape == "autoware"
+    assert parsed.wants_headings and parsed.wants_covariances  # autoware poses need headings
+    plain = parse_body(
+        {k: v for k, v in base.items() if k not in ("point_outputs", "answer_shape")}
+    )
+    assert plain.point_outputs == frozenset() and plain.answer_shape == "modes"
+    assert not plain.wants_headings and not plain.wants_covariances
+    [(field, message)] = ours({**base, "answer_shape": "autoware", "packed_trajectories": True})
+    assert field == "packed_trajectories" and "no trajectories to pack" in message
 
 
 def test_what_only_pydantic_parses_is_worded_by_pydantic() -> None:
@@ -236,11 +276,15 @@ def test_the_json_answer_is_the_documented_schema() -> None:
     result, traj = _answer([None, "vehicle", None], [Skipped(agent_id="d", reason="no history")])
     raw = result.json()
     value = orjson.loads(raw)
-    assert set(value) == set(PredictResponse.model_fields)
+    # every field but those a request asks for (answer_shape, point_outputs)
+    assert set(value) == set(PredictResponse.model_fields) - {"objects"}
     answer = PredictResponse.model_validate_json(raw)
     assert set(value["predictions"][0]) == set(type(answer.predictions[0]).model_fields)
     mode = answer.predictions[0].modes[0]
-    assert set(value["predictions"][0]["modes"][0]) == set(type(mode).model_fields)
+    assert set(value["predictions"][0]["modes"][0]) == set(type(mode).model_fields) - {
+        "heading",
+        "covariance",
+    }
     got = np.array([[m.trajectory for m in p.modes] for p in answer.predictions])
     np.testing.assert_array_equal(got, np.round(traj, 4))
     assert [p.history_steps for p in answer.predictions] == [50, 3, 1]

@@ -4,13 +4,17 @@ packed mode by mode from one array (service/rpc/convert.py)."""
 
 from __future__ import annotations
 
+import math
 import random
+import uuid
 
 import numpy as np
 import pytest
 from pop.v1 import prediction_pb2 as pb
 
+from model.scene import ObjectType
 from service.errors import ServiceError
+from service.request.planner import AGENT_ID_NAMESPACE, TYPE_LABELS, AgentsNow, path_headings
 from service.request.results import AgentModes, CompareResult, ModelResult, PredictResult
 from service.rpc import convert
 
@@ -83,17 +87,31 @@ def test_a_track_with_unknown_fields_is_read_message_by_message() -> None:
     assert convert._track_arrays(track) == convert._track(track)
 
 
-def _modes(rng: np.random.Generator, n: int, k: int) -> AgentModes:
+def _modes(rng: np.random.Generator, n: int, k: int, extras: bool = False) -> AgentModes:
     traj = rng.normal(0, 100, (n, k, 60, 2))
     prob = rng.random((n, k))
     if n and k:
         traj[0, 0, 0, 0], prob[0, 0] = -0.0, 0.0
     assumed = [None if i % 2 else "vehicle" for i in range(n)]
-    return AgentModes.of([f"a{i}" for i in range(n)], list(range(n)), assumed, traj, prob)
+    ids = [f"a{i}" if i % 3 else str(uuid.UUID(int=i + 1)) for i in range(n)]
+    modes = AgentModes.of(ids, list(range(n)), assumed, traj, prob)
+    if extras:  # the point outputs, and the agents now (the autoware shape)
+        now = AgentsNow.of(rng.normal(0, 100, (n, 2)), rng.uniform(-7, 7, n), list(range(n)))
+        modes.headings = path_headings(modes.trajectories, now)
+        modes.covariances = rng.random((n, k, 60, 3))
+        modes.now = now
+    return modes
 
 
 def _mode_by_mode(modes: AgentModes) -> list[pb.AgentPrediction]:
     n, k = modes.probabilities.shape
+    extras = [{} for _ in range(n * k)]
+    if modes.headings is not None:
+        for i, m in np.ndindex(n, k):
+            extras[i * k + m]["heading"] = modes.headings[i, m].tolist()
+    if modes.covariances is not None:
+        for i, m in np.ndindex(n, k):
+            extras[i * k + m]["covariance"] = modes.covariances[i, m].ravel().tolist()
     return [
         pb.AgentPrediction(
             agent_id=modes.agent_ids[i],
@@ -102,6 +120,7 @@ def _mode_by_mode(modes: AgentModes) -> list[pb.AgentPrediction]:
                 pb.Mode(
                     probability=modes.probabilities[i, m],
                     trajectory=modes.trajectories[i, m].ravel().tolist(),
+                    **extras[i * k + m],
                 )
                 for m in range(k)
             ],
@@ -111,9 +130,12 @@ def _mode_by_mode(modes: AgentModes) -> list[pb.AgentPrediction]:
     ]
 
 
+@pytest.mark.parametrize("extras", [False, True], ids=["plain", "point_outputs"])
 @pytest.mark.parametrize("n, k", [(0, 0), (1, 1), (3, 6), (40, 3)])
-def test_answers_packed_from_one_array_are_the_mode_by_mode_messages(n: int, k: int) -> None:
-    modes = _modes(np.random.default_rng(n + k), n, k)
+def test_answers_packed_from_one_array_are_the_mode_by_mode_messages(
+    n: int, k: int, extras: bool
+) -> None:
+    modes = _modes(np.random.default_rng(n + k), n, k, extras)
     result = PredictResult("pop", "v1", "s", 1.0, 0.1, modes, [], "hit")
     expected = pb.PredictResponse(
         model="pop", model_version="v1", session_id="s", timestamp=1.0, time_step=0.1,
@@ -127,3 +149,84 @@ def test_answers_packed_from_one_array_are_the_mode_by_mode_messages(n: int, k: 
     compare = CompareResult(None, 1.0, 0.1, {"pop": ModelResult("pop", "v1", modes)}, [], [], "off")
     [(name, predictions)] = convert.compare_response(compare).results.items()
     assert name == "pop" and list(predictions.predictions) == _mode_by_mode(modes)
+
+
+def _pose(x: float, y: float, heading: float) -> pb.RosPose:
+    return pb.RosPose(
+        position=pb.RosPoint(x=x, y=y),
+        orientation=pb.RosQuaternion(z=math.sin(heading / 2), w=math.cos(heading / 2)),
+    )
+
+
+def _object_by_object(modes: AgentModes, covariances: bool) -> list[pb.PredictedObject]:
+    """The autoware shape built message by message from the arrays, as its definition reads
+    (docs/answers.md): the pose now, then one pose per point along the path."""
+    n, k = modes.probabilities.shape
+    assert modes.now is not None and modes.headings is not None
+    objects = []
+    for i in range(n):
+        x0, y0 = modes.now.position[i].tolist()
+        paths = []
+        for m in range(k):
+            path = pb.PredictedPath(
+                path=[_pose(x0, y0, float(modes.now.heading[i]))]
+                + [
+                    _pose(x, y, h)
+                    for (x, y), h in zip(
+                        modes.trajectories[i, m].tolist(),
+                        modes.headings[i, m].tolist(),
+                        strict=True,
+                    )
+                ],
+                time_step=pb.RosDuration(sec=0, nanosec=100_000_000),
+                confidence=modes.probabilities[i, m],
+            )
+            if covariances:
+                assert modes.covariances is not None
+                path.covariance.extend([0.0] * 3 + modes.covariances[i, m].ravel().tolist())
+            paths.append(path)
+        object_id = modes.agent_ids[i]
+        uuid_bytes = (
+            uuid.UUID(object_id).bytes
+            if i % 3 == 0
+            else uuid.uuid5(AGENT_ID_NAMESPACE, object_id).bytes
+        )
+        objects.append(
+            pb.PredictedObject(
+                agent_id=object_id,
+                object_id=pb.RosUUID(uuid=uuid_bytes),
+                classification=[
+                    pb.ObjectClassification(
+                        label=TYPE_LABELS[ObjectType(modes.now.object_types[i])], probability=1.0
+                    )
+                ],
+                kinematics=pb.PredictedObjectKinematics(
+                    initial_pose_with_covariance=pb.RosPoseWithCovariance(
+                        pose=_pose(x0, y0, float(modes.now.heading[i]))
+                    ),
+                    predicted_paths=paths,
+                ),
+            )
+        )
+    return objects
+
+
+@pytest.mark.parametrize("covariances", [False, True])
+@pytest.mark.parametrize("n, k", [(0, 0), (1, 1), (4, 6)])
+def test_autoware_objects_from_one_array_are_the_object_by_object_messages(
+    n: int, k: int, covariances: bool
+) -> None:
+    modes = _modes(np.random.default_rng(n + k), min(n, 10), k, extras=True)
+    if not covariances:
+        modes.covariances = None
+    result = PredictResult("pop", "v1", None, 1.0, 0.1, modes, [], "off", answer_shape="autoware")
+    expected = pb.PredictResponse(
+        model="pop", model_version="v1", timestamp=1.0, time_step=0.1, cache="off",
+        objects=_object_by_object(modes, covariances),
+    )  # fmt: skip
+    got = convert.predict_response(result)
+    assert not got.predictions
+    assert got == expected
+    assert got.SerializeToString(deterministic=True) == expected.SerializeToString(
+        deterministic=True
+    )
