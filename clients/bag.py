@@ -19,12 +19,14 @@ classification (:data:`LABEL_TYPES`); position = ``kinematics.pose_with_covarian
 object's frame, rotated by the yaw into the bag's frame (heading and velocity are left for the
 service to derive from the motion when ``orientation_availability`` says the yaw is unknown,
 the heading alone when only its sign is); time = the header stamp, in seconds after the
-first message's. Every mode of the answer is a ``PredictedPath`` as Autoware's are: the
-object's pose now, then the 60 predicted poses 0.1 s apart (z = the object's z, orientation =
-the direction of travel from the previous pose, the object's own for the first),
-``time_step`` 0.1 s, ``confidence`` = the mode's
-probability. Id, existence probability, classification and shape are copied from the input,
-and so are the initial pose, twist and acceleration.
+first message's. The calls ask for the service's ``autoware`` answer shape, whose objects are
+``PredictedObject``s already (docs/answers.md): every mode a ``PredictedPath`` as Autoware's
+are, the object's pose now, then the 60 predicted poses 0.1 s apart, each oriented along the
+path, ``time_step`` 0.1 s, ``confidence`` = the mode's probability. Those paths are copied
+as they come, but for z: the service is planar (z = 0), and each pose gets the object's z.
+What the service is not sent is copied from the input: id, existence probability,
+classification and shape, and the initial pose, twist and acceleration with their
+covariances (the service's classification, from the agent type sent, would lose e.g. truck).
 
 The message definitions (:data:`AUTOWARE_MSGS`) follow ``autoware_perception_msgs`` of
 autowarefoundation/autoware_msgs; a bag that embeds its own definitions (MCAP always, SQLite3
@@ -53,7 +55,7 @@ from rosbags.typesys.store import Typestore
 from clients.cli import UsageError, add_connection_arguments
 from clients.sdk.grpc import GrpcPredictionClient
 from clients.sdk.http import PredictionClient, RetryPolicy
-from clients.sdk.types import Agent, Lane, Point, PredictResult
+from clients.sdk.types import Agent, Lane, Point, PredictedObject, PredictResult
 
 PKG = "autoware_perception_msgs/msg"
 TRACKED_OBJECTS = f"{PKG}/TrackedObjects"
@@ -65,7 +67,7 @@ AUTOWARE_PREDICTED_TOPIC = "/perception/object_recognition/objects"
 
 HISTORY_S = 5.5  # the service's 5 s window plus one gap, so its first step can interpolate
 TIME_STEP_S = 0.1  # the service's trajectories: one point per 0.1 s after "now"
-MIN_STEP_M = 1e-3  # a path step shorter than this keeps the previous pose's yaw
+ANSWER_SHAPE = "autoware"  # the service's answers as PredictedObject (docs/answers.md)
 
 # autoware_perception_msgs (autowarefoundation/autoware_msgs): the tracker's output, the
 # predictor's, and what they hold; geometry_msgs, std_msgs, builtin_interfaces and
@@ -253,16 +255,6 @@ def agents_of(message: Any, t: float, histories: Histories) -> list[Agent]:
     return list(agents.values())
 
 
-def path_yaws(yaw0: float, xy: Any) -> list[float]:
-    """Each pose's yaw: the object's own for the first, then the direction from the previous
-    pose (kept where the step is shorter than :data:`MIN_STEP_M`)."""
-    yaws = [yaw0]
-    for i in range(1, len(xy)):
-        dx, dy = float(xy[i][0] - xy[i - 1][0]), float(xy[i][1] - xy[i - 1][1])
-        yaws.append(math.atan2(dy, dx) if math.hypot(dx, dy) >= MIN_STEP_M else yaws[-1])
-    return yaws
-
-
 # -- the answer as PredictedObjects ----------------------------------------------------------
 
 
@@ -290,36 +282,34 @@ class Rebuild:
                 kwargs[name] = v
         return cls(**kwargs)
 
-    def pose(self, x: float, y: float, z: float, yaw: float) -> Any:
+    def pose(self, position: Sequence[float], orientation: Sequence[float]) -> Any:
         t = self.types
+        x, y, z = (float(v) for v in position)
+        qx, qy, qz, qw = (float(v) for v in orientation)
         return t["geometry_msgs/msg/Pose"](
             position=t["geometry_msgs/msg/Point"](x=x, y=y, z=z),
-            orientation=t["geometry_msgs/msg/Quaternion"](
-                x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)
-            ),
+            orientation=t["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
         )
 
-    def predicted_object(self, obj: Any, prediction: Any) -> Any:
+    def predicted_object(self, obj: Any, predicted: PredictedObject | None) -> Any:
         t = self.types
         k = obj.kinematics
-        pose = k.pose_with_covariance.pose
-        yaw0, z = yaw_of(pose.orientation), float(pose.position.z)
+        z = float(k.pose_with_covariance.pose.position.z)
         paths = []
-        here = [float(pose.position.x), float(pose.position.y)]
-        for mode in prediction.modes if prediction is not None else ():
-            # as Autoware's paths: the first pose is the object's now, then one per time_step
-            xy = [here, *mode.trajectory]
-            yaws = path_yaws(yaw0, xy)
+        for path in predicted.predicted_paths if predicted is not None else ():
+            seconds = math.floor(path.time_step)
             paths.append(
                 t[f"{PKG}/PredictedPath"](
                     path=[
-                        self.pose(float(p[0]), float(p[1]), z, yaw)
-                        for p, yaw in zip(xy, yaws, strict=True)
+                        self.pose((x, y, z), orientation)  # the service is planar: z = 0
+                        for (x, y, _), orientation in zip(
+                            path.positions.tolist(), path.orientations.tolist(), strict=True
+                        )
                     ],
                     time_step=t["builtin_interfaces/msg/Duration"](
-                        sec=0, nanosec=int(round(TIME_STEP_S * 1e9))
+                        sec=seconds, nanosec=round((path.time_step - seconds) * 1e9)
                     ),
-                    confidence=float(mode.probability),
+                    confidence=float(path.confidence),
                 )
             )
         shape = obj.shape
@@ -352,7 +342,7 @@ class Rebuild:
         )
 
     def predicted_objects(self, message: Any, result: PredictResult) -> Any:
-        by_agent = result.by_agent()
+        by_agent = result.objects_by_agent()
         return self.types[PREDICTED_OBJECTS](
             header=self.copy(message.header, "std_msgs/msg/Header"),
             objects=[
@@ -454,7 +444,12 @@ def stream_bag(
                     agents = agents_of(message, t, histories)
                     if agents:
                         result = client.predict(
-                            agents, model=model, timestamp=t, map_id=map_id, num_modes=num_modes
+                            agents,
+                            model=model,
+                            timestamp=t,
+                            map_id=map_id,
+                            num_modes=num_modes,
+                            answer_shape=ANSWER_SHAPE,
                         )
                     else:  # an empty message: an empty answer, no call
                         result = PredictResult("", "", None, t, TIME_STEP_S, (), (), "off")
@@ -462,9 +457,9 @@ def stream_bag(
                     out.write(connection, timestamp, store.serialize_cdr(answer, PREDICTED_OBJECTS))
                     messages += 1
                     objects += len(message.objects)
-                    predicted += len(result.predictions)
+                    predicted += len(result.objects)
                     if on_message is not None:
-                        on_message(messages, t, len(message.objects), len(result.predictions))
+                        on_message(messages, t, len(message.objects), len(result.objects))
     except (AnyReaderError, ReaderError, WriterError, TypesysError, FileNotFoundError) as e:
         raise UsageError(f"{type(e).__name__}: {e}") from e
     return BagSummary(messages, objects, predicted, chosen[0].topic, out_topic)

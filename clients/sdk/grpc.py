@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import grpc
+import numpy as np
 from google.protobuf import json_format
 from google.protobuf.message import DecodeError
 from google.rpc import error_details_pb2
@@ -51,6 +52,9 @@ from clients.sdk.types import (
     ModelInfo,
     ModelPredictions,
     ModelsResult,
+    Pose,
+    PredictedObject,
+    PredictedPath,
     PredictRequest,
     PredictResult,
     ServiceError,
@@ -59,6 +63,7 @@ from clients.sdk.types import (
     TransportError,
     Unavailable,
     as_sent,
+    covariance_matrices,
     error_class,
     track_columns,
 )
@@ -86,10 +91,11 @@ _CLOSE = object()  # ends the outgoing side of a stream
 
 def request_message(request: PredictRequest) -> pb.PredictRequest:
     message = pb.PredictRequest(agents=[_agent(a) for a in request.agents])
-    for name in ("model", "session_id", "timestamp", "map_id", "num_modes"):
+    for name in ("model", "session_id", "timestamp", "map_id", "num_modes", "answer_shape"):
         value = getattr(request, name)
         if value is not None:
             setattr(message, name, value)
+    message.point_outputs.extend(request.point_outputs)
     if request.lanes is not None:
         message.map.CopyFrom(map_message(request.lanes))
     return message
@@ -149,12 +155,53 @@ def _predictions(predictions: Sequence[pb.AgentPrediction]) -> tuple[AgentPredic
             agent_id=p.agent_id,
             history_steps=p.history_steps,
             modes=tuple(
-                Mode.from_json({"probability": m.probability, "trajectory": m.trajectory})
+                Mode.from_json(
+                    {
+                        "probability": m.probability,
+                        "trajectory": m.trajectory,
+                        "heading": m.heading,  # empty when not asked for: None
+                        "covariance": m.covariance,
+                    }
+                )
                 for m in p.modes
             ),
             assumed_type=p.assumed_type if p.HasField("assumed_type") else None,
         )
         for p in predictions
+    )
+
+
+def _pose(p: pb.RosPose) -> Pose:
+    o = p.orientation
+    return Pose((p.position.x, p.position.y, p.position.z), (o.x, o.y, o.z, o.w))
+
+
+def _path(path: pb.PredictedPath) -> PredictedPath:
+    poses = [_pose(p) for p in path.path]
+    return PredictedPath(
+        positions=_read_only(np.array([p.position for p in poses]).reshape(-1, 3)),
+        orientations=_read_only(np.array([p.orientation for p in poses]).reshape(-1, 4)),
+        time_step=path.time_step.sec + path.time_step.nanosec / 1e9,
+        confidence=path.confidence,
+        covariance=covariance_matrices(path.covariance) if path.covariance else None,
+    )
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)  # part of a frozen value
+    return array
+
+
+def _objects(objects: Sequence[pb.PredictedObject]) -> tuple[PredictedObject, ...]:
+    return tuple(
+        PredictedObject(
+            agent_id=o.agent_id,
+            object_id=o.object_id.uuid,
+            classification=tuple((c.label, c.probability) for c in o.classification),
+            initial_pose=_pose(o.kinematics.initial_pose_with_covariance.pose),
+            predicted_paths=tuple(_path(p) for p in o.kinematics.predicted_paths),
+        )
+        for o in objects
     )
 
 
@@ -172,6 +219,7 @@ def predict_result(r: pb.PredictResponse) -> PredictResult:
         predictions=_predictions(r.predictions),
         skipped=_skipped(r.skipped),
         cache=r.cache,
+        objects=_objects(r.objects),
     )
 
 
@@ -425,8 +473,14 @@ class GrpcPredictionClient:
         lanes: Sequence[Lane] | None = None,
         map_id: str | None = None,
         num_modes: int | None = None,
+        point_outputs: Sequence[str] = (),
+        answer_shape: str | None = None,
     ) -> PredictResult:
-        request = PredictRequest(agents, model, session_id, timestamp, lanes, map_id, num_modes)
+        """As :meth:`clients.sdk.http.PredictionClient.predict`."""
+        request = PredictRequest(
+            agents, model, session_id, timestamp, lanes, map_id, num_modes, point_outputs,
+            answer_shape,
+        )  # fmt: skip
         return predict_result(self._call(self.stub.Predict, request_message(request), True))
 
     def compare(
@@ -438,8 +492,11 @@ class GrpcPredictionClient:
         lanes: Sequence[Lane] | None = None,
         map_id: str | None = None,
         num_modes: int | None = None,
+        point_outputs: Sequence[str] = (),
     ) -> CompareResult:
-        request = PredictRequest(agents, None, session_id, timestamp, lanes, map_id, num_modes)
+        request = PredictRequest(
+            agents, None, session_id, timestamp, lanes, map_id, num_modes, point_outputs
+        )
         return compare_result(self._call(self.stub.Compare, request_message(request), True))
 
     def models(self) -> ModelsResult:
@@ -487,6 +544,8 @@ class GrpcPredictionClient:
         map_id: str | None = None,
         num_modes: int | None = None,
         frame_timeout: float | None = None,
+        point_outputs: Sequence[str] = (),
+        answer_shape: str | None = None,
     ) -> StreamSession:
         """A streaming session; every frame sent through it predicts with these settings.
         ``frame_timeout`` (s, default the client's timeout) bounds the wait for each answer."""
@@ -497,6 +556,8 @@ class GrpcPredictionClient:
             map_id=map_id,
             num_modes=num_modes,
             frame_timeout=self.timeout if frame_timeout is None else frame_timeout,
+            point_outputs=point_outputs,
+            answer_shape=answer_shape,
         )
 
 
@@ -516,6 +577,8 @@ class StreamSession:
         map_id: str | None,
         num_modes: int | None,
         frame_timeout: float,
+        point_outputs: Sequence[str] = (),
+        answer_shape: str | None = None,
     ) -> None:
         self.client = client
         self.session_id = session_id
@@ -523,6 +586,8 @@ class StreamSession:
         self.map_id = map_id
         self.num_modes = num_modes
         self.frame_timeout = frame_timeout
+        self.point_outputs = tuple(point_outputs)
+        self.answer_shape = answer_shape
         self.reconnects = 0
         self._sequence = itertools.count()
         self._open()
@@ -564,8 +629,9 @@ class StreamSession:
         """One frame: the agents seen at ``timestamp`` (each with the points observed since
         its last frame, usually just the one at ``timestamp``) → their predictions."""
         request = PredictRequest(
-            agents, self.model, self.session_id, timestamp, None, self.map_id, self.num_modes
-        )
+            agents, self.model, self.session_id, timestamp, None, self.map_id, self.num_modes,
+            self.point_outputs, self.answer_shape,
+        )  # fmt: skip
         message = pb.StreamFrame(sequence=next(self._sequence), request=request_message(request))
         attempt = 0
         while True:

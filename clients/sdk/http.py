@@ -176,6 +176,8 @@ def _request(
     lanes: Sequence[Lane] | None,
     map_id: str | None,
     num_modes: int | None,
+    point_outputs: Sequence[str] = (),
+    answer_shape: str | None = None,
 ) -> PredictRequest:
     return PredictRequest(
         agents=tuple(agents),
@@ -185,6 +187,8 @@ def _request(
         lanes=None if lanes is None else tuple(lanes),
         map_id=map_id,
         num_modes=num_modes,
+        point_outputs=tuple(point_outputs),
+        answer_shape=answer_shape,
     )
 
 
@@ -317,9 +321,17 @@ class PredictionClient:
         lanes: Sequence[Lane] | None = None,
         map_id: str | None = None,
         num_modes: int | None = None,
+        point_outputs: Sequence[str] = (),
+        answer_shape: str | None = None,
     ) -> PredictResult:
-        """Trajectories for the agents with ``predict=True`` (``POST /v1/predict``)."""
-        request = _request(agents, model, session_id, timestamp, lanes, map_id, num_modes)
+        """Trajectories for the agents with ``predict=True`` (``POST /v1/predict``).
+        ``point_outputs``: any of ``"heading"``, ``"covariance"`` (each mode's ``heading``
+        and ``covariance``); ``answer_shape="autoware"``: the agents as Autoware's
+        ``PredictedObject`` (``result.objects``) instead of ``predictions``."""
+        request = _request(
+            agents, model, session_id, timestamp, lanes, map_id, num_modes, point_outputs,
+            answer_shape,
+        )  # fmt: skip
         return self._send(_predict("/v1/predict", PredictResult.from_json, request))
 
     def predict_json(self, body: Mapping[str, Any]) -> dict[str, Any]:
@@ -336,9 +348,12 @@ class PredictionClient:
         lanes: Sequence[Lane] | None = None,
         map_id: str | None = None,
         num_modes: int | None = None,
+        point_outputs: Sequence[str] = (),
     ) -> CompareResult:
         """Every served model on the same input (``POST /v1/compare``)."""
-        request = _request(agents, None, session_id, timestamp, lanes, map_id, num_modes)
+        request = _request(
+            agents, None, session_id, timestamp, lanes, map_id, num_modes, point_outputs
+        )
         return self._send(_predict("/v1/compare", CompareResult.from_json, request))
 
     def models(self) -> ModelsResult:
@@ -438,8 +453,13 @@ class AsyncPredictionClient:
         lanes: Sequence[Lane] | None = None,
         map_id: str | None = None,
         num_modes: int | None = None,
+        point_outputs: Sequence[str] = (),
+        answer_shape: str | None = None,
     ) -> PredictResult:
-        request = _request(agents, model, session_id, timestamp, lanes, map_id, num_modes)
+        request = _request(
+            agents, model, session_id, timestamp, lanes, map_id, num_modes, point_outputs,
+            answer_shape,
+        )  # fmt: skip
         return await self._send(_predict("/v1/predict", PredictResult.from_json, request))
 
     async def predict_json(self, body: Mapping[str, Any]) -> dict[str, Any]:
@@ -454,8 +474,11 @@ class AsyncPredictionClient:
         lanes: Sequence[Lane] | None = None,
         map_id: str | None = None,
         num_modes: int | None = None,
+        point_outputs: Sequence[str] = (),
     ) -> CompareResult:
-        request = _request(agents, None, session_id, timestamp, lanes, map_id, num_modes)
+        request = _request(
+            agents, None, session_id, timestamp, lanes, map_id, num_modes, point_outputs
+        )
         return await self._send(_predict("/v1/compare", CompareResult.from_json, request))
 
     async def models(self) -> ModelsResult:

@@ -149,14 +149,20 @@ class PredictRequest:
     lanes: Sequence[Lane] | None = None
     map_id: str | None = None
     num_modes: int | None = None
+    # extra values of every point: "heading", "covariance" (Mode.heading, Mode.covariance)
+    point_outputs: Sequence[str] = ()
+    # "modes" (the default: PredictResult.predictions) or "autoware" (PredictResult.objects)
+    answer_shape: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "agents", tuple(self.agents))
         if self.lanes is not None:
             object.__setattr__(self, "lanes", tuple(self.lanes))
+        object.__setattr__(self, "point_outputs", tuple(self.point_outputs))
 
     def to_json(self) -> dict[str, Any]:
-        """The HTTP body: histories packed as tracks, trajectories asked for packed."""
+        """The HTTP body: histories packed as tracks, trajectories asked for packed (the
+        autoware shape has poses instead, and the service refuses packing there)."""
         out: dict[str, Any] = {"agents": [a.to_json() for a in self.agents]}
         if self.model is not None:
             out["model"] = self.model
@@ -170,7 +176,12 @@ class PredictRequest:
             out["map_id"] = self.map_id
         if self.num_modes is not None:
             out["num_modes"] = int(self.num_modes)
-        out["packed_trajectories"] = True  # x and y columns: smaller, read as two arrays
+        if self.point_outputs:
+            out["point_outputs"] = list(self.point_outputs)
+        if self.answer_shape is not None:
+            out["answer_shape"] = self.answer_shape
+        if self.answer_shape in (None, "modes"):
+            out["packed_trajectories"] = True  # x and y columns: smaller, read as two arrays
         return out
 
 
@@ -178,28 +189,68 @@ class PredictRequest:
 # from_json() reads only the fields it knows, so a newer service that adds fields still parses.
 
 
+def _frozen(values: Any, columns: int) -> np.ndarray:
+    """Numbers → a read-only (n, columns) float64 array."""
+    out = np.asarray(values, dtype=np.float64).reshape(-1, columns)
+    out.setflags(write=False)  # part of a frozen value
+    return out
+
+
 def _trajectory(points: Any) -> np.ndarray:
     """A trajectory as the service sends it: [x, y] pairs, ``{"x": [...], "y": [...]}``
     columns, or interleaved x, y values (gRPC) → a read-only (n, 2) array."""
     if isinstance(points, Mapping):
         points = np.stack([points["x"], points["y"]], axis=-1)
-    out = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    out.setflags(write=False)  # part of a frozen value
+    return _frozen(points, 2)
+
+
+COVARIANCE_COLUMNS = ("xx", "xy", "yy")
+
+
+def covariance_matrices(values: Any) -> np.ndarray:
+    """Covariances as the service sends them: [xx, xy, yy] triples, ``{"xx": [...], "xy":
+    [...], "yy": [...]}`` columns, or interleaved xx, xy, yy values (gRPC) → a read-only
+    (n, 2, 2) array of symmetric matrices (m²)."""
+    if isinstance(values, Mapping):
+        values = np.stack([values[c] for c in COVARIANCE_COLUMNS], axis=-1)
+    xx, xy, yy = _frozen(values, 3).T
+    out = np.stack([np.stack([xx, xy], -1), np.stack([xy, yy], -1)], -2)
+    out.setflags(write=False)
     return out
+
+
+def _optional_array(value: Any, read: Any) -> np.ndarray | None:
+    """``read(value)``, or None for a value not sent (JSON: absent; gRPC: empty repeated)."""
+    if value is None or len(value) == 0:
+        return None
+    return read(value)
+
+
+def _headings(values: Any) -> np.ndarray:
+    return _frozen(values, 1)[:, 0]
 
 
 # eq=False: an ndarray field makes the generated __eq__ ambiguous; compare arrays explicitly
 @dataclass(frozen=True, eq=False)
 class Mode:
     """One possible future: its probability and a (60, 2) world-frame trajectory, one
-    (x, y) per 0.1 s step after "now" (read-only array)."""
+    (x, y) per 0.1 s step after "now" (read-only arrays). Asked for with ``point_outputs``,
+    else None: ``heading`` (60,) radians CCW from +x along the path, ``covariance``
+    (60, 2, 2) each point's world-frame covariance in m² (std along x: √[0, 0])."""
 
     probability: float
     trajectory: np.ndarray
+    heading: np.ndarray | None = None
+    covariance: np.ndarray | None = None
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> Mode:
-        return cls(float(data["probability"]), _trajectory(data["trajectory"]))
+        return cls(
+            float(data["probability"]),
+            _trajectory(data["trajectory"]),
+            heading=_optional_array(data.get("heading"), _headings),
+            covariance=_optional_array(data.get("covariance"), covariance_matrices),
+        )
 
 
 @dataclass(frozen=True)
@@ -239,6 +290,81 @@ class AgentPrediction:
 
 
 @dataclass(frozen=True)
+class Pose:
+    """geometry_msgs/Pose: position (x, y, z) m, orientation quaternion (x, y, z, w)."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Pose:
+        p, q = data["position"], data["orientation"]
+        return cls(
+            (float(p["x"]), float(p["y"]), float(p["z"])),
+            (float(q["x"]), float(q["y"]), float(q["z"]), float(q["w"])),
+        )
+
+
+def _poses_json(path: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    positions = [(p["position"]["x"], p["position"]["y"], p["position"]["z"]) for p in path]
+    q = [p["orientation"] for p in path]
+    return _frozen(positions, 3), _frozen([(o["x"], o["y"], o["z"], o["w"]) for o in q], 4)
+
+
+@dataclass(frozen=True, eq=False)
+class PredictedPath:
+    """autoware_perception_msgs/PredictedPath, as arrays: ``positions`` (P, 3) and
+    ``orientations`` (P, 4) of its P poses (the pose now, then one per ``time_step``),
+    ``time_step`` in seconds, ``confidence`` the mode's probability; ``covariance`` (P, 2, 2)
+    m² with ``point_outputs=["covariance"]``, else None."""
+
+    positions: np.ndarray
+    orientations: np.ndarray
+    time_step: float
+    confidence: float
+    covariance: np.ndarray | None = None
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> PredictedPath:
+        positions, orientations = _poses_json(data["path"])
+        step = data["time_step"]
+        return cls(
+            positions,
+            orientations,
+            int(step["sec"]) + int(step["nanosec"]) / 1e9,
+            float(data["confidence"]),
+            _optional_array(data.get("covariance"), covariance_matrices),
+        )
+
+
+@dataclass(frozen=True)
+class PredictedObject:
+    """autoware_perception_msgs/PredictedObject of one agent (the ``"autoware"`` answer
+    shape): ``object_id`` its 16-byte UUID, ``classification`` (label, probability) pairs of
+    ObjectClassification, ``initial_pose`` its pose now, ``predicted_paths`` one per mode,
+    most probable first."""
+
+    agent_id: str
+    object_id: bytes
+    classification: tuple[tuple[int, float], ...]
+    initial_pose: Pose
+    predicted_paths: tuple[PredictedPath, ...]
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> PredictedObject:
+        k = data["kinematics"]
+        return cls(
+            agent_id=str(data["agent_id"]),
+            object_id=bytes(data["object_id"]["uuid"]),
+            classification=tuple(
+                (int(c["label"]), float(c["probability"])) for c in data["classification"]
+            ),
+            initial_pose=Pose.from_json(k["initial_pose_with_covariance"]["pose"]),
+            predicted_paths=tuple(PredictedPath.from_json(p) for p in k["predicted_paths"]),
+        )
+
+
+@dataclass(frozen=True)
 class Skipped:
     """An agent asked for but not predicted (e.g. not seen recently enough), and why."""
 
@@ -263,7 +389,8 @@ class PredictResult:
     """The answer of ``/v1/predict``. ``model`` is the model that answered (the A/B arm for
     ``model="ab"``); ``timestamp`` is "now" (None when no agent had any point); ``cache``
     is ``off`` (no session), ``miss``, ``hit`` or ``unavailable`` (the track store was
-    down: answered from the request's points alone)."""
+    down: answered from the request's points alone). With ``answer_shape="autoware"`` the
+    agents are in ``objects`` and ``predictions`` is empty."""
 
     model: str
     model_version: str
@@ -273,9 +400,13 @@ class PredictResult:
     predictions: tuple[AgentPrediction, ...]
     skipped: tuple[Skipped, ...]
     cache: str
+    objects: tuple[PredictedObject, ...] = ()
 
     def by_agent(self) -> dict[str, AgentPrediction]:
         return _by_agent(self.predictions)
+
+    def objects_by_agent(self) -> dict[str, PredictedObject]:
+        return {o.agent_id: o for o in self.objects}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> PredictResult:
@@ -285,9 +416,10 @@ class PredictResult:
             session_id=data.get("session_id"),
             timestamp=_optional_float(data.get("timestamp")),
             time_step=float(data["time_step"]),
-            predictions=tuple(AgentPrediction.from_json(p) for p in data["predictions"]),
+            predictions=tuple(AgentPrediction.from_json(p) for p in data.get("predictions", ())),
             skipped=tuple(Skipped.from_json(s) for s in data.get("skipped", ())),
             cache=str(data["cache"]),
+            objects=tuple(PredictedObject.from_json(o) for o in data.get("objects") or ()),
         )
 
 
@@ -665,8 +797,11 @@ __all__ = [
     "NotFound",
     "PayloadTooLarge",
     "Point",
+    "Pose",
     "PredictRequest",
     "PredictResult",
+    "PredictedObject",
+    "PredictedPath",
     "ResourceExhausted",
     "ServiceError",
     "Skipped",
@@ -674,6 +809,7 @@ __all__ = [
     "TransportError",
     "Unavailable",
     "as_sent",
+    "covariance_matrices",
     "error_class",
     "error_from_json",
     "track_columns",

@@ -33,6 +33,7 @@ from clients.cli import main
 from clients.sdk import Agent, Lane, PredictionClient
 from clients.sdk.types import Point
 from model.scene import ObjectType
+from service.request.planner import MIN_HEADING_STEP_M
 from tests.helpers.processes import serve
 from tests.helpers.scenes import av2_map
 
@@ -268,12 +269,18 @@ def test_bag_round_trip(live, av2_scene, tmp_path, storage, topic, out_topic, wi
                 xy = np.array([[p.position.x, p.position.y] for p in path.path])
                 np.testing.assert_array_equal(xy[0], here)
                 assert np.linalg.norm(xy[1] - first) < 3.0, (step, xy[1], first)
+                # oriented along the path by the service (headings to 1e-6 rad), which
+                # keeps the heading over a step too short to have a direction
                 yaws = [yaw_of(p.orientation) for p in path.path]
-                assert yaws[0] == pytest.approx(wrap(yaw), abs=1e-9)
+                assert yaws[0] == pytest.approx(wrap(yaw), abs=2e-6)
                 for i in range(1, 61):
                     d = xy[i] - xy[i - 1]
-                    if np.hypot(*d) >= 1e-3:
-                        assert wrap(yaws[i] - math.atan2(d[1], d[0])) == pytest.approx(0, abs=1e-9)
+                    along = (
+                        math.atan2(d[1], d[0])
+                        if np.hypot(*d) >= MIN_HEADING_STEP_M
+                        else yaws[i - 1]
+                    )
+                    assert wrap(yaws[i] - along) == pytest.approx(0, abs=2e-6)
 
     # the paths are those of a direct SDK call with the same histories
     with PredictionClient(live.url) as client:

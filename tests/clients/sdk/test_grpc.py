@@ -97,6 +97,60 @@ def test_grpc_and_http_clients_return_the_same_typed_results(live, client, scene
     assert {a.model for a in report.arms} == {"hivt", "pop"} and report.scope == "local"
 
 
+def test_both_clients_ask_for_and_read_the_planner_outputs(live, client, scene) -> None:
+    """point_outputs and answer_shape from either client: headings (60,) and covariance
+    matrices (60, 2, 2) of the service's [xx, xy, yy], the autoware shape's objects as
+    typed paths; the same values from both transports, and those of the raw answer."""
+    lanes = scene_lanes(scene.lanes)
+    agents = scene_agents(scene, range(30, 50))
+    outputs = ["heading", "covariance"]
+    body = PredictRequest(agents, "pop", lanes=lanes, num_modes=2, point_outputs=outputs)
+    assert body.to_json()["point_outputs"] == outputs and body.to_json()["packed_trajectories"]
+    shaped = PredictRequest(agents, lanes=lanes, answer_shape="autoware").to_json()
+    assert shaped["answer_shape"] == "autoware" and "packed_trajectories" not in shaped
+    raw = live.predict({**body.to_json(), "packed_trajectories": False})
+    common = dict(model="pop", lanes=lanes, num_modes=2)
+    autoware = dict(point_outputs=["covariance"], answer_shape="autoware")
+    with PredictionClient(live.url, timeout=30) as http:
+        over_http = http.predict(agents, **common, point_outputs=outputs)
+        objects_http = http.predict(agents, **common, **autoware)
+    over_grpc = client.predict(agents, **common, point_outputs=outputs)
+    objects_grpc = client.predict(agents, **common, **autoware)
+    assert len(over_http.predictions) == len(raw["predictions"]) > 1
+    for h, g, r in zip(over_http.predictions, over_grpc.predictions, raw["predictions"],
+                       strict=True):  # fmt: skip
+        for mh, mg, mr in zip(h.modes, g.modes, r["modes"], strict=True):
+            assert mh.heading is not None and mh.covariance is not None
+            assert mh.heading.shape == (60,) and mh.covariance.shape == (60, 2, 2)
+            np.testing.assert_array_equal(mh.heading, mr["heading"])
+            xx, xy, yy = np.array(mr["covariance"]).T
+            np.testing.assert_array_equal(mh.covariance[:, 0, 0], xx)
+            np.testing.assert_array_equal(mh.covariance[:, 0, 1], xy)
+            np.testing.assert_array_equal(mh.covariance[:, 1, 0], xy)
+            np.testing.assert_array_equal(mh.covariance[:, 1, 1], yy)
+            np.testing.assert_array_equal(mg.heading, mh.heading)
+            np.testing.assert_array_equal(mg.covariance, mh.covariance)
+    plain = client.predict(agents, model="pop", lanes=lanes, num_modes=2)
+    assert plain.predictions[0].modes[0].heading is None and not plain.objects
+    assert not objects_http.predictions and not objects_grpc.predictions
+    assert [o.agent_id for o in objects_http.objects] == [p.agent_id for p in over_http.predictions]
+    for oh, og, p in zip(objects_http.objects, objects_grpc.objects, over_http.predictions,
+                         strict=True):  # fmt: skip
+        assert oh.agent_id == og.agent_id and oh.object_id == og.object_id
+        assert len(oh.object_id) == 16 and oh.classification == og.classification
+        assert oh.initial_pose == og.initial_pose
+        for ph, pg, mode in zip(oh.predicted_paths, og.predicted_paths, p.modes, strict=True):
+            assert ph.positions.shape == (61, 3) and ph.orientations.shape == (61, 4)
+            assert ph.time_step == pg.time_step == pytest.approx(0.1)
+            assert ph.confidence == pg.confidence == mode.probability
+            np.testing.assert_array_equal(ph.positions[1:, :2], mode.trajectory)
+            np.testing.assert_array_equal(ph.positions, pg.positions)
+            np.testing.assert_array_equal(ph.orientations, pg.orientations)
+            assert ph.covariance is not None and ph.covariance.shape == (61, 2, 2)
+            np.testing.assert_array_equal(ph.covariance[1:], mode.covariance)
+            np.testing.assert_array_equal(ph.covariance, pg.covariance)
+
+
 def test_an_invalid_request_names_the_field(client) -> None:
     bad = [Agent("a", history=[Point(1.0, 0, 0), Point(0.5, 1, 0)])]
     with pytest.raises(InvalidRequest) as caught:
