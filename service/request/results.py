@@ -142,13 +142,14 @@ class AgentModes:
         assert self.headings is not None and self.now is not None  # the core made them
         paths = autoware_paths(self.trajectories, self.headings, self.now, self.covariances)
         probabilities = self.probabilities.tolist()
+        poses = _pose_lists(paths.poses)
         time_step = {"sec": 0, "nanosec": TIME_STEP_NS}
         out = []
         for i, agent_id in enumerate(self.agent_ids):
             path_list: list[dict[str, Any]] = []
             for m, confidence in enumerate(probabilities[i]):
                 path: dict[str, Any] = {
-                    "path": [_pose(*pose) for pose in paths.poses[i, m].tolist()],
+                    "path": poses[i][m],
                     "time_step": time_step,
                     "confidence": confidence,
                 }
@@ -180,6 +181,38 @@ def _pose(x: float, y: float, qz: float, qw: float) -> dict[str, Any]:
         "position": {"x": x, "y": y, "z": 0.0},
         "orientation": {"x": 0.0, "y": 0.0, "z": qz, "w": qw},
     }
+
+
+def _pose_template() -> bytes:
+    """:func:`_pose` as JSON with its four numbers left to fill (bytes' ``%s``)."""
+    marks = (1111.5, 2222.5, 3333.5, 4444.5)  # distinct, and found nowhere else in it
+    template = orjson.dumps(_pose(*marks))
+    for mark in marks:
+        template = template.replace(orjson.dumps(mark), b"%s")
+    assert template.count(b"%s") == len(marks)
+    return template
+
+
+_POSE_JSON = _pose_template()
+
+
+def _pose_lists(poses: np.ndarray) -> list[list[orjson.Fragment]]:
+    """Each path's poses (N, K, P, 4: x, y, quaternion z, w) as its JSON list of
+    :func:`_pose` objects, serialised already: orjson writes every number at once and a
+    template lays each pose's four into its fields. Three dicts a pose, 61 poses a path,
+    made the autoware answer's rendering the request's slowest step by far."""
+    n, k, p, _ = poses.shape
+    numbers = orjson.dumps(np.ascontiguousarray(poses).reshape(-1), option=JSON_OPTIONS)
+    values = numbers[1:-1].split(b",")
+    template = b"[" + b",".join([_POSE_JSON] * p) + b"]"
+    size = 4 * p
+    return [
+        [
+            orjson.Fragment(template % tuple(values[(i * k + m) * size : (i * k + m + 1) * size]))
+            for m in range(k)
+        ]
+        for i in range(n)
+    ]
 
 
 @dataclass

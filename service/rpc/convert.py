@@ -283,9 +283,11 @@ def _packed(field: int, values: np.ndarray, lead: tuple[int, ...]) -> list[Part]
     return [_key(field, 2) + _varint(data.shape[-1]), data]
 
 
-def _framed(field: int, records: np.ndarray) -> np.ndarray:
-    """Records (..., size) as the length-delimited field ``field`` of their parent."""
-    return _records(records.shape[:-1], [_key(field, 2) + _varint(records.shape[-1]), records])
+def _framed(field: int, lead: tuple[int, ...], parts: Sequence[Part]) -> np.ndarray:
+    """:func:`_records` of ``parts``, each as the length-delimited field ``field`` of its
+    parent (every record is as long as the others: one key and length for all)."""
+    size = sum(len(p) if isinstance(p, bytes) else p.shape[-1] for p in parts)
+    return _records(lead, [_key(field, 2) + _varint(size), *parts])
 
 
 def _key(field: int, wire_type: int) -> bytes:
@@ -309,7 +311,7 @@ def _predictions(modes: AgentModes, field_number: int) -> bytes:
         mode += _packed(_MODE_HEADING, modes.headings, lead)
     if modes.covariances is not None:
         mode += _packed(_MODE_COVARIANCE, modes.covariances, lead)
-    block = _framed(_AGENT_MODES, _records(lead, mode))
+    block = _framed(_AGENT_MODES, lead, mode)
     tag = bytes([field_number << 3 | 2])
     out = []
     for i, (agent_id, steps, assumed) in enumerate(
@@ -338,22 +340,27 @@ _KINEMATICS_PATHS = _number(pb.PredictedObjectKinematics, "predicted_paths")
 _OBJECT_KINEMATICS = _number(pb.PredictedObject, "kinematics")
 
 
-def _pose_element() -> tuple[np.ndarray, np.ndarray]:
-    """One element of ``PredictedPath.path`` on the wire with every number of its pose
-    written (x, y, z, then the quaternion x, y, z, w: seven doubles, zeros included): its
-    bytes, and where each number's 8 bytes lie in it."""
-    numbers = np.arange(1.0, 8.0)  # distinct, so that each is found where it lies
-    x, y, z, qx, qy, qz, qw = numbers.tolist()
+def _pose_layout() -> list[bytes]:
+    """One element of ``PredictedPath.path`` on the wire with all seven numbers of its pose
+    written, zeros included: the bytes around the four that vary (x, y, the quaternion's z
+    and w), in order. The position's z and the quaternion's x and y are zero in every pose
+    of the plane, so they are part of those bytes."""
+    numbers = np.arange(1.0, 8.0).tolist()  # distinct, so that each is found where it lies
+    x, y, z, qx, qy, qz, qw = numbers
     pose = pb.RosPose(
         position=pb.RosPoint(x=x, y=y, z=z),
         orientation=pb.RosQuaternion(x=qx, y=qy, z=qz, w=qw),
     )
-    data = pb.PredictedPath(path=[pose]).SerializeToString()
-    offsets = np.array([data.index(v.tobytes()) for v in numbers.astype("<f8")])
-    return np.frombuffer(data, np.uint8), offsets[:, None] + np.arange(8)
+    data = bytearray(pb.PredictedPath(path=[pose]).SerializeToString())
+    at = {v: data.index(np.float64(v).astype("<f8").tobytes()) for v in numbers}
+    assert sorted(at.values()) == [at[v] for v in numbers]  # field order, none overlapping
+    for v in (z, qx, qy):
+        data[at[v] : at[v] + 8] = bytes(8)
+    cuts = [0, *(c for v in (x, y, qz, qw) for c in (at[v], at[v] + 8)), len(data)]
+    return [bytes(data[a:b]) for a, b in zip(cuts[::2], cuts[1::2], strict=True)]
 
 
-_POSE_ELEMENT, _POSE_NUMBERS = _pose_element()
+_POSE_LAYOUT = _pose_layout()
 _TIME_STEP = pb.PredictedPath(time_step=pb.RosDuration(nanosec=TIME_STEP_NS)).SerializeToString()
 
 
@@ -368,16 +375,15 @@ def _objects(modes: AgentModes) -> bytes:
     assert modes.headings is not None and modes.now is not None  # the core made them
     paths = autoware_paths(modes.trajectories, modes.headings, modes.now, modes.covariances)
     lead = (n, k)
-    numbers = np.zeros((*paths.poses.shape[:3], 7))  # x, y, z, quaternion x, y, z, w
-    numbers[..., [0, 1, 5, 6]] = paths.poses
-    poses = np.empty((*numbers.shape[:3], len(_POSE_ELEMENT)), np.uint8)
-    poses[...] = _POSE_ELEMENT
-    poses[..., _POSE_NUMBERS] = _doubles(numbers, numbers.shape[:3]).reshape(*numbers.shape, 8)
-    path: list[Part] = [poses.reshape(n, k, -1), _TIME_STEP]
+    at = paths.poses.shape[:3]  # (N, K, P): one record per pose, x, y, z, w between its bytes
+    pose: list[Part] = [_POSE_LAYOUT[0]]
+    for c, after in enumerate(_POSE_LAYOUT[1:]):
+        pose += [_doubles(paths.poses[..., c], at), after]
+    path: list[Part] = [_records(at, pose).reshape(n, k, -1), _TIME_STEP]
     path += [_key(_PATH_CONFIDENCE, 1), _doubles(modes.probabilities, lead)]
     if paths.covariances is not None:
         path += _packed(_PATH_COVARIANCE, paths.covariances, lead)
-    block = _framed(_KINEMATICS_PATHS, _records(lead, path))
+    block = _framed(_KINEMATICS_PATHS, lead, path)
     tag = _key(OBJECTS_FIELD, 2)
     out = []
     for i, agent_id in enumerate(modes.agent_ids):

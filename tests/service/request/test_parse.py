@@ -26,6 +26,7 @@ from scenes import request as standard_request  # noqa: E402
 
 from service.errors import ServiceError, from_pydantic  # noqa: E402
 from service.request.parse import ParsedRequest, from_schema, parse_body, parse_json, parse_plain  # noqa: E402
+from service.request.planner import AgentsNow, autoware_paths, path_headings  # noqa: E402
 from service.request.resample import (  # noqa: E402
     complete_track,
     complete_tracks,
@@ -270,6 +271,35 @@ def _answer(assumed: list[str | None], skipped: list[Skipped]) -> tuple[PredictR
         cache="off",
     )
     return result, traj
+
+
+def test_the_autoware_json_holds_the_paths_numbers_in_their_fields() -> None:
+    """The autoware answer's poses, laid into a JSON template from one orjson pass, read back
+    as the arrays they came from (awkward numbers too: -0.0, tiny, huge) and validate
+    against the schema."""
+    rng = np.random.default_rng(2)
+    traj = rng.normal(0, 50, (3, 2, 60, 2))
+    traj[0, 0, :4] = [[-0.0, 1e-7], [1e6, -1e-12], [123456.789, 5e-324], [0.1, 1 / 3]]
+    modes = AgentModes.of(["a", "b", "c"], [50, 3, 1], [None] * 3, traj, np.full((3, 2), 0.5))
+    now = AgentsNow.of(rng.normal(0, 50, (3, 2)), rng.uniform(-4, 4, 3), [0, 1, 9])
+    modes.headings, modes.now = path_headings(modes.trajectories, now), now
+    result = PredictResult("pop", "v", None, 12.5, 0.1, modes, [], "off", answer_shape="autoware")
+    raw = result.json()
+    PredictResponse.model_validate_json(raw)
+    paths = autoware_paths(modes.trajectories, modes.headings, now, None)
+    for i, obj in enumerate(orjson.loads(raw)["objects"]):
+        for m, path in enumerate(obj["kinematics"]["predicted_paths"]):
+            got = [
+                [
+                    p["position"]["x"],
+                    p["position"]["y"],
+                    p["orientation"]["z"],
+                    p["orientation"]["w"],
+                ]
+                for p in path["path"]
+            ]
+            np.testing.assert_array_equal(got, paths.poses[i, m])
+            assert all(p["position"]["z"] == 0.0 == p["orientation"]["x"] for p in path["path"])
 
 
 def test_the_json_answer_is_the_documented_schema() -> None:
