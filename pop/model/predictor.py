@@ -11,7 +11,7 @@ as eager PyTorch, with the Python dispatch of ~1,000 small operators per forward
 once, from a synthetic batch whose sizes are all distinct and above one, so that no size is
 baked in; tests check it against the eager network on other batch, agent and lane counts.
 Creating a predictor also tunes the process's allocator for the network's big temporaries
-(:func:`tune_allocator`).
+(:func:`tune_allocator`); :func:`release_free_memory` gives freed memory back after large frees.
 """
 
 from __future__ import annotations
@@ -55,6 +55,30 @@ TRIM_ABOVE = 256 << 20  # bytes of free memory at the heap's top before it goes 
 
 
 @functools.cache
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+def release_free_memory() -> bool:
+    """Give the memory that is free inside the process back to the system (glibc's
+    ``malloc_trim``; True when it gave some back), after something large was freed.
+
+    Freed small blocks (a parsed request's objects, a deleted map's arrays, evicted tracks)
+    lie between blocks still in use, so they stay resident: the heap only shrinks from its
+    top (past :data:`TRIM_ABOVE`), and each thread's arena only by whole heaps. Measured:
+    a 57 MiB map PUT then DELETEd left 1.6 GiB resident. ``malloc_trim`` returns the free
+    pages of every arena; it walks the free lists, a few ms for a GiB, so call it after rare
+    large frees, not per request.
+    """
+    libc = _libc()
+    trim = getattr(libc, "malloc_trim", None)
+    return bool(trim(0)) if trim is not None else False
+
+
+@functools.cache
 def tune_allocator() -> bool:
     """Keep freed tensor memory in the process (glibc only; True when applied).
 
@@ -64,11 +88,7 @@ def tune_allocator() -> bool:
     agents: 180 against 240; docs/performance.md). Blocks up to 64 MiB are reused instead,
     and the heap gives memory back once more than 256 MiB of it is free.
     """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    mallopt = getattr(libc, "mallopt", None)
+    mallopt = getattr(_libc(), "mallopt", None)
     if mallopt is None:
         return False
     return bool(mallopt(M_MMAP_THRESHOLD, KEEP_BLOCKS_BELOW)) and bool(

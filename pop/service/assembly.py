@@ -89,7 +89,13 @@ def assemble(
     store = store or make_store(settings)
     metrics = Metrics()
     registry = registry or ModelRegistry(settings)
-    maps = MapStore(settings.map_crop_m, settings.max_maps)
+    maps = MapStore(
+        settings.map_crop_m,
+        settings.max_maps,
+        settings.max_map_lanes,
+        settings.max_lane_points,
+        settings.max_map_bytes_per_tenant,
+    )
     # one inference worker: torch already uses its intra-op threads; more workers would
     # oversubscribe the cores and make latency erratic
     executor = ThreadPoolExecutor(1, thread_name_prefix="pop-infer")

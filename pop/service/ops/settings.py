@@ -57,6 +57,9 @@ class Settings:
     max_lane_points: int = 2000
     max_map_lanes: int = 200_000
     max_maps: int = 16
+    # what one tenant's registered maps hold in memory (lane graphs and their indexes), this
+    # one included; a PUT passing it is refused while it is read
+    max_map_bytes_per_tenant: int = 128 << 20
     # max_agents agents of 50 points in the point form, all six fields with 6 decimals, plus
     # a 100-lane map: 5.6 MiB compact JSON, 6.3 MiB with json.dumps' spaces, 10.8 MiB
     # indented (the packed form: 4.3 MiB; protobuf: 3.0 MiB); 16 MiB leaves room

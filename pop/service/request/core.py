@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -52,14 +53,19 @@ from pop.service.schemas import (
     ABReport,
     AgentDistance,
     CacheStatus,
-    MapIn,
     MapInfo,
     ModelInfo,
     ModelsResponse,
     Skipped,
     type_name,
 )
-from pop.service.state.maps import MapStore, bound_lanes, lane_graph, validate_map
+from pop.service.state.maps import (
+    MapBuilder,
+    MapStore,
+    bound_lanes,
+    lane_graph,
+    validate_map,
+)
 from pop.service.state.tracks import (
     NO_CUTOFF,
     StoredTrack,
@@ -160,13 +166,20 @@ class PredictionCore:
             ],
         )
 
+    def reading_map(
+        self, map_id: str, tenant: str = DEFAULT_TENANT, prefix: str = ""
+    ) -> AbstractContextManager[MapBuilder]:
+        """``with core.reading_map(map_id, tenant) as builder:`` a transport gives ``builder``
+        the map's lanes as it reads them, then :meth:`put_map`; refused at once when the
+        tenant has no room for the map (:meth:`pop.service.state.maps.MapStore.reading`)."""
+        return self.maps.reading(map_id, tenant, prefix)
+
     def put_map(
-        self, map_id: str, map_in: MapIn, tenant: str = DEFAULT_TENANT
+        self, map_id: str, builder: MapBuilder, tenant: str = DEFAULT_TENANT
     ) -> tuple[MapInfo, bool]:
-        """Register or replace a tenant's map (blocking: indexing a city takes a while);
-        returns its info and whether it is new."""
-        s = self.settings
-        return self.maps.put(map_id, map_in, s.max_map_lanes, s.max_lane_points, tenant)
+        """Register or replace a tenant's map from what ``builder`` read (blocking: indexing
+        a city takes a while); returns its info and whether it is new."""
+        return self.maps.put(map_id, builder, tenant)
 
     def get_map(self, map_id: str, tenant: str = DEFAULT_TENANT) -> MapInfo:
         return self.maps.get(map_id, tenant).info

@@ -19,7 +19,11 @@ so that the core's errors name the value as it was sent.
 
 from __future__ import annotations
 
+import codecs
+import json
+import json.scanner
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import chain
@@ -30,7 +34,7 @@ import numpy as np
 import orjson
 from pydantic import ValidationError
 
-from pop.service.errors import from_pydantic
+from pop.service.errors import FieldError, MalformedRequest, RequestError, TooLarge, from_pydantic
 from pop.service.ops.settings import ROUTES
 from pop.service.request.resample import NUM_COLUMNS
 from pop.service.schemas import (
@@ -41,6 +45,7 @@ from pop.service.schemas import (
     MAX_TIME_S,
     TRACK_COLUMNS,
     AgentIn,
+    Lane,
     MapIn,
     Point,
     PredictRequest,
@@ -353,3 +358,187 @@ def _track_points(track: TrackIn) -> np.ndarray:
         if column is not None:
             points[:, c] = column
     return points
+
+
+# -- registered maps: a PUT body read lane by lane as it arrives -----------------------------
+
+_SPACE = re.compile(r"[ \t\n\r]*")
+# the standard library's C scanner: one JSON value from a position, and where it ends
+# (typeshed has make_scanner as a class taking itself)
+_SCAN: Callable[[str, int], tuple[Any, int]] = json.scanner.make_scanner(json.JSONDecoder())  # type: ignore[arg-type]
+# a lane's JSON text at most, per point of its three lines: two numbers of up to 64
+# characters and their punctuation; a lane past it is refused before it is parsed
+LANE_CHARS_PER_POINT = 160
+LANE_CHARS_EXTRA = 64 << 10  # its id, type and links
+
+
+class _Incomplete(Exception):
+    """The text read so far ends inside the next token: wait for more."""
+
+
+class MapReader:
+    """A ``PUT /v1/maps/{map_id}`` body (``{"lanes": [...]}``), read as it arrives: :meth:`feed`
+    each chunk and :meth:`close` at the end; both return the lanes completed so far, each a
+    schema-valid :class:`Lane` or the errors the schema found in it (``lanes[3].id``).
+
+    Each lane is judged on its own text by ``Lane.model_validate_json``, as the whole body
+    was before, so the rules and their words are the schema's; but only one lane at a time is
+    a tree of Python objects, and the body is never held whole. A lane whose text passes what
+    ``max_lane_points`` points a line can take is refused before it is parsed, so a body of
+    one enormous lane cannot become a tree either. Anything but one object with the one key
+    ``lanes`` holding an array is refused, naming what is wrong.
+    """
+
+    def __init__(self, max_lane_points: int) -> None:
+        self.max_lane_chars = 3 * max_lane_points * LANE_CHARS_PER_POINT + LANE_CHARS_EXTRA
+        self._decoder = codecs.getincrementaldecoder("utf-8")()
+        self._text = ""  # what is not consumed yet
+        self._consumed = 0  # characters before it, for the positions in errors
+        self._state = "open"
+        self._lanes = 0
+        self._tried = 0  # characters after the pending value's start at its last failed scan
+
+    def feed(self, chunk: bytes) -> list[Lane | list[FieldError]]:
+        return self._read(chunk, final=False)
+
+    def close(self) -> list[Lane | list[FieldError]]:
+        return self._read(b"", final=True)
+
+    def _read(self, chunk: bytes, final: bool) -> list[Lane | list[FieldError]]:
+        try:
+            self._text += self._decoder.decode(chunk, final)
+        except UnicodeDecodeError as e:
+            raise MalformedRequest.at("body", f"not valid JSON ({e.reason})") from e
+        lanes: list[Lane | list[FieldError]] = []
+        pos = 0
+        try:
+            while (pos := _space(self._text, pos)) < len(self._text):
+                pos = self._step(pos, final, lanes)
+            if final and self._state != "end":
+                raise _Incomplete
+        except _Incomplete:
+            if final:
+                raise self._malformed("the body ends inside the map", len(self._text)) from None
+        self._consumed += pos
+        self._text = self._text[pos:]
+        return lanes
+
+    def _step(self, pos: int, final: bool, lanes: list[Lane | list[FieldError]]) -> int:
+        """The token at ``pos`` (not a space): the state moves on; returns where it ends."""
+        char, state = self._text[pos], self._state
+        if state == "open":
+            if char != "{":
+                if char in '["-0123456789tfn':
+                    raise RequestError.at("", "Input should be an object")
+                raise self._malformed("expected a JSON object", pos)
+            self._state = "first key"
+            return pos + 1
+        if state in ("first key", "key"):
+            if char == "}" and state == "first key":
+                raise RequestError.at("lanes", "Field required")
+            if char != '"':
+                raise self._malformed("a key in double quotes", pos)
+            key, end = self._value(pos, final)
+            colon = self._expect(end, ":", "':' after a key")
+            if key != "lanes":
+                raise RequestError.at(key, "unknown field")
+            if self._lanes or state == "key":
+                raise RequestError.at("lanes", "given twice")
+            array = _space(self._text, colon + 1)
+            if array == len(self._text):
+                raise _Incomplete
+            if self._text[array] != "[":
+                raise RequestError.at("lanes", "Input should be a valid array")
+            self._state = "first lane"
+            return array + 1
+        if state in ("first lane", "lane"):
+            if char == "]" and state == "first lane":
+                self._state = "after lanes"
+                return pos + 1
+            where = f"lanes[{self._lanes}]"
+            end = self._lane_end(pos, final, where)
+            lanes.append(_lane(self._text[pos:end], where))
+            self._lanes += 1
+            self._state = "after lane"
+            return end
+        if state == "after lane":
+            if char not in ",]":
+                raise self._malformed("',' or ']' after a lane", pos)
+            self._state = "lane" if char == "," else "after lanes"
+            return pos + 1
+        if state == "after lanes":
+            if char not in ",}":
+                raise self._malformed("',' or '}' after the lanes", pos)
+            self._state = "key" if char == "," else "end"
+            return pos + 1
+        raise self._malformed("nothing after the map", pos)  # state "end"
+
+    def _expect(self, pos: int, char: str, what: str) -> int:
+        """Where ``char`` is, after spaces from ``pos``."""
+        at = _space(self._text, pos)
+        if at == len(self._text):
+            raise _Incomplete
+        if self._text[at] != char:
+            raise self._malformed(what, at)
+        return at
+
+    def _lane_end(self, pos: int, final: bool, where: str) -> int:
+        """Where the lane at ``pos`` ends; refuses one longer than any valid lane."""
+        try:
+            return self._value(pos, final)[1]
+        except _Incomplete:
+            if len(self._text) - pos > self.max_lane_chars:
+                raise TooLarge.at(
+                    where,
+                    f"over {self.max_lane_chars} characters of JSON: more than its three lines "
+                    "of POP_MAX_LANE_POINTS points take",
+                ) from None
+            raise
+
+    def _value(self, pos: int, final: bool) -> tuple[Any, int]:
+        """The JSON value at ``pos`` and where it ends, or :class:`_Incomplete` while the
+        text may end inside it. A scan that failed is tried again only once the text after
+        ``pos`` has doubled, so a large value costs a few scans, not one a chunk."""
+        pending = len(self._text) - pos
+        if not final and pending < 2 * self._tried:
+            raise _Incomplete
+        try:
+            value, end = _SCAN(self._text, pos)
+        except RecursionError:
+            raise self._malformed("nested too deep", pos) from None
+        except (StopIteration, json.JSONDecodeError) as e:
+            at = e.value if isinstance(e, StopIteration) else e.pos
+            message = "expected a value" if isinstance(e, StopIteration) else e.msg
+            # a token cut by the chunk's end fails at most a few characters before it (or,
+            # for a string, anywhere after its quote)
+            cut = len(self._text) - at <= 16 or message.startswith("Unterminated string")
+            if final or not cut:
+                raise self._malformed(message, at) from None
+            self._tried = pending
+            raise _Incomplete from None
+        # a number may go on in the next chunk (objects, arrays and strings end themselves)
+        if end == len(self._text) and not final and type(value) in (int, float):
+            self._tried = pending
+            raise _Incomplete
+        self._tried = 0
+        return value, end
+
+    def _malformed(self, what: str, pos: int) -> MalformedRequest:
+        message = f"not valid JSON ({what} at character {self._consumed + pos})"
+        return MalformedRequest([FieldError("body", message)])
+
+
+def _space(text: str, pos: int) -> int:
+    """The first position at or after ``pos`` that is not JSON white space."""
+    return _SPACE.match(text, pos).end()  # type: ignore[union-attr]
+
+
+def _lane(text: str, where: str) -> Lane | list[FieldError]:
+    """One lane's text, judged by the schema; its errors under ``where``."""
+    try:
+        return Lane.model_validate_json(text)
+    except ValidationError as e:
+        error = from_pydantic(e.errors())
+    if isinstance(error, MalformedRequest):  # the scanner took what pydantic's parser does not
+        raise error
+    return [FieldError(f"{where}.{f.field}" if f.field else where, f.message) for f in error.errors]

@@ -10,7 +10,7 @@ arrays (:mod:`pop.service.request.results`) without per-point objects; they are 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -29,7 +29,7 @@ from pop.service.ops.settings import ROUTES
 from pop.service.request.parse import REQUIRED_COLUMNS, ParsedRequest, parse_body, parse_plain
 from pop.service.request.results import AgentModes, CompareResult, PredictResult
 from pop.service.rpc.status import status_code
-from pop.service.schemas import TRACK_COLUMNS, ABReport, MapIn, MapInfo, ModelsResponse, Skipped
+from pop.service.schemas import TRACK_COLUMNS, ABReport, Lane, MapInfo, ModelsResponse, Skipped
 from pop.v1 import prediction_pb2 as pb
 
 PREDICTIONS_FIELD = pb.PredictResponse.DESCRIPTOR.fields_by_name["predictions"].number
@@ -72,15 +72,20 @@ def predict_request(message: pb.PredictRequest, prefix: str = "") -> ParsedReque
         raise with_prefix(e, prefix) from e
 
 
-def map_in(message: pb.Map) -> MapIn:
-    errors: list[FieldError] = []
-    body = _map(message, "map.", errors)
-    if errors:  # odd coordinate lists: reported under the cap every error has
-        raise RequestError(errors[:MAX_REPORTED_ERRORS])
-    try:
-        return MapIn.model_validate(body)
-    except ValidationError as e:
-        raise with_prefix(from_pydantic(e.errors()), "map.") from e
+def map_lanes(message: pb.Map, prefix: str = "map.") -> Iterator[Lane | list[FieldError]]:
+    """A ``Map`` message's lanes one at a time for a registered map, each judged by the
+    schema as a JSON body's lane is: a :class:`Lane`, or its errors under ``prefix``."""
+    for i, lane in enumerate(message.lanes):
+        where = f"{prefix}lanes[{i}]"
+        errors: list[FieldError] = []
+        body = _lane(lane, where, errors)
+        if errors:  # odd coordinate lists
+            yield errors
+            continue
+        try:
+            yield Lane.model_validate(body)
+        except ValidationError as e:
+            yield with_prefix(from_pydantic(e.errors()), f"{where}.").errors
 
 
 def _agent(a: pb.Agent) -> dict[str, Any]:
@@ -198,24 +203,25 @@ def _point(p: pb.Point) -> dict[str, float]:
 
 
 def _map(m: pb.Map, prefix: str, errors: list[FieldError]) -> dict[str, Any]:
-    lanes = []
-    for i, lane in enumerate(m.lanes):
-        where = f"{prefix}lanes[{i}]"
-        body: dict[str, Any] = {
-            "id": lane.id,
-            "centerline": _pairs(lane.centerline, f"{where}.centerline", errors),
-            "is_intersection": lane.is_intersection,
-            "successors": list(lane.successors),
-            "predecessors": list(lane.predecessors),
-        }
-        for name in ("left_boundary", "right_boundary"):
-            values = getattr(lane, name)
-            if values:  # empty = unknown, as an absent boundary in JSON
-                body[name] = _pairs(values, f"{where}.{name}", errors)
-        if lane.HasField("type"):
-            body["type"] = lane.type
-        lanes.append(body)
-    return {"lanes": lanes}
+    return {"lanes": [_lane(lane, f"{prefix}lanes[{i}]", errors) for i, lane in enumerate(m.lanes)]}
+
+
+def _lane(lane: pb.Lane, where: str, errors: list[FieldError]) -> dict[str, Any]:
+    """A ``Lane`` as the JSON lane; coordinate lists that are no x, y pairs go to ``errors``."""
+    body: dict[str, Any] = {
+        "id": lane.id,
+        "centerline": _pairs(lane.centerline, f"{where}.centerline", errors),
+        "is_intersection": lane.is_intersection,
+        "successors": list(lane.successors),
+        "predecessors": list(lane.predecessors),
+    }
+    for name in ("left_boundary", "right_boundary"):
+        values = getattr(lane, name)
+        if values:  # empty = unknown, as an absent boundary in JSON
+            body[name] = _pairs(values, f"{where}.{name}", errors)
+    if lane.HasField("type"):
+        body["type"] = lane.type
+    return body
 
 
 def _pairs(values: Sequence[float], where: str, errors: list[FieldError]) -> list[list[float]]:

@@ -29,8 +29,8 @@ from pop.service.rpc.convert import (
     ab_report,
     compare_response,
     frame_error,
-    map_in,
     map_info,
+    map_lanes,
     models_response,
     predict_request,
     predict_response,
@@ -38,6 +38,7 @@ from pop.service.rpc.convert import (
 )
 from pop.service.rpc.gate import tenant_metadata
 from pop.service.rpc.status import abort, cancelled_code, status_code
+from pop.service.schemas import MapInfo
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 
@@ -144,10 +145,14 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
     async def PutMap(self, request: pb.PutMapRequest, context: grpc.aio.ServicerContext):
         _check_map_id(request.map_id)
         tenant = self._tenant(context)
+
+        def register() -> tuple[MapInfo, bool]:
+            with self.core.reading_map(request.map_id, tenant, "map.") as builder:
+                builder.add_all(map_lanes(request.map))
+                return self.core.put_map(request.map_id, builder, tenant)
+
         # a city network is large: convert, validate and index it off the event loop
-        info, created = await asyncio.to_thread(
-            lambda: self.core.put_map(request.map_id, map_in(request.map), tenant)
-        )
+        info, created = await asyncio.to_thread(register)
         return pb.PutMapResponse(info=map_info(info), created=created)
 
     @_rpc

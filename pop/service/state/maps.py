@@ -6,50 +6,88 @@ The crop goes through :class:`LaneIndex`, a uniform grid over the centreline seg
 cells), so a request over a whole city network looks at a few cells, never every lane.
 Registered maps live in this process's memory, keyed by (tenant, map id): a tenant never
 reads, replaces or deletes another tenant's map of the same id, and each tenant may hold at
-most ``max_maps`` of them.
+most ``max_maps`` of them, of at most ``max_bytes`` together.
+
+A registered map is built one lane at a time (:class:`MapBuilder`) from the lanes a
+transport reads one at a time, so its size is known while it is read: a map that would pass
+its tenant's budget is refused at the lane that passes it, and the whole request is never a
+tree of Python objects (a 57 MiB body of 4 M points was 1.3 GB of them; docs/operations.md,
+"Memory bounds").
 """
 
 from __future__ import annotations
 
+import sys
 import threading
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain
 from typing import cast
 
 import numpy as np
 
+from pop.model.predictor import release_free_memory
 from pop.model.scene import LaneGraph, LaneType, point_segment_distance
-from pop.service.errors import MAX_REPORTED_ERRORS, Conflict, FieldError, NotFound, RequestError
+from pop.service.errors import (
+    MAX_REPORTED_ERRORS,
+    Conflict,
+    FieldError,
+    NotFound,
+    RequestError,
+    TooLarge,
+)
 from pop.service.ops.auth import DEFAULT_TENANT
-from pop.service.schemas import MapIn, MapInfo
+from pop.service.schemas import Lane, MapIn, MapInfo
 
 LONG_LANE_M = 2000.0  # longer lanes are clipped to the agents' surroundings (bound_lanes)
 MAX_INDEX_PIECES = 1_000_000  # grid pieces of one map's index, beside one per segment
+INDEX_CHUNK = 1 << 16  # segments cut into pieces at a time: few temporaries for a city
+# the running count of a map being read (exact once it is built): a centreline point holds
+# 8 B in the graph and about 8 in the index (its segment's start, and one cell's entry for it);
+# a lane 64 B beside its id and links (offsets, type, flags)
+INDEX_BYTES_PER_POINT = 8
+LANE_BYTES = 64
+# a transport gives a registered map's lanes one at a time: each a schema-valid lane, or the
+# errors the schema found in it (field paths from the map's root)
+LaneSource = Iterable[Lane | Sequence[FieldError]]
 
 
 def validate_map(
     map_in: MapIn, prefix: str, max_lanes: int, max_lane_points: int
 ) -> list[FieldError]:
     """Limit and consistency errors of a map; ``prefix`` is its field path (``map.``)."""
-    errors: list[FieldError] = []
     if len(map_in.lanes) > max_lanes:
-        return [FieldError(f"{prefix}lanes", f"at most {max_lanes} lanes, got {len(map_in.lanes)}")]
+        return [too_many_lanes(prefix, max_lanes, len(map_in.lanes))]
+    errors: list[FieldError] = []
     seen: set[str] = set()
     for k, lane in enumerate(map_in.lanes):
-        if lane.id in seen:
-            errors.append(FieldError(f"{prefix}lanes[{k}].id", f"duplicate lane id {lane.id!r}"))
-        seen.add(lane.id)
-        for name in ("centerline", "left_boundary", "right_boundary"):
-            line = getattr(lane, name)
-            if line is not None and len(line) > max_lane_points:
-                errors.append(
-                    FieldError(
-                        f"{prefix}lanes[{k}].{name}",
-                        f"at most {max_lane_points} points, got {len(line)}",
-                    )
-                )
+        errors += lane_errors(lane, f"{prefix}lanes[{k}]", seen, max_lane_points)
         if len(errors) >= MAX_REPORTED_ERRORS:
             break
+    return errors
+
+
+def too_many_lanes(prefix: str, max_lanes: int, got: int | None = None) -> FieldError:
+    """``got``: the lanes of the map, where they are known (a map being read is refused at
+    the first lane past the limit)."""
+    counted = "" if got is None else f", got {got}"
+    return FieldError(f"{prefix}lanes", f"at most {max_lanes} lanes{counted}")
+
+
+def lane_errors(lane: Lane, where: str, seen: set[str], max_lane_points: int) -> list[FieldError]:
+    """The limit and consistency errors of one lane at ``where`` (``lanes[3]``); ``seen``: the
+    ids of the lanes before it, this one's added."""
+    errors: list[FieldError] = []
+    if lane.id in seen:
+        errors.append(FieldError(f"{where}.id", f"duplicate lane id {lane.id!r}"))
+    seen.add(lane.id)
+    for name in ("centerline", "left_boundary", "right_boundary"):
+        line = getattr(lane, name)
+        if line is not None and len(line) > max_lane_points:
+            errors.append(
+                FieldError(f"{where}.{name}", f"at most {max_lane_points} points, got {len(line)}")
+            )
     return errors
 
 
@@ -171,65 +209,126 @@ def _clip_polyline(line: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.
 
 
 class LaneIndex:
-    """A uniform grid over a lane graph's centreline segments."""
+    """A uniform grid over a lane graph's centreline segments.
+
+    Compact, because a registered city is held for as long as it is registered: a segment is
+    the index of its first point in the graph's ``points`` (int32, the graph's own array, not
+    a copy), each cell lists the segments that touch it (int32), and the cells are one sorted
+    array of keys found by binary search, not a dict of Python objects. Building cuts
+    ``INDEX_CHUNK`` segments into pieces at a time, so its temporaries stay small. A 4 M-point
+    city's index is 12 B a segment and 4 B a (cell, segment) pair, about 40 MB beside the
+    graph's 32 MB (it was 182 MB, with 300 MB of temporaries while it was built).
+    """
 
     def __init__(self, graph: LaneGraph, cell_m: float) -> None:
-        starts, ends, lanes = graph.segment_arrays()
-        # single-point lanes have no segment: index them as zero-length ones
-        single = np.flatnonzero(np.diff(graph.offsets) == 1)
-        lone = graph.points[graph.offsets[single]]
-        starts = np.concatenate([starts, lone]).astype(np.float64)
-        ends = np.concatenate([ends, lone]).astype(np.float64)
-        lanes = np.concatenate([lanes, single])
-
+        self.points = graph.points
+        self.offsets = graph.offsets
+        # a segment starts at every point but the last of its lane; a single-point lane is
+        # a zero-length segment at its point
+        sizes = np.diff(graph.offsets)
+        ends = np.zeros(len(graph.points) + 1, bool)
+        ends[graph.offsets[1:][sizes > 0] - 1] = True
+        ends[graph.offsets[:-1][sizes == 1]] = False
+        self.starts = np.flatnonzero(~ends[:-1]).astype(np.int32)
+        del ends
+        chunks = [
+            np.arange(first, min(first + INDEX_CHUNK, len(self.starts)))
+            for first in range(0, len(self.starts), INDEX_CHUNK)
+        ]
         # a map of a few very long segments (thousands of km) would be cut into billions of
         # pieces: past MAX_INDEX_PIECES the cells grow instead (a coarser grid, same answers)
+        total = sum(
+            float(np.linalg.norm(np.subtract(*self._ends(c)), axis=1).sum()) for c in chunks
+        )
+        self.cell_m = max(cell_m, total / MAX_INDEX_PIECES)
+        keys, segments = [], []
+        for chunk in chunks:
+            k, g = self._cells_of(chunk)
+            keys.append(k)
+            segments.append(g)
+        # one array at a time, each list freed once joined: the sort is the peak of a build
+        all_keys = np.concatenate(keys) if keys else np.zeros(0, np.int64)
+        del keys
+        order = np.argsort(all_keys, kind="stable")
+        all_keys = all_keys[order]
+        joined = np.concatenate(segments) if segments else np.zeros(0, np.int32)
+        del segments
+        self.segments = joined[order]
+        del order, joined
+        # cell i's segments are segments[spans[i]:spans[i + 1]]
+        first = np.flatnonzero(np.diff(all_keys, prepend=all_keys[:1] - 1))
+        self.keys = all_keys[first]
+        self.spans = np.append(first, len(all_keys))
+
+    @property
+    def nbytes(self) -> int:
+        """What the index holds beside the graph's arrays."""
+        return self.starts.nbytes + self.segments.nbytes + self.keys.nbytes + self.spans.nbytes
+
+    def _ends(self, segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The end points (n, 2) float64 of ``segments``."""
+        starts = self.starts[segments]
+        lanes = np.searchsorted(self.offsets, starts, side="right") - 1
+        last = self.offsets[lanes + 1] - 1
+        return (
+            self.points[starts].astype(np.float64),
+            self.points[np.minimum(starts + 1, last)].astype(np.float64),
+        )
+
+    def _cells_of(self, segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(cell key, segment) of every cell that ``segments`` touch, each pair once: each
+        segment is cut into pieces of at most a cell, so a piece touches at most 2 x 2."""
+        starts, ends = self._ends(segments)
         lengths = np.linalg.norm(ends - starts, axis=1)
-        cell_m = max(cell_m, float(lengths.sum()) / MAX_INDEX_PIECES)
-        self.cell_m = cell_m
-        pieces = np.maximum(1, np.ceil(lengths / cell_m)).astype(int)
-        seg = np.repeat(np.arange(len(starts)), pieces)
+        pieces = np.maximum(1, np.ceil(lengths / self.cell_m)).astype(np.int64)
+        seg = np.repeat(np.arange(len(segments)), pieces)
         k = np.arange(len(seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
         step = (ends - starts)[seg] / pieces[seg, None]
-        self.a = starts[seg] + k[:, None] * step
-        self.b = self.a + step
-        self.lane = lanes[seg]
-
-        lo = np.floor(np.minimum(self.a, self.b) / cell_m).astype(np.int64)
-        hi = np.floor(np.maximum(self.a, self.b) / cell_m).astype(np.int64)
-        cell_keys, piece_ids = [], []
+        a = starts[seg] + k[:, None] * step
+        b = a + step
+        lo = np.floor(np.minimum(a, b) / self.cell_m).astype(np.int64)
+        hi = np.floor(np.maximum(a, b) / self.cell_m).astype(np.int64)
+        cell_keys, owners = [], []
         for dx in (0, 1):
             for dy in (0, 1):
                 inside = (lo[:, 0] + dx <= hi[:, 0]) & (lo[:, 1] + dy <= hi[:, 1])
                 cell_keys.append(_key(lo[inside, 0] + dx, lo[inside, 1] + dy))
-                piece_ids.append(np.flatnonzero(inside))
+                owners.append(seg[inside])
         keys = np.concatenate(cell_keys)
-        ids = np.concatenate(piece_ids)
-        order = np.argsort(keys, kind="stable")
-        keys, self._pieces = keys[order], ids[order]
-        unique, first = np.unique(keys, return_index=True)
-        last = np.append(first[1:], len(keys))[: len(first)]  # no lanes: no cells
-        self._cells = {
-            int(key): (int(s), int(e)) for key, s, e in zip(unique, first, last, strict=True)
-        }
+        owner = np.concatenate(owners)
+        # the pieces of one segment share cells: keep each (cell, segment) once
+        order = np.lexsort((owner, keys))
+        keys, owner = keys[order], owner[order]
+        first = np.ones(len(keys), bool)
+        first[1:] = (keys[1:] != keys[:-1]) | (owner[1:] != owner[:-1])
+        return keys[first], segments[owner[first]].astype(np.int32)
 
     def lanes_near(self, points: np.ndarray, radius: float) -> np.ndarray:
-        """Sorted indices of lanes whose centreline passes within ``radius`` of any point."""
+        """Sorted indices of lanes whose centreline passes within ``radius`` of any point.
+
+        A segment within ``radius`` has its nearest point in a cell within ``radius``, whose
+        list holds it, so testing the listed segments whole finds every lane, and only those.
+        """
         found: list[np.ndarray] = []
+        if not len(self.keys):
+            return np.zeros(0, np.int64)
         reach = int(np.ceil(radius / self.cell_m))
+        around = np.arange(-reach, reach + 1)
         for p in np.asarray(points, np.float64).reshape(-1, 2):
             cx, cy = (int(c) for c in np.floor(p / self.cell_m))
-            spans = [
-                self._cells[key]
-                for ix in range(cx - reach, cx + reach + 1)
-                for iy in range(cy - reach, cy + reach + 1)
-                if (key := ix * (1 << 32) + iy) in self._cells
-            ]
-            if not spans:
+            near_keys = _key(np.repeat(cx + around, len(around)), np.tile(cy + around, len(around)))
+            at = np.searchsorted(self.keys, near_keys)
+            present = self.keys[np.minimum(at, len(self.keys) - 1)] == near_keys
+            hit = at[(at < len(self.keys)) & present]
+            if not len(hit):
                 continue
-            idx = np.unique(np.concatenate([self._pieces[s:e] for s, e in spans]))
-            near = point_segment_distance(p, self.a[idx], self.b[idx]) <= radius
-            found.append(self.lane[idx[near]])
+            segments = np.unique(
+                np.concatenate([self.segments[self.spans[i] : self.spans[i + 1]] for i in hit])
+            )
+            a, b = self._ends(segments)
+            near = point_segment_distance(p, a, b) <= radius
+            starts = self.starts[segments[near]]
+            found.append(np.searchsorted(self.offsets, starts, side="right") - 1)
         return np.unique(np.concatenate(found)) if found else np.zeros(0, np.int64)
 
 
@@ -243,47 +342,192 @@ class RegisteredMap:
     graph: LaneGraph
     index: LaneIndex
     info: MapInfo
+    nbytes: int  # what it holds in memory: graph_bytes(graph) + index.nbytes
+
+
+def graph_bytes(graph: LaneGraph) -> int:
+    """What a lane graph holds: its arrays and its lane ids."""
+    arrays = sum(v.nbytes for v in vars(graph).values() if isinstance(v, np.ndarray))
+    return arrays + sum(map(sys.getsizeof, graph.ids)) + 8 * len(graph.ids)
+
+
+class MapBuilder:
+    """A registered map read one lane at a time (:meth:`MapStore.reading` makes one): each
+    lane checked against the limits as it comes, its lines kept as float32 arrays (8 B a
+    point), and the running count of the bytes it will hold checked against ``room`` at every
+    lane, so that a map too large for its tenant's budget is refused at the lane that passes
+    it, not once it is built."""
+
+    def __init__(
+        self, prefix: str, max_lanes: int, max_lane_points: int, room: int, budget: str
+    ) -> None:
+        self.prefix = prefix  # the map's field path: "" (HTTP body), "map." (gRPC)
+        self.max_lanes = max_lanes
+        self.max_lane_points = max_lane_points
+        self.room = room  # bytes the map may hold
+        self.budget = budget  # the budget ``room`` is left of, in words
+        self.errors: list[FieldError] = []
+        self.nbytes = 0  # the running count
+        self._seen: set[str] = set()
+        self._ids: list[str] = []
+        self._lines: list[list[np.ndarray | None]] = [[], [], []]  # centre, left, right
+        self._intersection: list[bool] = []
+        self._types: list[int] = []
+        self._links: list[list[list[str]]] = [[], []]  # successors, predecessors
+
+    def add_all(self, lanes: LaneSource) -> bool:
+        """:meth:`add` each lane; False once there are enough errors to report (reading on
+        would find nothing the client can act on before fixing those)."""
+        return all(self.add(lane) for lane in lanes)
+
+    def add(self, lane: Lane | Sequence[FieldError]) -> bool:
+        """One lane, or the errors the schema found in it; False once there are enough
+        errors to report. Raises :class:`TooLarge` when the running count passes ``room``."""
+        k = len(self._ids)
+        if k >= self.max_lanes:
+            raise RequestError([*self.errors, too_many_lanes(self.prefix, self.max_lanes)])
+        if not isinstance(lane, Lane):
+            self._ids.append("")
+            self.errors += lane
+            return len(self.errors) < MAX_REPORTED_ERRORS
+        self._ids.append(lane.id)
+        where = f"{self.prefix}lanes[{k}]"
+        self.errors += lane_errors(lane, where, self._seen, self.max_lane_points)
+        if self.errors:  # nothing of an invalid map is kept: only its errors matter now
+            return len(self.errors) < MAX_REPORTED_ERRORS
+        lines = (lane.centerline, lane.left_boundary, lane.right_boundary)
+        for kept, line in zip(self._lines, lines, strict=True):
+            points = None if line is None else np.array(line, np.float32).reshape(-1, 2)
+            kept.append(points)
+            self.nbytes += 0 if points is None else points.nbytes
+        self._intersection.append(lane.is_intersection)
+        self._types.append(int(LaneType[lane.type.upper()]))
+        self._links[0].append(lane.successors)
+        self._links[1].append(lane.predecessors)
+        links = len(lane.successors) + len(lane.predecessors)
+        self.nbytes += INDEX_BYTES_PER_POINT * len(lane.centerline)
+        self.nbytes += LANE_BYTES + sys.getsizeof(lane.id) + 4 * links
+        if self.nbytes > self.room:
+            raise TooLarge.at(where, f"the map holds over {self.nbytes} bytes: {self.budget}")
+        return True
+
+    def graph(self) -> LaneGraph:
+        """The lane graph read; raises :class:`RequestError` with the errors found. Links to
+        unknown lane ids are dropped, as the AV2 loader drops links that leave its map."""
+        if self.errors:
+            raise RequestError(self.errors[:MAX_REPORTED_ERRORS])
+        index = {lane_id: i for i, lane_id in enumerate(self._ids)}
+
+        def links(ids: list[str]) -> list[int]:
+            return [index[i] for i in ids if i in index]
+
+        centre, left, right = self._lines
+        return LaneGraph.from_lists(
+            ids=self._ids,
+            centerlines=cast(list[np.ndarray], centre),  # required by the schema: never None
+            left_boundaries=left,
+            right_boundaries=right,
+            is_intersection=self._intersection,
+            lane_type=self._types,
+            successors=[links(ids) for ids in self._links[0]],
+            predecessors=[links(ids) for ids in self._links[1]],
+        )
+
+    def clear(self) -> None:
+        """Drop what was read (the graph, once built, holds its own copy)."""
+        self._ids, self._seen, self._intersection, self._types = [], set(), [], []
+        self._lines = [[], [], []]
+        self._links = [[], []]
 
 
 class MapStore:
-    """Registered maps by (tenant, id); thread-safe so a PUT can build its index off the event
-    loop. ``max_maps`` is per tenant."""
+    """Registered maps by (tenant, id); thread-safe so a PUT can index its map off the event
+    loop. Per tenant: at most ``max_maps`` maps, holding at most ``max_bytes`` together (what
+    :attr:`RegisteredMap.nbytes` counts); each map at most ``max_lanes`` lanes of at most
+    ``max_lane_points`` points a line.
 
-    def __init__(self, crop_radius_m: float, max_maps: int) -> None:
+    A PUT is ``with store.reading(map_id, tenant) as builder:``, the transport's lanes into
+    ``builder``, then :meth:`put`.
+    """
+
+    def __init__(
+        self,
+        crop_radius_m: float,
+        max_maps: int,
+        max_lanes: int,
+        max_lane_points: int,
+        max_bytes: int,
+    ) -> None:
         self.crop_radius_m = crop_radius_m
         self.max_maps = max_maps
+        self.max_lanes = max_lanes
+        self.max_lane_points = max_lane_points
+        self.max_bytes = max_bytes
         self._maps: dict[tuple[str, str], RegisteredMap] = {}
         self._lock = threading.Lock()
 
-    def put(
-        self,
-        map_id: str,
-        map_in: MapIn,
-        max_lanes: int,
-        max_lane_points: int,
-        tenant: str = DEFAULT_TENANT,
-    ) -> tuple[MapInfo, bool]:
-        """Register or replace ``map_id`` of ``tenant``; returns its info and whether it is
-        new."""
-        errors = validate_map(map_in, "", max_lanes, max_lane_points)
-        if errors:
-            raise RequestError(errors)
-        graph = lane_graph(map_in)
-        registered = RegisteredMap(
-            graph=graph,
-            index=LaneIndex(graph, cell_m=max(self.crop_radius_m / 2, 5.0)),
-            info=map_info(map_id, graph),
-        )
-        key = (tenant, map_id)
+    @contextmanager
+    def reading(
+        self, map_id: str, tenant: str = DEFAULT_TENANT, prefix: str = ""
+    ) -> Iterator[MapBuilder]:
+        """A builder for ``map_id`` of ``tenant`` (``prefix``: the map's field path in the
+        request), with the room the tenant's other maps leave it. Refused before anything is
+        read when there is none: 409 past the tenant's count, 413 past its bytes. On leaving,
+        what it read is dropped and the freed memory given back, refused or not."""
         with self._lock:
-            created = key not in self._maps
-            held = sum(1 for t, _ in self._maps if t == tenant)
-            if created and held >= self.max_maps:
-                raise Conflict.at(
-                    "map_id", f"{self.max_maps} maps are registered already (POP_MAX_MAPS)"
-                )
-            self._maps[key] = registered
+            self._check_count(map_id, tenant)
+            held = self._held(tenant, map_id)
+        room = self.max_bytes - held
+        budget = self._budget(held)
+        if room <= 0:
+            raise TooLarge.at("map_id", f"no room for another map: {budget}")
+        builder = MapBuilder(prefix, self.max_lanes, self.max_lane_points, room, budget)
+        try:
+            yield builder
+        finally:
+            builder.clear()
+            # reading a city frees hundreds of MB of small blocks that glibc would keep
+            release_free_memory()
+
+    def put(
+        self, map_id: str, builder: MapBuilder, tenant: str = DEFAULT_TENANT
+    ) -> tuple[MapInfo, bool]:
+        """Register or replace ``map_id`` of ``tenant`` from what ``builder`` read (blocking:
+        indexing a city takes a while); returns its info and whether it is new. Raises the
+        errors found in its lanes, or the budget's, counted exactly now that it is built."""
+        graph = builder.graph()
+        builder.clear()  # the lanes' own arrays go before the index is built
+        index = LaneIndex(graph, cell_m=max(self.crop_radius_m / 2, 5.0))
+        nbytes = graph_bytes(graph) + index.nbytes
+        registered = RegisteredMap(graph, index, map_info(map_id, graph), nbytes)
+        with self._lock:
+            created = self._check_count(map_id, tenant)
+            held = self._held(tenant, map_id)
+            if held + nbytes > self.max_bytes:
+                where = f"{builder.prefix}lanes"
+                raise TooLarge.at(where, f"the map holds {nbytes} bytes: {self._budget(held)}")
+            self._maps[(tenant, map_id)] = registered
         return registered.info, created
+
+    def _check_count(self, map_id: str, tenant: str) -> bool:
+        """Whether ``map_id`` is new to ``tenant``; refuses a new one past the count."""
+        created = (tenant, map_id) not in self._maps
+        held = sum(1 for t, _ in self._maps if t == tenant)
+        if created and held >= self.max_maps:
+            raise Conflict.at(
+                "map_id", f"{self.max_maps} maps are registered already (POP_MAX_MAPS)"
+            )
+        return created
+
+    def _held(self, tenant: str, but: str) -> int:
+        """Bytes of the tenant's maps other than ``but`` (a map replaced frees its own)."""
+        return sum(m.nbytes for (t, i), m in self._maps.items() if t == tenant and i != but)
+
+    def _budget(self, held: int) -> str:
+        return (
+            f"past POP_MAX_MAP_BYTES_PER_TENANT, {self.max_bytes} bytes for a tenant's maps, "
+            f"of which its other maps hold {held}"
+        )
 
     def get(self, map_id: str, tenant: str = DEFAULT_TENANT) -> RegisteredMap:
         with self._lock:
@@ -294,8 +538,11 @@ class MapStore:
 
     def delete(self, map_id: str, tenant: str = DEFAULT_TENANT) -> None:
         with self._lock:
-            if self._maps.pop((tenant, map_id), None) is None:
-                raise NotFound.at("map_id", f"no map registered as {map_id!r}")
+            removed = self._maps.pop((tenant, map_id), None)
+        if removed is None:
+            raise NotFound.at("map_id", f"no map registered as {map_id!r}")
+        del removed
+        release_free_memory()
 
     def crop(self, map_id: str, positions: np.ndarray, tenant: str = DEFAULT_TENANT) -> LaneGraph:
         """The lanes of ``map_id`` within the crop radius of any of ``positions`` (P, 2)."""

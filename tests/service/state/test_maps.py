@@ -49,8 +49,11 @@ def test_a_city_sized_map_is_cropped_to_the_lanes_near_the_agents() -> None:
         lanes.append(
             {"id": f"s{j}", "centerline": [[j * 100.0 + 50, 0.0], [j * 100.0 + 50, 100.0]]}
         )
-    store = MapStore(crop_radius_m=100.0, max_maps=2)
-    info, created = store.put("city", MapIn.model_validate({"lanes": lanes}), 200_000, 10)
+    store = MapStore(crop_radius_m=100.0, max_maps=2, max_lanes=200_000, max_lane_points=10,
+                     max_bytes=1 << 30)  # fmt: skip
+    with store.reading("city") as builder:
+        builder.add_all(MapIn.model_validate({"lanes": lanes}).lanes)
+        info, created = store.put("city", builder)
     assert created and info.lanes == len(lanes)
     cropped = store.crop("city", np.array([[10_030.0, 20.0], [10_070.0, 60.0]]))
     # v99 (x = 9,900) and h2 (y = 200) lie just beyond 100 m of both agents
