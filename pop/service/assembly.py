@@ -86,8 +86,8 @@ def assemble(
     # first what can refuse the settings, so that nothing is started for a service that
     # cannot run
     tenants, limits = Tenants(settings), TenantLimits(settings)
-    store = store or make_store(settings)
     metrics = Metrics()
+    store = store or make_store(settings, metrics)
     registry = registry or ModelRegistry(settings)
     maps = MapStore(
         settings.map_crop_m,
@@ -131,11 +131,19 @@ def assemble(
     )
 
 
-def make_store(settings: Settings) -> TrackStore:
+def make_store(settings: Settings, metrics: Metrics) -> TrackStore:
     """Redis when ``REDIS_URL`` is set (connected lazily: a Redis that is down at startup
     only degrades the cache), else the in-process store."""
     if not settings.redis_url:
-        return MemoryTrackStore(settings.track_ttl_s, settings.max_gap_s, settings.max_points)
+        memory = MemoryTrackStore(
+            settings.track_ttl_s,
+            settings.max_gap_s,
+            settings.max_points,
+            settings.memory_store_max_bytes,
+            on_evict=metrics.track_evictions.inc,
+        )
+        metrics.track_store_bytes.set_function(lambda: memory.nbytes)
+        return memory
     try:
         return RedisTrackStore(
             settings.redis_url,
@@ -145,6 +153,7 @@ def make_store(settings: Settings) -> TrackStore:
             timeout_s=settings.redis_timeout_s,
             retry_s=settings.redis_retry_s,
             cluster=settings.redis_cluster,
+            tenant_max_bytes=settings.redis_tenant_max_bytes,
         )
     except ValueError as e:  # redis-py's verdict on a malformed URL
         raise SettingsError(f"REDIS_URL={settings.redis_url!r}: {e}") from e

@@ -100,9 +100,19 @@ class Metrics:
         )
         self.cache_errors = Counter(
             "pop_cache_errors",
-            "track cache failures by reason (timeout, connection, error, backoff)",
+            "track cache failures by reason (timeout, connection, error, backoff; budget: "
+            "Redis refused a write past its tenant's POP_REDIS_TENANT_MAX_BYTES)",
             ["reason"],
             registry=r,
+        )
+        self.track_evictions = Counter(
+            "pop_track_evictions",
+            "sessions the in-process track store evicted, least recently written first, to "
+            "stay within POP_MEMORY_STORE_MAX_BYTES",
+            registry=r,
+        )
+        self.track_store_bytes = Gauge(
+            "pop_track_store_bytes", "bytes of tracks the in-process track store holds", registry=r
         )
         self.ab_routed = Counter(
             "pop_ab_routed", "requests routed by the A/B policy", ["model"], registry=r

@@ -50,6 +50,12 @@ class Settings:
     # call to its slot's node (tracks and A/B scores; docs/operations.md, "Scale-out")
     redis_cluster: bool = False
     track_ttl_s: float = 30.0
+    # memory bounds (docs/operations.md, "Memory bounds"). The in-process track store holds at
+    # most this many bytes of tracks, least recently used sessions evicted first
+    memory_store_max_bytes: int = 64 << 20
+    # in Redis, each tenant's tracks hold at most this many bytes (64 a point): past it that
+    # tenant's requests are answered from the history they carry, other tenants' are not
+    redis_tenant_max_bytes: int = 64 << 20
     tenant_header: str | None = None
     max_agents: int = 1024
     max_points: int = 1000

@@ -21,6 +21,15 @@ Redis layout, with ``T`` and ``S`` the URL-quoted tenant and session (so no id c
     pop:trk:{T:S}:<agent>   ZSET  score t, member: base64 of t, x, y, heading, vx, vy as
                                   little-endian float64 (NaN = absent), 64 characters
     pop:idx:{T:S}           HASH  agent -> "<last write, ms, server clock> <object type>"
+    pop:use:{use:T}         HASH  S -> the bytes its tracks hold (64 a point), "*" -> the sum
+    pop:use:{use:T}:at      ZSET  score: the last write of S (ms), so expired sessions free
+                                  their bytes
+
+The last two keep each tenant within ``POP_REDIS_TENANT_MAX_BYTES``: a request whose new
+points could take its tenant past it writes nothing, and is answered from the history it
+carries (``"cache": "unavailable"``, reason ``budget``), its tenant's alone. They live in the
+tenant's own slot, not its sessions', which one script may use on one Redis but not on a
+cluster: with ``POP_REDIS_CLUSTER`` there is no per-tenant budget, only Redis's ``maxmemory``.
 
 One request = one ``EVALSHA`` of :data:`MERGE_LUA` (append, dedupe, trim, expire and read
 every agent, atomically). A track comes back as one string, its members joined by spaces:
@@ -124,10 +133,21 @@ class _Track:
 class _Session:
     written: float
     agents: dict[str, _Track]
+    nbytes: int  # what its tracks hold: track_bytes of each
+
+
+TRACK_BYTES = 512  # what a track of the memory store holds beside its points (measured ~450)
+
+
+def track_bytes(points: np.ndarray) -> int:
+    return points.nbytes + TRACK_BYTES
 
 
 class MemoryTrackStore:
-    """In-process store for a laptop or a single replica; bounded by TTL and session count."""
+    """In-process store for a laptop or a single replica; bounded by TTL, session count and
+    bytes: past ``max_bytes`` of tracks (:func:`track_bytes`) the least recently written
+    sessions are evicted, each counted by ``on_evict``, so a flood of large sessions costs
+    at most ``max_bytes``, not whatever arrives within a TTL."""
 
     kind = "memory"
 
@@ -136,14 +156,19 @@ class MemoryTrackStore:
         ttl_s: float,
         max_gap_s: float,
         max_points: int,
+        max_bytes: int,
         max_sessions: int = 100_000,
         clock: Callable[[], float] = time.monotonic,
+        on_evict: Callable[[], None] = lambda: None,
     ) -> None:
         self.ttl_s = ttl_s
         self.max_gap_s = max_gap_s
         self.max_points = max_points
+        self.max_bytes = max_bytes
         self.max_sessions = max_sessions
+        self.nbytes = 0  # what the sessions held hold
         self._clock = clock
+        self._on_evict = on_evict
         # least recently written first, so expiry and eviction pop from the front
         self._sessions: OrderedDict[tuple[str, str], _Session] = OrderedDict()
 
@@ -153,6 +178,8 @@ class MemoryTrackStore:
         now = self._clock()
         self._expire(now)
         entry = self._sessions.pop((tenant, session), None)
+        if entry is not None:
+            self.nbytes -= entry.nbytes
         agents = self._live(entry, now)
         out: dict[str, StoredTrack] = {}
         held = False
@@ -169,9 +196,13 @@ class MemoryTrackStore:
                 out[agent_id] = StoredTrack(track.object_type, track.points)
                 held = True
         if agents:
-            self._sessions[(tenant, session)] = _Session(now, agents)
-        while len(self._sessions) > self.max_sessions:
-            self._sessions.popitem(last=False)
+            nbytes = sum(track_bytes(t.points) for t in agents.values())
+            self._sessions[(tenant, session)] = _Session(now, agents, nbytes)
+            self.nbytes += nbytes
+        while len(self._sessions) > self.max_sessions or self.nbytes > self.max_bytes:
+            _, evicted = self._sessions.popitem(last=False)
+            self.nbytes -= evicted.nbytes
+            self._on_evict()
         return MergeResult(out, held)
 
     async def session(self, tenant: str, session: str) -> dict[str, StoredTrack]:
@@ -183,6 +214,7 @@ class MemoryTrackStore:
 
     async def close(self) -> None:
         self._sessions.clear()
+        self.nbytes = 0
 
     def _live(self, entry: _Session | None, now: float) -> dict[str, _Track]:
         if entry is None:
@@ -195,28 +227,59 @@ class MemoryTrackStore:
             if now - oldest.written < self.ttl_s:
                 return
             del self._sessions[key]
+            self.nbytes -= oldest.nbytes
 
 
 MERGE_LUA = """
--- KEYS[1]: the session's agent index; KEYS[2..]: the tracks of the agents the request names.
--- ARGV: ttl_ms, keep_s, max_points, tol_s, track key prefix, context_since, then per named
--- agent: its index field, object type, point count n, and n pairs (t, member).
+-- KEYS[1]: the session's agent index; with a tenant budget, KEYS[2] and KEYS[3]: the tenant's
+-- usage (hash: session -> bytes, and "*" -> their sum) and its sessions' last writes (zset);
+-- then the tracks of the agents the request names.
+-- ARGV: ttl_ms, keep_s, max_points, tol_s, track key prefix, context_since, the tenant's
+-- budget in bytes (0: none), the session's field in the usage, then per named agent: its
+-- index field, object type, point count n, and n pairs (t, member).
 -- Context agents are read through the index: their keys carry the session's hash tag, so
 -- they live in this slot although they cannot be listed in KEYS before the index is read.
+-- A track's bytes are its members' (64 a point). A request whose new points could take its
+-- tenant past the budget writes nothing and gets {-1, held bytes, budget}.
 local ttl = tonumber(ARGV[1])
 local keep = tonumber(ARGV[2])
 local max_points = tonumber(ARGV[3])
 local tol = tonumber(ARGV[4])
 local prefix = ARGV[5]
 local since = tonumber(ARGV[6])
+local budget = tonumber(ARGV[7])
+local me = ARGV[8]
 local clock = redis.call('TIME')
 local now_ms = tonumber(clock[1]) * 1000 + math.floor(tonumber(clock[2]) / 1000)
 local index = KEYS[1]
+local first = 2
+local usage, writes, total
+if budget > 0 then
+  usage, writes, first = KEYS[2], KEYS[3], 4
+  total = tonumber(redis.call('HGET', usage, '*') or '0')
+  -- sessions unwritten for a TTL have expired: their bytes are free again
+  for _, gone in ipairs(redis.call('ZRANGEBYSCORE', writes, '-inf', '(' .. (now_ms - ttl))) do
+    total = total - tonumber(redis.call('HGET', usage, gone) or '0')
+    redis.call('HDEL', usage, gone)
+    redis.call('ZREM', writes, gone)
+  end
+  local incoming = 0
+  local a = 9
+  for k = first, #KEYS do
+    local n = tonumber(ARGV[a + 2])
+    incoming = incoming + 64 * n
+    a = a + 3 + 2 * n
+  end
+  if incoming > 0 and total + incoming > budget then
+    redis.call('HSET', usage, '*', total)
+    return {-1, total, budget}
+  end
+end
 local held = 0
 local named = {}
 local out = {}
-local a = 7
-for k = 2, #KEYS do
+local a = 9
+for k = first, #KEYS do
   local key = KEYS[k]
   local field = ARGV[a]
   local kind = ARGV[a + 1]
@@ -241,23 +304,42 @@ for k = 2, #KEYS do
   out[#out + 1] = table.concat(redis.call('ZRANGE', key, 0, -1), ' ')
 end
 local context = {}
+local points = 0
 local entries = redis.call('HGETALL', index)
 for i = 1, #entries, 2 do
   local field = entries[i]
   local written, kind = string.match(entries[i + 1], '(%d+) (%d+)')
   if tonumber(written) <= now_ms - ttl then
     redis.call('HDEL', index, field)
-  elseif not named[field] then
-    local newest = redis.call('ZRANGE', prefix .. field, -1, -1, 'WITHSCORES')
-    if #newest > 0 and tonumber(newest[2]) >= since then
-      held = 1
-      context[#context + 1] = field
-      context[#context + 1] = kind
-      context[#context + 1] = table.concat(redis.call('ZRANGE', prefix .. field, 0, -1), ' ')
+  else
+    if budget > 0 then points = points + redis.call('ZCARD', prefix .. field) end
+    if not named[field] then
+      local newest = redis.call('ZRANGE', prefix .. field, -1, -1, 'WITHSCORES')
+      if #newest > 0 and tonumber(newest[2]) >= since then
+        held = 1
+        context[#context + 1] = field
+        context[#context + 1] = kind
+        context[#context + 1] = table.concat(redis.call('ZRANGE', prefix .. field, 0, -1), ' ')
+      end
     end
   end
 end
 if redis.call('EXISTS', index) == 1 then redis.call('PEXPIRE', index, ttl) end
+if budget > 0 then
+  -- this session's bytes replace what it held before; the usage lives as long as the
+  -- tenant's newest session, whose last write is now
+  total = total - tonumber(redis.call('HGET', usage, me) or '0') + 64 * points
+  if points > 0 then
+    redis.call('HSET', usage, me, 64 * points)
+    redis.call('ZADD', writes, now_ms, me)
+  else
+    redis.call('HDEL', usage, me)
+    redis.call('ZREM', writes, me)
+  end
+  redis.call('HSET', usage, '*', total)
+  redis.call('PEXPIRE', usage, ttl)
+  redis.call('PEXPIRE', writes, ttl)
+end
 return {held, out, context}
 """
 
@@ -378,6 +460,7 @@ class RedisTrackStore:
         retry_s: float,
         prefix: str = "pop",
         cluster: bool = False,
+        tenant_max_bytes: int = 0,
     ) -> None:
         self.ttl_s = ttl_s
         self.max_gap_s = max_gap_s
@@ -385,6 +468,9 @@ class RedisTrackStore:
         self.timeout_s = timeout_s
         self.retry_s = retry_s
         self.prefix = prefix
+        # a tenant's usage keys are in its own slot, not its sessions': one script cannot
+        # touch both on a cluster, so there the budget is Redis's maxmemory alone
+        self.tenant_max_bytes = 0 if cluster else tenant_max_bytes
         self._redis = RedisScripts(url, timeout_s, retry_s, cluster, TrackStoreUnavailable)
         self._merge = self._redis.script(MERGE_LUA)
         self._read = self._redis.script(SESSION_LUA)
@@ -394,11 +480,16 @@ class RedisTrackStore:
         tag = f"{{{quote(tenant, safe='')}:{quote(session, safe='')}}}"
         return f"{self.prefix}:idx:{tag}", f"{self.prefix}:trk:{tag}:"
 
+    def usage_keys(self, tenant: str) -> list[str]:
+        """A tenant's usage (hash) and its sessions' last writes (zset), for its budget."""
+        tag = f"{{use:{quote(tenant, safe='')}}}"
+        return [f"{self.prefix}:use:{tag}", f"{self.prefix}:use:{tag}:at"]
+
     async def merge(
         self, tenant: str, session: str, updates: Sequence[TrackUpdate], context_since: float
     ) -> MergeResult:
         index, track_prefix = self.keys(tenant, session)
-        keys = [index]
+        keys = [index] + (self.usage_keys(tenant) if self.tenant_max_bytes else [])
         args: list[str | int] = [
             max(1, round(self.ttl_s * 1000)),
             repr(HISTORY_S + self.max_gap_s),
@@ -406,6 +497,8 @@ class RedisTrackStore:
             repr(TIME_TOL_S),
             track_prefix,
             repr(max(context_since, NO_CUTOFF)),
+            self.tenant_max_bytes,
+            quote(session, safe=""),
         ]
         for update in updates:
             field = quote(update.agent_id, safe="")
@@ -415,6 +508,12 @@ class RedisTrackStore:
             for t, member in zip(times, encode_points(update.points), strict=True):
                 args += [repr(t), member]
         held, named, context = await self._redis.call(self._merge, keys, args)
+        if held == -1:  # this tenant's budget: its request goes on without the cache
+            raise TrackStoreUnavailable(
+                "budget",
+                f"tenant {tenant!r} holds {named} bytes of tracks; its new points would pass "
+                f"POP_REDIS_TENANT_MAX_BYTES ({context})",
+            )
         tracks = {
             u.agent_id: StoredTrack(u.object_type, decode_points(p))
             for u, p in zip(updates, named, strict=True)

@@ -20,6 +20,7 @@ from pop.service.state.tracks import (
     TrackStoreUnavailable,
     TrackUpdate,
     decode_points,
+    track_bytes,
 )
 from tests.helpers.processes import free_port
 
@@ -30,6 +31,11 @@ def pts(*ts: float, x0: float = 0.0) -> np.ndarray:
     t = np.asarray(ts, np.float64)
     nan = np.full_like(t, np.nan)
     return np.stack([t, x0 + 10 * t, 2 * t, nan, nan, nan], axis=1)
+
+
+def dense(n: int) -> np.ndarray:
+    """``n`` points 50 ms apart: all within the track window."""
+    return pts(*(0.05 * k for k in range(n)))
 
 
 def up(agent: str, points: np.ndarray, kind: int = 0) -> TrackUpdate:
@@ -48,10 +54,14 @@ def run(request: pytest.FixtureRequest) -> Run:
         server.client().flushall()
         redis_url = server.url
 
-    def make(ttl_s: float = 30.0, max_points: int = 1000) -> TrackStore:
+    def make(ttl_s: float = 30.0, max_points: int = 1000, max_bytes: int = 1 << 30) -> TrackStore:
+        """``max_bytes``: the memory store's bound, or Redis's budget of a tenant."""
         if redis_url is None:
-            return MemoryTrackStore(ttl_s, GAP, max_points)
-        return RedisTrackStore(redis_url, ttl_s, GAP, max_points, timeout_s=1.0, retry_s=0.5)
+            return MemoryTrackStore(ttl_s, GAP, max_points, max_bytes)
+        return RedisTrackStore(
+            redis_url, ttl_s, GAP, max_points, timeout_s=1.0, retry_s=0.5,
+            tenant_max_bytes=max_bytes,
+        )  # fmt: skip
 
     def go(scenario: Callable[[TrackStore], Awaitable[object]], **options: float) -> object:
         async def main() -> object:
@@ -163,6 +173,28 @@ def test_sessions_and_tenants_never_share_a_track(run: Run) -> None:
     run(scenario)
 
 
+def test_the_memory_store_evicts_the_least_recently_written_sessions_past_its_bytes() -> None:
+    session = 3 * track_bytes(dense(10))  # three agents of ten points
+    evicted: list[int] = []
+    store = MemoryTrackStore(30.0, GAP, 1000, 3 * session, on_evict=lambda: evicted.append(1))
+
+    async def write(name: str) -> None:
+        await store.merge("t", name, [up(a, dense(10)) for a in "abc"], NO_CUTOFF)
+
+    async def scenario() -> None:
+        for name in ("s1", "s2", "s3"):
+            await write(name)
+        assert store.nbytes == 3 * session and not evicted
+        await store.merge("t", "s1", [up("a", dense(1))], NO_CUTOFF)  # s1 is the newest now
+        await write("s4")  # past the bytes: s2, the least recently written, goes
+        assert len(evicted) == 1 and store.nbytes == 3 * session
+        assert not await store.session("t", "s2")
+        for kept in ("s1", "s3", "s4"):
+            assert set(await store.session("t", kept)) == {"a", "b", "c"}
+
+    asyncio.run(scenario())
+
+
 # -- Redis only ------------------------------------------------------------------------------
 
 
@@ -256,3 +288,32 @@ def test_redis_reads_the_earlier_text_members_too(redis_server) -> None:
     np.testing.assert_array_equal(
         track[:2, 1:], [[1.0, 0.5] + [np.nan] * 3, [2.0, 0.5, 0.25, 3.0, 0.0]]
     )
+
+
+def test_redis_refuses_a_tenant_past_its_budget_and_no_other(redis_server) -> None:
+    client = redis_server.client()
+    client.flushall()
+    budget = 64 * 100  # 100 points
+
+    async def scenario() -> None:
+        store = RedisTrackStore(redis_server.url, 0.5, GAP, 1000, 1.0, 5.0, tenant_max_bytes=budget)
+        await store.merge("acme", "s", [up("a", dense(60))], NO_CUTOFF)
+        with pytest.raises(TrackStoreUnavailable) as refused:  # 60 + 60 would pass 100
+            await store.merge("acme", "other", [up("a", dense(60))], NO_CUTOFF)
+        assert refused.value.reason == "budget" and "POP_REDIS_TENANT_MAX_BYTES" in str(
+            refused.value
+        )
+        # nothing written, and no back-off: another tenant is served at once (retry_s is 5 s)
+        assert not await store.session("acme", "other")
+        merged = await store.merge("globex", "s", [up("a", dense(60))], NO_CUTOFF)
+        assert len(merged.tracks["a"].points) == 60
+        # replacing points within the session's own bytes is fine: a replay adds nothing
+        await store.merge("acme", "s", [up("a", dense(30))], NO_CUTOFF)
+        usage, _ = store.usage_keys("acme")
+        assert int(client.hget(usage, "*")) == 64 * 60
+        await asyncio.sleep(0.6)  # the sessions expire, and their bytes are free again
+        await store.merge("acme", "other", [up("a", dense(90))], NO_CUTOFF)
+        assert int(client.hget(usage, "*")) == 64 * 90
+        await store.close()
+
+    asyncio.run(scenario())
