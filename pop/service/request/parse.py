@@ -483,17 +483,21 @@ class MapReader:
         return at
 
     def _lane_end(self, pos: int, final: bool, where: str) -> int:
-        """Where the lane at ``pos`` ends; refuses one longer than any valid lane."""
+        """Where the lane at ``pos`` ends; refuses one longer than any valid lane (once
+        that much of it has arrived: what arrived at once is one network read)."""
         try:
-            return self._value(pos, final)[1]
+            end = self._value(pos, final)[1]
         except _Incomplete:
-            if len(self._text) - pos > self.max_lane_chars:
-                raise TooLarge.at(
-                    where,
-                    f"over {self.max_lane_chars} characters of JSON: more than its three lines "
-                    "of POP_MAX_LANE_POINTS points take",
-                ) from None
-            raise
+            end = len(self._text)
+            if end - pos <= self.max_lane_chars:
+                raise
+        if end - pos > self.max_lane_chars:
+            raise TooLarge.at(
+                where,
+                f"over {self.max_lane_chars} characters of JSON: more than its three lines of "
+                "POP_MAX_LANE_POINTS points take",
+            )
+        return end
 
     def _value(self, pos: int, final: bool) -> tuple[Any, int]:
         """The JSON value at ``pos`` and where it ends, or :class:`_Incomplete` while the

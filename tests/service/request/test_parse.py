@@ -26,6 +26,7 @@ from scenes import request as standard_request  # noqa: E402
 
 from pop.service.errors import ServiceError, from_pydantic  # noqa: E402
 from pop.service.request.parse import (  # noqa: E402
+    MapReader,
     ParsedRequest,
     from_schema,
     parse_body,
@@ -40,7 +41,7 @@ from pop.service.request.resample import (  # noqa: E402
     resample_tracks,
 )
 from pop.service.request.results import AgentModes, PredictResult  # noqa: E402
-from pop.service.schemas import PredictRequest, PredictResponse, Skipped  # noqa: E402
+from pop.service.schemas import MapIn, PredictRequest, PredictResponse, Skipped  # noqa: E402
 from tests.helpers.messages import packed, track_path  # noqa: E402
 
 
@@ -468,3 +469,65 @@ def test_the_packed_json_answer_is_the_documented_schema_and_the_same_numbers() 
             got = np.stack([mc["trajectory"]["x"], mc["trajectory"]["y"]], axis=-1)
             np.testing.assert_array_equal(got, mp["trajectory"])
     assert len(result.json(packed=True)) < 0.95 * len(result.json())  # no brackets a point
+
+
+# -- registered maps, read as they arrive ----------------------------------------------------
+
+
+def read_map(body: bytes, chunk: int, max_lane_points: int = 2000) -> list:
+    reader = MapReader(max_lane_points)
+    lanes = [lane for k in range(0, len(body), chunk) for lane in reader.feed(body[k : k + chunk])]
+    return lanes + reader.close()
+
+
+def test_a_map_body_reads_in_any_chunks_as_the_schema_reads_it_whole() -> None:
+    lanes = [
+        {"id": f"l{i} \u00e9 {{\"}}", "centerline": [[i * 1.5, -2.25e3], [3, 4e-2]],
+         "left_boundary": [[0, 1]], "successors": ["l1"], "type": "bus", "is_intersection": True}
+        for i in range(40)
+    ]  # fmt: skip
+    for body in (json.dumps({"lanes": lanes}, indent=2), json.dumps({"lanes": lanes})):
+        whole = MapIn.model_validate_json(body).lanes
+        for chunk in (1, 2, 7, 100, 4096, len(body)):
+            assert read_map(body.encode(), chunk) == whole, chunk
+
+
+MAP_ERRORS = {
+    # body: (error class, the fields named)
+    b'{"lanes": [{"id": "a", "centerline": [[0, 0]], "junk": 1}, {"id": 5, "centerline": []}]}': (
+        None, ["lanes[0].junk", "lanes[1].id", "lanes[1].centerline"]),
+    b'{"lanes": [{"id": "a", "centerline": [[0, NaN]]}, 7]}': (
+        None, ["lanes[0].centerline[0][1]", "lanes[1]"]),
+    b'{"x": 1}': ("RequestError", ["x"]),
+    b'{"lanes": [], "x": 1}': ("RequestError", ["x"]),
+    b'{"lanes": [], "lanes": []}': ("RequestError", ["lanes"]),
+    b"{}": ("RequestError", ["lanes"]),
+    b'{"lanes": 5}': ("RequestError", ["lanes"]),
+    b"[]": ("RequestError", [""]),
+    b"": ("MalformedRequest", ["body"]),
+    b"{": ("MalformedRequest", ["body"]),
+    b'{"lanes": [{"id": "a", "centerline": [[0, 0]]} oops]}': ("MalformedRequest", ["body"]),
+    b'{"lanes": [{"id": "a", "centerline": [[0, 0]]},]}': ("MalformedRequest", ["body"]),
+    b'{"lanes": []} x': ("MalformedRequest", ["body"]),
+    b'{"lanes": [{"id": "a", "centerline": ' + b"[" * 5000 + b"]" * 5000 + b"}]}": (
+        "MalformedRequest", ["body"]),
+    b'{"lanes": [{"id": "a", "centerline": [' + b"[0, 0], " * 20_000 + b"[0, 0]]}]}": (
+        "TooLarge", ["lanes[0]"]),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("body", MAP_ERRORS, ids=range(len(MAP_ERRORS)))
+def test_a_map_body_that_is_no_map_is_refused_naming_what_is_wrong(body: bytes) -> None:
+    """A lane the schema refuses comes back as its errors (the builder collects them), the
+    rest is refused at once; whatever the chunks, the same answer."""
+    kind, fields = MAP_ERRORS[body]
+    answers = []
+    for chunk in (1, 64, len(body) + 1):
+        try:
+            lanes = read_map(body, chunk, max_lane_points=10)
+            answers.append(
+                (None, [e.field for lane in lanes if isinstance(lane, list) for e in lane])
+            )
+        except ServiceError as e:
+            answers.append((type(e).__name__, [f.field for f in e.errors]))
+    assert answers == [(kind, fields)] * 3

@@ -1,0 +1,288 @@
+"""Memory bounded by settings whatever the input (issue 20, finding 2), against real ``pop serve``
+processes (and a real ``redis-server``) with small bounds: the server's RSS (VmRSS of its
+process) during a big map, a flood of maps past the tenant's budget and a flood of big
+sessions; a map past its budget refused on both transports, while its body is still
+arriving; ``/livez`` answering during a big PUT; a tenant past its Redis budget degraded
+alone. Timings are ``bench/memory_bounds.py``'s, never asserted here."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import grpc
+import httpx
+import orjson
+import pytest
+
+from pop.v1 import prediction_pb2 as pb
+from pop.v1 import prediction_pb2_grpc as pb_grpc
+from tests.helpers.processes import ServeProcess, wait_until
+
+TENANT = "x-tenant"
+MAP_BUDGET = 8 << 20  # POP_MAX_MAP_BYTES_PER_TENANT: one map of 400,000 points fits, two not
+STORE_BYTES = 8 << 20  # POP_MEMORY_STORE_MAX_BYTES: three sessions of 50 agents x 1,000 points
+# RSS growth allowed over the server's RSS before each flood: the bounds above, the
+# transients of reading one map or one request, and the allocator's slack; without the
+# bounds each flood below grows RSS by 150-300 MiB
+RSS_GROWTH_MIB = 64
+LANES, LANE_POINTS = 2000, 200  # a map of 400,000 points, 6 MiB of JSON
+
+
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+class PeakRss:
+    """The largest VmRSS of ``pid`` while the block runs (sampled every 5 ms)."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.before = rss_mib(pid)
+        self.peak = self.before
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.005):
+            self.peak = max(self.peak, rss_mib(self.pid))
+
+    def __enter__(self) -> PeakRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.peak = max(self.peak, rss_mib(self.pid))
+
+    @property
+    def growth(self) -> float:
+        return self.peak - self.before
+
+
+def map_body(lanes: int = LANES, points: int = LANE_POINTS, prefix: str = "l") -> bytes:
+    """``lanes`` straight lanes of ``points`` points each, on a 60 m grid."""
+    return orjson.dumps(
+        {
+            "lanes": [
+                {"id": f"{prefix}{i}", "centerline": [
+                    [(i % 100) * 60.0 + 0.25 * k, (i // 100) * 60.0 + 0.001 * k]
+                    for k in range(points)]}
+                for i in range(lanes)
+            ]
+        }
+    )  # fmt: skip
+
+
+def session_body(session: str, agents: int = 50, points: int = 1000) -> bytes:
+    """A new session of ``agents`` agents x ``points`` points 5 ms apart, none predicted."""
+    return orjson.dumps(
+        {
+            "session_id": session,
+            "agents": [
+                {"id": f"a{i}", "type": "vehicle", "predict": False, "history": [
+                    {"t": 100.0 + 0.005 * k, "x": 0.01 * k, "y": float(i)} for k in range(points)]}
+                for i in range(agents)
+            ],
+        }
+    )  # fmt: skip
+
+
+def metric(base: str, name: str, **labels: str) -> float:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for family in text_string_to_metric_families(httpx.get(f"{base}/metrics").text):
+        for sample in family.samples:
+            if sample.name == name and all(sample.labels.get(k) == v for k, v in labels.items()):
+                return sample.value
+    return 0.0
+
+
+@contextlib.contextmanager
+def _serve(log: Path, env: dict[str, str]) -> Iterator[tuple[ServeProcess, str]]:
+    with ServeProcess(log, {"POP_TENANT_HEADER": TENANT, **env}) as served:
+        base = f"http://127.0.0.1:{served.port}"
+
+        def ready() -> bool:
+            try:
+                return httpx.get(f"{base}/readyz", timeout=2).status_code == 200
+            except httpx.TransportError:
+                return False
+
+        assert wait_until(ready, 120), served.log()
+        yield served, base
+        assert "Traceback" not in served.log(), served.log()
+
+
+@pytest.fixture(scope="module")
+def bounded(tmp_path_factory) -> Iterator[tuple[ServeProcess, str]]:
+    """``pop serve`` with the in-process store and small memory bounds."""
+    env = {
+        "POP_MAX_MAP_BYTES_PER_TENANT": str(MAP_BUDGET),
+        "POP_MEMORY_STORE_MAX_BYTES": str(STORE_BYTES),
+    }
+    with _serve(tmp_path_factory.mktemp("bounded") / "serve.log", env) as served:
+        yield served
+
+
+def test_a_big_map_is_read_in_bounded_memory_given_back_and_livez_answers(bounded) -> None:
+    served, base = bounded
+    small = httpx.put(f"{base}/v1/maps/warm-up", content=map_body(lanes=10))  # first-use costs
+    assert small.status_code == 201 and httpx.delete(f"{base}/v1/maps/warm-up").status_code == 204
+    body = map_body()
+    answers: list[tuple[float, int]] = []  # (when, status) of each /livez during the PUT
+    done = threading.Event()
+
+    def probe() -> None:
+        with httpx.Client(base_url=base, timeout=60) as client:
+            while not done.is_set():
+                status = client.get("/livez").status_code
+                answers.append((time.monotonic(), status))
+
+    with PeakRss(served.proc.pid) as put_rss, httpx.Client(base_url=base, timeout=120) as http:
+        prober = threading.Thread(target=probe, daemon=True)
+        prober.start()
+        wait_until(lambda: bool(answers))  # the probe runs before the PUT is sent
+        sent = time.monotonic()
+        put = http.put("/v1/maps/city", content=body, headers={"content-type": "application/json"})
+        answered = time.monotonic()
+        done.set()
+        prober.join(60)
+    assert put.status_code == 201, put.text
+    assert put.json()["points"] == LANES * LANE_POINTS
+    during = [status for when, status in answers if sent < when < answered]
+    print(f"\nPUT of {len(body) >> 20} MiB: RSS {put_rss.before:.0f} -> {put_rss.peak:.0f} MiB at "
+          f"its peak, {len(during)} /livez answers during it")  # fmt: skip
+    assert during and set(during) == {200}  # the event loop went on serving while it read
+    assert put_rss.growth < RSS_GROWTH_MIB
+    assert httpx.delete(f"{base}/v1/maps/city").status_code == 204
+    after = rss_mib(served.proc.pid)
+    print(f"after the DELETE: {after:.0f} MiB")
+    assert after - put_rss.before < RSS_GROWTH_MIB / 2  # what it freed went back to the system
+
+
+def test_maps_past_the_tenants_budget_are_refused_naming_it_on_both_transports(bounded) -> None:
+    served, base = bounded
+    json_headers = {"content-type": "application/json", TENANT: "acme"}
+    body = map_body()
+    with PeakRss(served.proc.pid) as flood, httpx.Client(base_url=base, timeout=120) as http:
+        statuses = [
+            http.put(f"/v1/maps/m{k}", content=body, headers=json_headers) for k in range(6)
+        ]
+    print(f"\n6 PUTs: RSS {flood.before:.0f} -> peak {flood.peak:.0f} MiB")
+    assert [r.status_code for r in statuses] == [201] + [413] * 5, [r.text for r in statuses]
+    refused = statuses[1].json()
+    assert refused["error"] == "payload_too_large"
+    assert refused["field"].startswith("lanes[")  # the lane at which the count passed it
+    assert "POP_MAX_MAP_BYTES_PER_TENANT" in refused["message"]
+    assert flood.growth < RSS_GROWTH_MIB
+    # a refused map left nothing: a GET finds none, and the budget is still the one map's
+    assert httpx.get(f"{base}/v1/maps/m1", headers=json_headers).status_code == 404
+
+    lanes = pb.Map(
+        lanes=[
+            pb.Lane(id=f"g{i}", centerline=[v for k in range(LANE_POINTS) for v in (i, 0.25 * k)])
+            for i in range(LANES)
+        ]
+    )
+    with grpc.insecure_channel(served.grpc_target) as channel:
+        stub = pb_grpc.PredictionServiceStub(channel)
+        with pytest.raises(grpc.RpcError) as e:
+            stub.PutMap(pb.PutMapRequest(map_id="g", map=lanes), metadata=[(TENANT, "acme")])
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "POP_MAX_MAP_BYTES_PER_TENANT" in e.value.details()
+        trailers = dict(e.value.trailing_metadata())
+        assert trailers["pop-error-field"].startswith("map.lanes[")
+        # another tenant's budget is its own
+        other = stub.PutMap(pb.PutMapRequest(map_id="g", map=lanes), metadata=[(TENANT, "globex")])
+        assert other.created
+    for k in range(6):
+        http_delete = httpx.delete(f"{base}/v1/maps/m{k}", headers=json_headers)
+        assert http_delete.status_code in (204, 404)
+    assert httpx.delete(f"{base}/v1/maps/g", headers={TENANT: "globex"}).status_code == 204
+
+
+def test_a_map_past_its_budget_is_refused_while_its_body_is_still_arriving(bounded) -> None:
+    """The budget is checked while the map is read: the 413 comes back before the client has
+    sent the rest of the body (a server that read the whole body first would wait for it)."""
+    served, _ = bounded
+    body = map_body(lanes=3 * LANES)  # three times the budget
+    head = (
+        f"PUT /v1/maps/partial HTTP/1.1\r\nhost: 127.0.0.1\r\n{TENANT}: initech\r\n"
+        f"content-type: application/json\r\ncontent-length: {len(body)}\r\n\r\n"
+    ).encode()
+    with socket.create_connection(("127.0.0.1", served.port), timeout=60) as s:
+        s.sendall(head + body[: len(body) * 2 // 3])  # twice the budget; the rest never comes
+        answer = s.recv(65536).decode("latin-1")
+    assert answer.startswith("HTTP/1.1 413"), answer[:300]
+    assert "POP_MAX_MAP_BYTES_PER_TENANT" in answer
+
+
+def test_a_flood_of_big_sessions_stays_within_the_stores_bytes(bounded) -> None:
+    served, base = bounded
+    evicted_before = metric(base, "pop_track_evictions_total")
+    with PeakRss(served.proc.pid) as flood, httpx.Client(base_url=base, timeout=120) as http:
+        for k in range(60):  # 60 sessions of 2.4 MB of tracks each: 144 MB unbounded
+            r = http.post(
+                "/v1/predict",
+                content=session_body(f"flood-{k}"),
+                headers={"content-type": "application/json"},
+            )
+            assert r.status_code == 200, r.text
+        again = http.post(
+            "/v1/predict",
+            content=session_body("flood-59", agents=1, points=1),
+            headers={"content-type": "application/json"},
+        )
+    print(f"\n60 sessions: RSS {flood.before:.0f} -> peak {flood.peak:.0f} MiB")
+    assert flood.growth < RSS_GROWTH_MIB
+    assert metric(base, "pop_track_store_bytes") <= STORE_BYTES
+    assert metric(base, "pop_track_evictions_total") - evicted_before >= 55
+    assert again.json()["cache"] == "hit"  # the most recent session was kept
+
+
+def test_a_tenant_past_its_redis_budget_is_degraded_and_no_other(redis_server, tmp_path) -> None:
+    redis_server.client().flushall()
+    budget = 64 * 2000  # 2,000 points
+    env = {"REDIS_URL": redis_server.url, "POP_REDIS_TENANT_MAX_BYTES": str(budget)}
+    with _serve(tmp_path / "serve.log", env) as (_, base):
+        _degrades_alone(redis_server, base, budget)
+
+
+def _degrades_alone(redis_server, base: str, budget: int) -> None:
+
+    def frame(tenant: str, session: str, start: float, points: int) -> dict:
+        body = {
+            "session_id": session,
+            "agents": [
+                {"id": f"a{i}", "type": "vehicle", "predict": False, "history": [
+                    {"t": start + 0.005 * k, "x": 0.01 * k, "y": float(i)} for k in range(points)]}
+                for i in range(10)
+            ],
+        }  # fmt: skip
+        r = httpx.post(f"{base}/v1/predict", json=body, headers={TENANT: tenant}, timeout=60)
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    assert frame("acme", "car-1", 100.0, 150)["cache"] == "miss"  # 1,500 points held
+    refused = frame("acme", "car-1", 100.75, 100)  # 1,000 more would pass 2,000
+    assert refused["cache"] == "unavailable"  # answered from the history it carried
+    assert frame("acme", "car-2", 100.0, 100)["cache"] == "unavailable"  # per tenant
+    assert metric(base, "pop_cache_errors_total", reason="budget") == 2
+    # the other tenant's cache works
+    assert frame("globex", "car-1", 100.0, 150)["cache"] == "miss"
+    assert frame("globex", "car-1", 100.75, 10)["cache"] == "hit"
+    # what acme holds in Redis is within its budget: the refused writes wrote nothing
+    client = redis_server.client()
+    held = sum(client.zcard(k) for k in client.keys("pop:trk:{acme:*"))
+    assert held == 1500 and 64 * held <= budget
+    # and a request of acme within what is left is served from its cache
+    assert frame("acme", "car-1", 100.0, 1)["cache"] == "hit"
