@@ -66,10 +66,10 @@ def release_free_memory() -> bool:
     """Give the memory that is free inside the process back to the system (glibc's
     ``malloc_trim``; True when it gave some back), after something large was freed.
 
-    Freed small blocks (a parsed request's objects, a deleted map's arrays, evicted tracks)
+    Freed small blocks (a parsed request's objects, a deleted map's arrays)
     lie between blocks still in use, so they stay resident: the heap only shrinks from its
     top (past :data:`TRIM_ABOVE`), and each thread's arena only by whole heaps. Measured:
-    a 57 MiB map PUT then DELETEd left 1.6 GiB resident. ``malloc_trim`` returns the free
+    a 61 MiB map PUT then DELETEd left 1.6 GiB resident. ``malloc_trim`` returns the free
     pages of every arena; it walks the free lists, a few ms for a GiB, so call it after rare
     large frees, not per request.
     """

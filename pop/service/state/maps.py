@@ -11,7 +11,7 @@ most ``max_maps`` of them, of at most ``max_bytes`` together.
 A registered map is built one lane at a time (:class:`MapBuilder`) from the lanes a
 transport reads one at a time, so its size is known while it is read: a map that would pass
 its tenant's budget is refused at the lane that passes it, and the whole request is never a
-tree of Python objects (a 57 MiB body of 4 M points was 1.3 GB of them; docs/operations.md,
+tree of Python objects (a 61 MiB body of 4 M points was 1.15 GB of them; docs/operations.md,
 "Memory bounds").
 """
 
