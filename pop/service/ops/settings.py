@@ -51,6 +51,12 @@ class Settings:
     # call to its slot's node (tracks and A/B scores; docs/operations.md, "Scale-out")
     redis_cluster: bool = False
     track_ttl_s: float = 30.0
+    # memory bounds (docs/operations.md, "Memory bounds"). The in-process track store holds at
+    # most this many bytes of tracks, least recently used sessions evicted first
+    memory_store_max_bytes: int = 64 << 20
+    # in Redis, each tenant's tracks hold at most this many bytes (64 a point): past it that
+    # tenant's requests are answered from the history they carry, other tenants' are not
+    redis_tenant_max_bytes: int = 64 << 20
     tenant_header: str | None = None
     max_agents: int = 1024
     max_points: int = 1000
@@ -58,6 +64,9 @@ class Settings:
     max_lane_points: int = 2000
     max_map_lanes: int = 200_000
     max_maps: int = 16
+    # what one tenant's registered maps hold in memory (lane graphs and their indexes), this
+    # one included; a PUT passing it is refused while it is read
+    max_map_bytes_per_tenant: int = 128 << 20
     # max_agents agents of 50 points in the point form, all six fields with 6 decimals, plus
     # a 100-lane map: 5.6 MiB compact JSON, 6.3 MiB with json.dumps' spaces, 10.8 MiB
     # indented (the packed form: 4.3 MiB; protobuf: 3.0 MiB); 16 MiB leaves room
