@@ -7,7 +7,8 @@ look up one of their own, so both see one model registry, one inference worker, 
 store, one set of keys and one set of per-tenant limits.
 
     settings ─► Service: metrics, registry ─► batcher (the one inference worker)
-                         store, maps, router, scorer (board), tenants, limits
+                         store, maps, router, scorer (board), tenants, limits,
+                         admission (both transports' calls in flight; the drain)
                          core = PredictionCore(all of the above)
 """
 
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 
 from pop.service.inference.batching import MicroBatcher
 from pop.service.inference.registry import ModelRegistry
+from pop.service.ops.admission import Admission
 from pop.service.ops.auth import Tenants
 from pop.service.ops.limits import TenantLimits
 from pop.service.ops.metrics import Metrics
@@ -49,6 +51,7 @@ class Service:
     scorer: OnlineScorer
     tenants: Tenants
     limits: TenantLimits
+    admission: Admission
     core: PredictionCore
     _loading: asyncio.Task[None] | None = field(default=None, repr=False)
 
@@ -121,6 +124,7 @@ def assemble(
         scorer=scorer,
         tenants=tenants,
         limits=limits,
+        admission=Admission(metrics),
         core=core,
     )
 

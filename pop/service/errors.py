@@ -68,24 +68,38 @@ class ModelUnavailable(ServiceError):
     code = "model_unavailable"
 
 
-class Overloaded(ServiceError):
-    """The inference queue is full: refused at once, nothing ran and nothing was stored
-    past the cache merge. HTTP 503 with ``Retry-After``; gRPC RESOURCE_EXHAUSTED."""
+class RetryLater(ServiceError):
+    """Refused before anything ran: the same call may be sent again (elsewhere) after
+    ``retry_after_s``, which HTTP says as ``Retry-After`` and gRPC as its retry pushback."""
 
     status = 503
-    code = "overloaded"
 
     def __init__(self, errors: Sequence[FieldError], retry_after_s: int = 1) -> None:
         super().__init__(errors)
         self.retry_after_s = retry_after_s
 
     @classmethod
-    def at(cls, field: str, message: str, retry_after_s: int = 1) -> Overloaded:
+    def at(cls, field: str, message: str, retry_after_s: int = 1) -> RetryLater:
         return cls([FieldError(field, message)], retry_after_s)
 
     @property
     def headers(self) -> dict[str, str]:
         return {"Retry-After": str(self.retry_after_s)}
+
+
+class Overloaded(RetryLater):
+    """The inference queue is full: refused at once, nothing ran and nothing was stored
+    past the cache merge. HTTP 503 with ``Retry-After``; gRPC RESOURCE_EXHAUSTED."""
+
+    code = "overloaded"
+
+
+class Draining(RetryLater):
+    """The server is shutting down (SIGTERM): a call it had not begun is refused before
+    anything runs, so that the client sends it to another replica. HTTP 503 with
+    ``Retry-After``; gRPC UNAVAILABLE, which the SDK's retry policy retries."""
+
+    code = "draining"
 
 
 def field_path(loc: Iterable[str | int]) -> str:

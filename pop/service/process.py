@@ -4,15 +4,30 @@ worker, one track store, one set of keys and limits).
 
 Order matters at both ends. Start: the service's parts (the models begin loading; gRPC
 health says NOT_SERVING and ``/readyz`` 503 until they are ready), then HTTP, then gRPC.
-On SIGTERM gRPC drains first — health NOT_SERVING, open streams end after their current
-frame, unary calls finish — then HTTP, and only then are the parts stopped, because the
-calls still draining use the track store and the inference worker.
+On SIGTERM both transports drain together, within one grace period (``GRACE_S``):
+
+1. the admission drains (:mod:`pop.service.ops.admission`): ``/readyz`` says ``draining``
+   and gRPC health NOT_SERVING; a call not begun yet is refused on either transport (HTTP
+   503 with ``Retry-After`` and ``Connection: close``, gRPC UNAVAILABLE with a retry
+   pushback: the SDK sends it again, to another replica); open streams end after their
+   current frame;
+2. every call begun before, on either transport, finishes (its work in the shared
+   inference batcher included), and the transports go quiet;
+3. only then is the gRPC server closed (GOAWAY), then HTTP, then the parts, which the
+   draining calls were still using.
+
+Why 2 before 3: closing the gRPC server first (as this module once did, while HTTP work
+filled the event loop) killed the calls that grpc.aio had not yet taken from gRPC's core;
+their clients got CANCELLED, which no retry policy retries (issue 20, finding 1; see
+:meth:`pop.service.ops.admission.Admission.settle`).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import socket
+import time
 from typing import Any
 
 import uvicorn
@@ -25,7 +40,10 @@ from pop.service.rpc.server import GrpcServer
 
 log = logging.getLogger(__name__)
 
-GRACE_S = 10.0  # in-flight calls get this long to finish at shutdown
+GRACE_S = 10.0  # in-flight calls get this long to finish at shutdown, both transports together
+# how long no call may have come before the servers close: a call waiting unseen in gRPC's
+# core is taken (and refused) well within this once nothing runs (Admission.settle)
+QUIET_S = 0.1
 
 
 class Server(uvicorn.Server):
@@ -49,7 +67,7 @@ class Server(uvicorn.Server):
                 log_level=log_level,
                 # None: uvicorn's own format; a dict: pop.service.ops.logs' (JSON lines)
                 log_config=log_config if log_config is not None else LOGGING_CONFIG,
-                timeout_graceful_shutdown=int(GRACE_S),
+                timeout_graceful_shutdown=int(GRACE_S),  # shutdown() sets what is left
                 # the C parser, not h11 (docs/performance.md); the standard event loop, which
                 # grpc.aio is tested on, whether or not uvloop happens to be installed
                 http="httptools",
@@ -84,7 +102,20 @@ class Server(uvicorn.Server):
         log.info("gRPC server on %s:%d", self.config.host, self.grpc.port)
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        deadline = time.monotonic() + GRACE_S
+        admission = self.service.admission
+        admission.drain()
         if self.grpc is not None:
-            await self.grpc.stop(GRACE_S)
+            await self.grpc.drain()
+        if not await admission.settle(deadline, QUIET_S):
+            log.warning(
+                "drain: %d calls still running after %g s; they are cancelled",
+                admission.in_flight,
+                GRACE_S,
+            )
+        if self.grpc is not None:
+            await self.grpc.stop(max(0.0, deadline - time.monotonic()))
+        # uvicorn's own wait for connections, within what is left of the same grace
+        self.config.timeout_graceful_shutdown = max(0, math.ceil(deadline - time.monotonic()))
         await super().shutdown(sockets)
         await self.service.stop()

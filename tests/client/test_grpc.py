@@ -151,9 +151,10 @@ def test_a_session_reconnects_when_its_stream_is_ended_by_the_server(client, liv
     with client.stream(sid, model="pop") as session:
         session.predict(scene_agents(scene, range(0, 1)), step_time(0))
         # what a draining server does to open streams: end them with UNAVAILABLE
-        grpc_server.loop.call_soon_threadsafe(grpc_server.servicer.drain)
+        admission = grpc_server.admission
+        grpc_server.loop.call_soon_threadsafe(admission.drain)
         assert wait_until(lambda: live.metric("pop_grpc_streams_open") == 0)
-        grpc_server.loop.call_soon_threadsafe(grpc_server.servicer._draining.clear)
+        grpc_server.loop.call_soon_threadsafe(admission._draining.clear)
         frame = session.predict(scene_agents(scene, range(1, 2)), step_time(1))
         assert session.reconnects == 1
     # the history survived in the track cache, not in the stream

@@ -16,7 +16,13 @@ from starlette.types import Scope
 
 from pop.service.assembly import Service
 from pop.service.http.errors import add_error_handlers
-from pop.service.http.middleware import BodyLimit, RequestMetrics, TenantGate, is_open_path
+from pop.service.http.middleware import (
+    BodyLimit,
+    DrainGate,
+    RequestMetrics,
+    TenantGate,
+    is_open_path,
+)
 from pop.service.http.openapi import publish_bodies, publish_security
 from pop.service.http.routes import maps, models, predictions, probes
 from pop.service.ops.settings import Settings
@@ -31,11 +37,13 @@ def create_app(service: Service) -> FastAPI:
         summary="Multimodal 6 s trajectory prediction for partially observed agents",
     )
     app.state.service = service  # for the routes' dependencies (pop/service/http/deps.py)
-    # added innermost first: metrics see every answer, the gate refuses before the body limit
+    # added innermost first: metrics see every answer, a draining server refuses before the
+    # tenant gate spends a token of the tenant's rate, the gate refuses before the body limit
     app.add_middleware(BodyLimit, limit_for=_body_limit(service.settings))
     app.add_middleware(
         TenantGate, tenants=service.tenants, limits=service.limits, metrics=service.metrics
     )
+    app.add_middleware(DrainGate, admission=service.admission)
     app.add_middleware(RequestMetrics, metrics=service.metrics)
     add_error_handlers(app)
     for routes in (predictions, models, maps, probes):

@@ -1,6 +1,7 @@
-"""ASGI middleware of the HTTP app, outermost first: request metrics, the tenant gate (keys,
-tenant, per-tenant limits: :mod:`pop.service.ops.auth`, :mod:`pop.service.ops.limits`), the body
-limit. Each refuses before any body is read."""
+"""ASGI middleware of the HTTP app, outermost first: request metrics, the drain gate (calls in
+flight, refusals while the server shuts down: :mod:`pop.service.ops.admission`), the tenant gate
+(keys, tenant, per-tenant limits: :mod:`pop.service.ops.auth`, :mod:`pop.service.ops.limits`),
+the body limit. Each refuses before any body is read."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from pop.service.errors import ServiceError
+from pop.service.errors import Draining, ServiceError
 from pop.service.http.errors import BodyTooLarge, send_error
 from pop.service.ops import request_ids
+from pop.service.ops.admission import Admission
 from pop.service.ops.auth import Tenants
 from pop.service.ops.limits import TenantLimits
 from pop.service.ops.metrics import Metrics
@@ -29,6 +31,40 @@ OPEN_PAGES = frozenset({"/ui", "/ui/"})  # the viewer's page; its API (/ui/api/.
 
 def is_open_path(path: str) -> bool:
     return path in OPEN_PATHS or path in OPEN_PAGES or path.startswith(OPEN_PREFIXES)
+
+
+CONNECTION_CLOSE = (b"connection", b"close")
+
+
+class DrainGate:
+    """Every call but the open paths' counted while it runs (:class:`Admission`); while the
+    server drains a new one is refused (503 ``draining`` with ``Retry-After``), and every
+    answer closes its connection, so that the client's next call opens a new one, which the
+    load balancer gives to a replica that is still ready."""
+
+    def __init__(self, app: ASGIApp, admission: Admission) -> None:
+        self.app = app
+        self.admission = admission
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or is_open_path(scope["path"]):
+            await self.app(scope, receive, send)
+            return
+
+        async def closing(message: Message) -> None:
+            if message["type"] == "http.response.start" and self.admission.draining:
+                message = {**message, "headers": [*message.get("headers", []), CONNECTION_CLOSE]}
+            await send(message)
+
+        try:
+            self.admission.admit("http")
+        except Draining as e:
+            await send_error(closing, e)
+            return
+        try:
+            await self.app(scope, receive, closing)
+        finally:
+            self.admission.release("http")
 
 
 class TenantGate:

@@ -152,8 +152,15 @@ class Metrics:
         self.refused = Counter(
             "pop_refused",
             "calls refused before they ran, by transport and reason (the error code: "
-            "unauthenticated, rate_limited, malformed_request, invalid_request)",
+            "unauthenticated, rate_limited, malformed_request, invalid_request, draining)",
             ["transport", "reason"],
+            registry=r,
+        )
+        # pop/service/ops/admission.py: what a drain waits for (open paths not counted)
+        self.calls_in_flight = Gauge(
+            "pop_calls_in_flight",
+            "calls begun and not yet ended, by transport (http, grpc; a stream: while open)",
+            ["transport"],
             registry=r,
         )
         self.grpc_frames = Counter(

@@ -1,8 +1,10 @@
 """The gRPC side of the tenant rule (:mod:`pop.service.ops.auth`), as a server interceptor:
 every ``PredictionService`` call authenticated (when keys are configured), held to its
-tenant's limits (:mod:`pop.service.ops.limits`), and its bytes checked to be a message. A
-refused call is answered by a handler that only aborts, so the servicer never runs; the
-health and reflection services pass untouched.
+tenant's limits (:mod:`pop.service.ops.limits`), its bytes checked to be a message, and
+counted while it runs, or refused while the server drains (:mod:`pop.service.ops.admission`).
+A refused call is answered by a handler that only aborts, before any header is sent, so the
+servicer never runs and the client may retry it; the health and reflection services pass
+untouched.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from typing import Any
 import grpc
 from google.protobuf.message import DecodeError
 
-from pop.service.errors import MalformedRequest, ServiceError
+from pop.service.errors import Draining, MalformedRequest, ServiceError
+from pop.service.ops.admission import Admission
 from pop.service.ops.auth import Tenants
 from pop.service.ops.limits import RateLimited, TenantLimits
 from pop.service.ops.metrics import Metrics
@@ -26,10 +29,15 @@ class GrpcTenantGate(grpc.aio.ServerInterceptor):
     """The interceptor of the module's rule; ``metrics`` counts what it refuses."""
 
     def __init__(
-        self, tenants: Tenants, limits: TenantLimits, metrics: Metrics | None = None
+        self,
+        tenants: Tenants,
+        limits: TenantLimits,
+        admission: Admission,
+        metrics: Metrics | None = None,
     ) -> None:
         self.tenants = tenants
         self.limits = limits
+        self.admission = admission
         self.metrics = metrics
 
     async def intercept_service(
@@ -47,7 +55,7 @@ class GrpcTenantGate(grpc.aio.ServerInterceptor):
         except ServiceError as e:
             self._count(e)
             return _refusing(handler, e)
-        return _guarded(handler, self.limits, tenant, self._count)
+        return _guarded(handler, self.limits, self.admission, tenant, self._count)
 
     def _count(self, e: ServiceError) -> None:
         if self.metrics is not None:
@@ -110,11 +118,15 @@ def _safe(deserialize: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] 
 def _guarded(
     handler: grpc.RpcMethodHandler,
     limits: TenantLimits,
+    admission: Admission,
     tenant: str,
     count: Callable[[ServiceError], None],
 ) -> grpc.RpcMethodHandler:
-    """The servicer's handler behind the malformed-bytes check, streams also behind the
-    tenant's open-stream limit."""
+    """The servicer's handler behind the admission (counted while it runs, refused while the
+    server drains) and the malformed-bytes check, streams also behind the tenant's
+    open-stream limit. Admission is taken when the handler begins, not when the call is
+    matched: a call cancelled before its request arrived never runs its handler, and would
+    never be released."""
     kwargs = {
         "request_deserializer": _safe(handler.request_deserializer),
         "response_serializer": handler.response_serializer,
@@ -123,10 +135,17 @@ def _guarded(
         unary = handler.unary_unary
 
         async def checked(request: Any, context: grpc.aio.ServicerContext) -> Any:
-            if isinstance(request, _Malformed):
-                count(request.error)
-                await abort(context, request.error)
-            return await unary(request, context)
+            try:
+                admission.admit("grpc")
+            except Draining as e:
+                await abort(context, e)  # no header sent yet: the client's policy retries it
+            try:
+                if isinstance(request, _Malformed):
+                    count(request.error)
+                    await abort(context, request.error)
+                return await unary(request, context)
+            finally:
+                admission.release("grpc")
 
         return grpc.unary_unary_rpc_method_handler(checked, **kwargs)
     if handler.request_streaming and handler.response_streaming:
@@ -146,7 +165,19 @@ def _guarded(
             finally:
                 limits.close_stream(tenant)
 
-        return grpc.stream_stream_rpc_method_handler(limited, **kwargs)
+        async def admitted(requests: Any, context: grpc.aio.ServicerContext) -> Any:
+            try:
+                admission.admit("grpc")
+            except Draining as e:
+                await abort(context, e)
+                return
+            try:
+                async for result in limited(requests, context):
+                    yield result
+            finally:
+                admission.release("grpc")
+
+        return grpc.stream_stream_rpc_method_handler(admitted, **kwargs)
     return handler
 
 

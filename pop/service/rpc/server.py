@@ -55,12 +55,17 @@ class GrpcServer:
     def __init__(self, service: Service, host: str, port: int) -> None:
         settings = service.settings
         self.registry = service.registry
-        self.servicer = PredictionServicer(service.core, service.tenants, service.metrics, settings)
+        self.admission = service.admission
+        self.servicer = PredictionServicer(
+            service.core, service.tenants, service.metrics, settings, service.admission
+        )
         self.health = health.aio.HealthServicer()
         self.options = server_options(settings)
         self.server = grpc.aio.server(
             # API keys and per-tenant limits: the same ones as HTTP's (pop/service/assembly.py)
-            interceptors=[GrpcTenantGate(service.tenants, service.limits, service.metrics)],
+            interceptors=[
+                GrpcTenantGate(service.tenants, service.limits, service.admission, service.metrics)
+            ],
             # past this many open calls (streams included) new ones get RESOURCE_EXHAUSTED
             maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
             options=self.options,
@@ -96,11 +101,17 @@ class GrpcServer:
             for name in ("", SERVICE_NAME):
                 await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
 
-    async def stop(self, grace_s: float) -> None:
-        """Drain: health says NOT_SERVING, streams end after their current frame, unary
-        calls in flight get ``grace_s`` to finish."""
+    async def drain(self) -> None:
+        """Shutdown begins: health says NOT_SERVING, and stays so (new calls are refused and
+        open streams end after their current frame: the admission's drain, which both
+        transports share)."""
         if self._watch is not None:
             self._watch.cancel()
         await self.health.enter_graceful_shutdown()
-        self.servicer.drain()
+
+    async def stop(self, grace_s: float) -> None:
+        """Close the server: GOAWAY to every client, so that its channel reconnects
+        elsewhere. Only after :meth:`drain` and the admission's settle: gRPC's core kills
+        every call it holds that the servicer has not been handed yet (the client sees
+        CANCELLED), and cancels calls still running after ``grace_s``."""
         await self.server.stop(grace_s)

@@ -19,6 +19,7 @@ import grpc
 
 from pop.service.errors import NotFound, Overloaded, RequestError, ServiceError, TooLarge
 from pop.service.ops import request_ids
+from pop.service.ops.admission import Admission
 from pop.service.ops.auth import Tenants
 from pop.service.ops.metrics import Metrics, StageTimes
 from pop.service.ops.request_ids import request_id
@@ -102,19 +103,21 @@ def _rpc(
 
 class PredictionServicer(pb_grpc.PredictionServiceServicer):
     def __init__(
-        self, core: PredictionCore, tenants: Tenants, metrics: Metrics, settings: Settings
+        self,
+        core: PredictionCore,
+        tenants: Tenants,
+        metrics: Metrics,
+        settings: Settings,
+        admission: Admission,
     ) -> None:
         self.core = core
         self.tenants = tenants
         self.metrics = metrics
         self.settings = settings
+        # once the server drains, every open stream ends after the frame it is answering
+        # (UNAVAILABLE, so that the client reconnects, to another replica if there is one)
+        self.admission = admission
         self.open_streams = 0
-        self._draining = asyncio.Event()
-
-    def drain(self) -> None:
-        """Shutdown: every open stream ends after the frame it is answering (UNAVAILABLE, so
-        that the client reconnects, to another replica if there is one)."""
-        self._draining.set()
 
     # -- unary -----------------------------------------------------------------------------
 
@@ -179,7 +182,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 tenant = self._tenant(context)
                 async for result in self._answer(frames, tenant, stream):
                     yield result
-                if self._draining.is_set():
+                if self.admission.draining:
                     outcome.code = grpc.StatusCode.UNAVAILABLE
                     await context.abort(outcome.code, SHUTDOWN_MESSAGE)
         finally:
@@ -192,7 +195,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
         """Frames in, results out, one at a time and in order, until the client closes its
         side or the server drains."""
         incoming = aiter(frames)
-        drained = asyncio.ensure_future(self._draining.wait())
+        drained = asyncio.ensure_future(self.admission.wait_draining())
         try:
             while True:
                 next_frame = asyncio.ensure_future(anext(incoming))

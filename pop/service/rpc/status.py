@@ -9,10 +9,13 @@ from __future__ import annotations
 import grpc
 from google.rpc import code_pb2, error_details_pb2, status_pb2
 
-from pop.service.errors import MAX_REPORTED_ERRORS, ServiceError
+from pop.service.errors import MAX_REPORTED_ERRORS, RetryLater, ServiceError
 
 ERROR_FIELD_KEY = "pop-error-field"  # trailing metadata: the first offending field
 ERROR_CODE_KEY = "pop-error-code"  # trailing metadata: the service's error code
+# trailing metadata: how long gRPC's retry policy waits before it sends the call again (its
+# Retry-After), instead of its own backoff
+RETRY_PUSHBACK_KEY = "grpc-retry-pushback-ms"
 # trailing metadata: the serialized google.rpc.Status (what grpc_status.rpc_status reads)
 STATUS_DETAILS_KEY = "grpc-status-details-bin"
 # what an error's trailers (the message, percent-encoded, and the rich status, base64, which
@@ -89,6 +92,8 @@ async def abort(context: grpc.aio.ServicerContext, e: ServiceError) -> None:
         (ERROR_FIELD_KEY, field.encode("ascii", "replace").decode()),
         (ERROR_CODE_KEY, e.code),
     ]
+    if isinstance(e, RetryLater):
+        trailers.append((RETRY_PUSHBACK_KEY, str(e.retry_after_s * 1000)))
     message, status = error_status(e, code)
     if status is not None:
         trailers.append((STATUS_DETAILS_KEY, status.SerializeToString()))

@@ -17,11 +17,17 @@ async def livez() -> dict[str, str]:
     return {"status": "alive"}
 
 
-@router.get("/readyz", responses={503: {"description": "models loading or unusable"}})
+@router.get(
+    "/readyz", responses={503: {"description": "models loading or unusable, or shutting down"}}
+)
 async def readyz(service: ServiceDep) -> JSONResponse:
     registry, store = service.registry, service.store
+    if service.admission.draining:  # SIGTERM: the load balancer should send calls elsewhere
+        status = "draining"
+    else:
+        status = "ready" if registry.ready else ("failed" if registry.loaded else "loading")
     body = {
-        "status": "ready" if registry.ready else ("failed" if registry.loaded else "loading"),
+        "status": status,
         "models": {
             name: {"ready": e.ready, "version": e.version, "error": e.error}
             for name, e in registry.entries.items()
@@ -29,7 +35,7 @@ async def readyz(service: ServiceDep) -> JSONResponse:
         # the cache degrades gracefully, so it never makes the service unready
         "track_store": {"kind": store.kind, "reachable": await store.ping()},
     }
-    return JSONResponse(body, status_code=200 if registry.ready else 503)
+    return JSONResponse(body, status_code=200 if status == "ready" else 503)
 
 
 @router.get(

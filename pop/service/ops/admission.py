@@ -1,0 +1,80 @@
+"""Which calls the service takes on, and the wait for the ones it took when it shuts down.
+
+Both transports ask :class:`Admission` before they begin a call (HTTP:
+``pop.service.http.middleware.DrainGate``; gRPC: ``pop.service.rpc.gate``) and tell it when the
+call has ended, so one count covers every call in flight, whichever transport carried it and
+wherever its work waits (the shared inference batcher included). On SIGTERM the process host
+(:mod:`pop.service.process`) calls :meth:`Admission.drain`: from then on a new call is refused
+with :class:`~pop.service.errors.Draining` (HTTP 503 with ``Retry-After``, gRPC UNAVAILABLE: the
+SDK retries both, elsewhere), readiness says ``draining``, open streams end after their
+current frame, and :meth:`Admission.settle` waits until the calls admitted before have ended.
+The open paths (probes, metrics) are not counted: they answer while draining.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from pop.service.errors import Draining
+from pop.service.ops.metrics import Metrics
+
+RETRY_AFTER_S = 1  # what a refused call is told to wait before it is sent again (elsewhere)
+POLL_S = 0.01
+
+
+class Admission:
+    def __init__(self, metrics: Metrics) -> None:
+        self.metrics = metrics
+        self.in_flight = 0
+        self._draining = asyncio.Event()
+        self._last_call = time.monotonic()  # the newest admission, refusal or end of a call
+
+    @property
+    def draining(self) -> bool:
+        return self._draining.is_set()
+
+    def drain(self) -> None:
+        """Refuse new calls from now on (idempotent)."""
+        self._draining.set()
+
+    async def wait_draining(self) -> None:
+        """Returns once :meth:`drain` has been called (streams watch this)."""
+        await self._draining.wait()
+
+    def admit(self, transport: str) -> None:
+        """Count a call that is about to begin, or raise :class:`Draining` (nothing ran).
+        Every admitted call must be :meth:`release`-d when it ends, however it ends."""
+        self._last_call = time.monotonic()
+        if self.draining:
+            self.metrics.refused.labels(transport, Draining.code).inc()
+            raise Draining.at(
+                "",
+                "the server is shutting down: send the call to another replica",
+                retry_after_s=RETRY_AFTER_S,
+            )
+        self.in_flight += 1
+        self.metrics.calls_in_flight.labels(transport).inc()
+
+    def release(self, transport: str) -> None:
+        self._last_call = time.monotonic()
+        self.in_flight -= 1
+        self.metrics.calls_in_flight.labels(transport).dec()
+
+    async def settle(self, deadline: float, quiet_s: float) -> bool:
+        """Wait until every admitted call has ended and no call has come for ``quiet_s``
+        (monotonic ``deadline``); False if the deadline came first.
+
+        Why the quiet: grpc.aio takes calls from gRPC's core one at a time, on this event
+        loop, and a busy loop (HTTP bodies being parsed, say) leaves calls that have arrived
+        waiting in the core, unseen by the servicer. Stopping the gRPC server kills those
+        (its shutdown drops every call not yet handed to the application: the client gets
+        CANCELLED, which no retry policy retries). Once nothing is in flight the loop is idle
+        and takes a waiting call within milliseconds, so a quiet moment means that the core
+        holds none: each has been refused (UNAVAILABLE, retried elsewhere) or served."""
+        while time.monotonic() < deadline:
+            quiet = time.monotonic() - self._last_call >= quiet_s
+            if self.in_flight == 0 and quiet:
+                return True
+            await asyncio.sleep(POLL_S)
+        return False
