@@ -9,6 +9,7 @@ untouched.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from typing import Any
 
@@ -160,8 +161,9 @@ def _guarded(
                 return
             try:
                 frames = _checked_frames(requests, limits, tenant, count)
-                async for result in behavior(frames, context):
-                    yield result
+                async with contextlib.aclosing(behavior(frames, context)) as results:
+                    async for result in results:
+                        yield result
             finally:
                 limits.close_stream(tenant)
 
@@ -172,8 +174,11 @@ def _guarded(
                 await abort(context, e)
                 return
             try:
-                async for result in limited(requests, context):
-                    yield result
+                # closed here, not whenever the collector finds it: the call counts as in
+                # flight (and its stream as open) until its cleanup has run
+                async with contextlib.aclosing(limited(requests, context)) as results:
+                    async for result in results:
+                        yield result
             finally:
                 admission.release("grpc")
 

@@ -196,12 +196,12 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
         side or the server drains."""
         incoming = aiter(frames)
         drained = asyncio.ensure_future(self.admission.wait_draining())
+        next_frame: asyncio.Future[pb.StreamFrame] | None = None
         try:
             while True:
                 next_frame = asyncio.ensure_future(anext(incoming))
                 await asyncio.wait({next_frame, drained}, return_when=asyncio.FIRST_COMPLETED)
                 if not next_frame.done():
-                    next_frame.cancel()
                     return
                 try:
                     frame = next_frame.result()
@@ -226,6 +226,8 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 yield result
         finally:
             drained.cancel()
+            if next_frame is not None:
+                _abandon(next_frame)
 
     async def _frame(
         self, frame: pb.StreamFrame, tenant: str, stream: _StreamState, stages: StageTimes
@@ -281,6 +283,16 @@ class _StreamState:
     def __init__(self) -> None:
         self.session_id: str | None = None
         self.timestamp: float | None = None
+
+
+def _abandon(read: asyncio.Future) -> None:
+    """Cancel the read of a stream's next frame that nobody will wait for any more, and take
+    its outcome whenever it comes. When the call ends (the client cancels, its deadline
+    passes) while the read is pending, the read still finishes, with StopAsyncIteration (the
+    request stream ended) or an error; left alone, asyncio logs it as "Task exception was
+    never retrieved" (issue 20, finding 8)."""
+    read.cancel()
+    read.add_done_callback(lambda done: done.cancelled() or done.exception())
 
 
 def _check_map_id(map_id: str) -> None:

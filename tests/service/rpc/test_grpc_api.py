@@ -818,6 +818,51 @@ def test_sigterm_ends_open_streams_cleanly_and_the_process_exits(av2_scene, tmp_
         assert "Application shutdown complete" in served.log()
 
 
+def test_cancelled_and_timed_out_streams_end_cleanly(av2_scene, tmp_path) -> None:
+    """Issue 20, finding 8: a stream the client cancels, or whose 1-5 ms deadline passes,
+    while the server waits for its next frame ends DEADLINE_EXCEEDED or CANCELLED, and the
+    server logs nothing about it (it logged "Task exception was never retrieved ...
+    StopAsyncIteration": the read of the next frame, left behind when the call ended)."""
+    scene, focal = av2_scene, focal_id(av2_scene)
+    with ServeProcess(tmp_path / "serve.log") as served:
+        proc, target = served.proc, served.grpc_target
+        assert wait_until(lambda: _serving(target), 60), served.log()
+        codes = set()
+        with grpc.insecure_channel(target) as channel:
+            stub = pb_grpc.PredictionServiceStub(channel)
+            for k in range(20):
+                hold = threading.Event()
+
+                def open_frames(sid: str, hold: threading.Event = hold) -> Iterator[pb.StreamFrame]:
+                    yield from frames(scene, sid, range(1), focal)
+                    hold.wait(30)
+
+                stream = stub.StreamPredict(open_frames(session()))
+                assert next(stream).sequence == 0
+                stream.cancel()  # the server is waiting for the next frame
+                hold.set()
+                deadline_s = (1 + k % 5) / 1000
+                try:
+                    list(
+                        stub.StreamPredict(
+                            frames(scene, session(), range(3), focal), timeout=deadline_s
+                        )
+                    )
+                    codes.add(grpc.StatusCode.OK)
+                except grpc.RpcError as e:
+                    codes.add(e.code())
+        assert codes <= {
+            grpc.StatusCode.OK,
+            grpc.StatusCode.DEADLINE_EXCEEDED,
+            grpc.StatusCode.CANCELLED,
+        }, codes
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+        log = served.log()
+    assert "Application shutdown complete" in log
+    assert "never retrieved" not in log and "Traceback" not in log, log[-3000:]
+
+
 def _serving(target: str) -> bool:
     try:
         return health(target) == SERVING
