@@ -5,9 +5,11 @@ and the replay command on real AV2 and CommonRoad scenes."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -34,7 +36,7 @@ from pop.client.grpc import (
     service_config,
 )
 from pop.client.http import RetryPolicy
-from pop.client.types import PredictRequest, TransportError
+from pop.client.types import PredictRequest, Timeout, TransportError
 from pop.replay.scenes import load_scene, scene_agents, scene_lanes, step_time
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
@@ -159,6 +161,30 @@ def test_a_session_reconnects_when_its_stream_is_ended_by_the_server(client, liv
         assert session.reconnects == 1
     # the history survived in the track cache, not in the stream
     assert frame.result.by_agent()[focal(scene)].history_steps == 2
+
+
+def test_a_frame_past_its_timeout_raises_and_the_next_frame_gets_its_own_answer(
+    client, live, scene
+) -> None:
+    """Issue 20, finding 8: a frame not answered within ``frame_timeout`` is a Timeout
+    (DEADLINE_EXCEEDED), and the session goes on. It kept the cancelled stream: the next frame
+    got that stream's CANCELLED, or the late answer of the frame before ("answer 0 to frame
+    1", INTERNAL)."""
+    release = threading.Event()
+    held = asyncio.run_coroutine_threadsafe(
+        live.service.batcher.call(lambda: release.wait(30)), live.server.grpc.loop
+    )  # the inference worker is busy: no frame is answered until it is released
+    sid = f"sdk-{uuid.uuid4().hex[:8]}"
+    with client.stream(sid, model="pop", frame_timeout=0.5) as session:
+        with pytest.raises(Timeout) as caught:
+            session.predict(scene_agents(scene, range(0, 1)), step_time(0))
+        assert caught.value.status == "DEADLINE_EXCEEDED"
+        release.set()
+        held.result(10)
+        session.frame_timeout = 30
+        frame = session.predict(scene_agents(scene, range(1, 2)), step_time(1))
+    assert frame.sequence == 1 and session.reconnects == 1
+    assert frame.result.by_agent()[focal(scene)].history_steps == 2  # both frames' points
 
 
 def test_unavailable_is_retried_with_backoff_and_other_errors_are_not() -> None:

@@ -511,7 +511,9 @@ class StreamSession:
     a refused frame raises (an :class:`~pop.client.types.InvalidRequest` naming the field)
     and the stream goes on. When the stream ends with UNAVAILABLE (the server drains for a
     restart), the next frame reopens it with backoff: the session's tracks live in the
-    service's track cache, not in the stream."""
+    service's track cache, not in the stream. A frame not answered within ``frame_timeout``
+    raises :class:`~pop.client.types.Timeout` and cancels the stream (its late answer would
+    otherwise be taken for the next frame's); the next frame opens a new one."""
 
     def __init__(
         self,
@@ -534,6 +536,7 @@ class StreamSession:
         self._open()
 
     def _open(self) -> None:
+        self._cancelled = False  # by a frame's timeout: the next frame opens a new stream
         self._outgoing: queue.Queue[Any] = queue.Queue()
         self._incoming: queue.Queue[Any] = queue.Queue()
         self._call = self.client.stub.StreamPredict(
@@ -573,6 +576,9 @@ class StreamSession:
             agents, self.model, self.session_id, timestamp, None, self.map_id, self.num_modes
         )
         message = pb.StreamFrame(sequence=next(self._sequence), request=request_message(request))
+        if self._cancelled:
+            self.reconnects += 1
+            self._open()
         attempt = 0
         while True:
             try:
@@ -592,6 +598,7 @@ class StreamSession:
             answer = self._incoming.get(timeout=self.frame_timeout)
         except queue.Empty:
             self._call.cancel()
+            self._cancelled = True
             raise Timeout(
                 f"no answer to frame {message.sequence} within {self.frame_timeout:g} s",
                 status="DEADLINE_EXCEEDED",
