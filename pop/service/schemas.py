@@ -219,6 +219,12 @@ class PredictResponse(BaseModel):
     predictions: list[AgentPrediction]
     skipped: list[Skipped] = Field(default_factory=list)
     cache: CacheStatus
+    ab_fallback_from: str | None = Field(
+        None,
+        description='with model "ab": the arm the policy chose for this request when that '
+        "arm's model was not ready, so that the ready arm `model` served it instead; null "
+        "otherwise",
+    )
 
 
 class ModelPredictions(BaseModel):
@@ -289,6 +295,16 @@ class ArmReport(BaseModel):
     mean_top_ade: float | None
     mean_top_fde: float | None
     latency_ms: LatencyMs
+    ready: bool = Field(
+        True,
+        description="the arm's model is ready on the replica that answers; an arm that is not "
+        "gets no A/B traffic (its requests go to the ready arms)",
+    )
+    routed_weight: float = Field(
+        description="the share of A/B traffic the arm gets now: its weight among the ready "
+        "arms, 0 while it is not ready"
+    )
+    not_ready: str | None = Field(None, description="why the arm is not ready; null when it is")
 
 
 class ABReport(BaseModel):

@@ -171,6 +171,7 @@ def predict_result(r: pb.PredictResponse) -> PredictResult:
         predictions=_predictions(r.predictions),
         skipped=_skipped(r.skipped),
         cache=r.cache,
+        ab_fallback_from=_optional(r, "ab_fallback_from"),
     )
 
 
@@ -235,6 +236,9 @@ def ab_report(r: pb.ABReport) -> ABReport:
                 mean_top_ade=_optional(a, "mean_top_ade"),
                 mean_top_fde=_optional(a, "mean_top_fde"),
                 latency_ms=LatencyMs(*(_optional(a.latency_ms, k) for k in ("p50", "p90", "p99"))),
+                ready=a.ready if a.HasField("ready") else True,  # absent from older servers
+                routed_weight=_optional(a, "routed_weight"),
+                not_ready=_optional(a, "not_ready"),
             )
             for a in r.arms
         ),

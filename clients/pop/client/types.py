@@ -263,7 +263,8 @@ class PredictResult:
     """The answer of ``/v1/predict``. ``model`` is the model that answered (the A/B arm for
     ``model="ab"``); ``timestamp`` is "now" (None when no agent had any point); ``cache``
     is ``off`` (no session), ``miss``, ``hit`` or ``unavailable`` (the track store was
-    down: answered from the request's points alone)."""
+    down: answered from the request's points alone); ``ab_fallback_from`` is the A/B arm
+    the policy chose when its model was not ready (``model`` stood in for it), else None."""
 
     model: str
     model_version: str
@@ -273,6 +274,7 @@ class PredictResult:
     predictions: tuple[AgentPrediction, ...]
     skipped: tuple[Skipped, ...]
     cache: str
+    ab_fallback_from: str | None = None
 
     def by_agent(self) -> dict[str, AgentPrediction]:
         return _by_agent(self.predictions)
@@ -288,6 +290,7 @@ class PredictResult:
             predictions=tuple(AgentPrediction.from_json(p) for p in data["predictions"]),
             skipped=tuple(Skipped.from_json(s) for s in data.get("skipped", ())),
             cache=str(data["cache"]),
+            ab_fallback_from=data.get("ab_fallback_from"),
         )
 
 
@@ -436,7 +439,9 @@ class LatencyMs:
 @dataclass(frozen=True)
 class ArmReport:
     """One A/B arm: traffic, predictions scored against the observed future (metres;
-    None until one was scored) and latency."""
+    None until one was scored) and latency; whether its model is ready on the replica that
+    answered (an arm that is not gets no traffic: ``routed_weight`` 0, ``not_ready`` says
+    why) and its share of the traffic now."""
 
     model: str
     model_version: str | None
@@ -450,6 +455,9 @@ class ArmReport:
     mean_top_ade: float | None
     mean_top_fde: float | None
     latency_ms: LatencyMs
+    ready: bool = True
+    routed_weight: float | None = None  # None from servers before it existed
+    not_ready: str | None = None
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> ArmReport:
@@ -466,6 +474,9 @@ class ArmReport:
             mean_top_ade=_optional_float(data.get("mean_top_ade")),
             mean_top_fde=_optional_float(data.get("mean_top_fde")),
             latency_ms=LatencyMs.from_json(data.get("latency_ms") or {}),
+            ready=bool(data.get("ready", True)),
+            routed_weight=_optional_float(data.get("routed_weight")),
+            not_ready=data.get("not_ready"),
         )
 
 

@@ -128,7 +128,7 @@ class Skipped(_message.Message):
     def __init__(self, agent_id: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class PredictResponse(_message.Message):
-    __slots__ = ("model", "model_version", "session_id", "timestamp", "time_step", "predictions", "skipped", "cache")
+    __slots__ = ("model", "model_version", "session_id", "timestamp", "time_step", "predictions", "skipped", "cache", "ab_fallback_from")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
@@ -137,6 +137,7 @@ class PredictResponse(_message.Message):
     PREDICTIONS_FIELD_NUMBER: _ClassVar[int]
     SKIPPED_FIELD_NUMBER: _ClassVar[int]
     CACHE_FIELD_NUMBER: _ClassVar[int]
+    AB_FALLBACK_FROM_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_version: str
     session_id: str
@@ -145,7 +146,8 @@ class PredictResponse(_message.Message):
     predictions: _containers.RepeatedCompositeFieldContainer[AgentPrediction]
     skipped: _containers.RepeatedCompositeFieldContainer[Skipped]
     cache: str
-    def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., time_step: _Optional[float] = ..., predictions: _Optional[_Iterable[_Union[AgentPrediction, _Mapping]]] = ..., skipped: _Optional[_Iterable[_Union[Skipped, _Mapping]]] = ..., cache: _Optional[str] = ...) -> None: ...
+    ab_fallback_from: str
+    def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., session_id: _Optional[str] = ..., timestamp: _Optional[float] = ..., time_step: _Optional[float] = ..., predictions: _Optional[_Iterable[_Union[AgentPrediction, _Mapping]]] = ..., skipped: _Optional[_Iterable[_Union[Skipped, _Mapping]]] = ..., cache: _Optional[str] = ..., ab_fallback_from: _Optional[str] = ...) -> None: ...
 
 class ModelPredictions(_message.Message):
     __slots__ = ("model", "model_version", "predictions")
@@ -306,7 +308,7 @@ class LatencyMs(_message.Message):
     def __init__(self, p50: _Optional[float] = ..., p90: _Optional[float] = ..., p99: _Optional[float] = ...) -> None: ...
 
 class ArmReport(_message.Message):
-    __slots__ = ("model", "model_version", "weight", "requests", "scored_predictions", "pending_predictions", "unscorable_predictions", "mean_min_ade", "mean_min_fde", "mean_top_ade", "mean_top_fde", "latency_ms")
+    __slots__ = ("model", "model_version", "weight", "requests", "scored_predictions", "pending_predictions", "unscorable_predictions", "mean_min_ade", "mean_min_fde", "mean_top_ade", "mean_top_fde", "latency_ms", "ready", "routed_weight", "not_ready")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     WEIGHT_FIELD_NUMBER: _ClassVar[int]
@@ -319,6 +321,9 @@ class ArmReport(_message.Message):
     MEAN_TOP_ADE_FIELD_NUMBER: _ClassVar[int]
     MEAN_TOP_FDE_FIELD_NUMBER: _ClassVar[int]
     LATENCY_MS_FIELD_NUMBER: _ClassVar[int]
+    READY_FIELD_NUMBER: _ClassVar[int]
+    ROUTED_WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    NOT_READY_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_version: str
     weight: float
@@ -331,7 +336,10 @@ class ArmReport(_message.Message):
     mean_top_ade: float
     mean_top_fde: float
     latency_ms: LatencyMs
-    def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., weight: _Optional[float] = ..., requests: _Optional[int] = ..., scored_predictions: _Optional[int] = ..., pending_predictions: _Optional[int] = ..., unscorable_predictions: _Optional[int] = ..., mean_min_ade: _Optional[float] = ..., mean_min_fde: _Optional[float] = ..., mean_top_ade: _Optional[float] = ..., mean_top_fde: _Optional[float] = ..., latency_ms: _Optional[_Union[LatencyMs, _Mapping]] = ...) -> None: ...
+    ready: bool
+    routed_weight: float
+    not_ready: str
+    def __init__(self, model: _Optional[str] = ..., model_version: _Optional[str] = ..., weight: _Optional[float] = ..., requests: _Optional[int] = ..., scored_predictions: _Optional[int] = ..., pending_predictions: _Optional[int] = ..., unscorable_predictions: _Optional[int] = ..., mean_min_ade: _Optional[float] = ..., mean_min_fde: _Optional[float] = ..., mean_top_ade: _Optional[float] = ..., mean_top_fde: _Optional[float] = ..., latency_ms: _Optional[_Union[LatencyMs, _Mapping]] = ..., ready: _Optional[bool] = ..., routed_weight: _Optional[float] = ..., not_ready: _Optional[str] = ...) -> None: ...
 
 class ABReport(_message.Message):
     __slots__ = ("weights", "arms", "scope")

@@ -60,6 +60,13 @@ class ModelRegistry:
     def ready(self) -> bool:
         return self.loaded and all(e.ready for e in self.entries.values())
 
+    def ready_models(self) -> set[str]:
+        return {name for name, e in self.entries.items() if e.ready}
+
+    def not_ready(self) -> dict[str, str]:
+        """Why each model that is not ready is not, in the service's words."""
+        return {name: e.error or "still loading" for name, e in self.entries.items() if not e.ready}
+
     def load(self) -> None:
         """Load and warm up every model (blocking: run it off the event loop)."""
         for entry in self.entries.values():
@@ -101,7 +108,7 @@ class ModelRegistry:
         if entry is None:
             raise ModelUnavailable.at("model", f"unknown model {name!r}")
         if not entry.ready:
-            reason = entry.error or "still loading"
+            reason = self.not_ready()[name]
             raise ModelUnavailable.at("model", f"model {name!r} is not available: {reason}")
         return entry
 

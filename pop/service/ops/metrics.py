@@ -107,6 +107,12 @@ class Metrics:
         self.ab_routed = Counter(
             "pop_ab_routed", "requests routed by the A/B policy", ["model"], registry=r
         )
+        self.ab_fallbacks = Counter(
+            "pop_ab_fallbacks",
+            "A/B requests whose arm (model) was not ready, served by a ready arm (served)",
+            ["model", "served"],
+            registry=r,
+        )
         self.ab_publications = Counter(
             "pop_ab_publications",
             "publications of A/B tallies to the scoreboard, one per tenant and flush (with "

@@ -2,7 +2,9 @@
 
 Routing: weighted, sticky per session (the session's hash picks the arm, so every request
 of a session meets the same model and a weight change only moves the sessions at the
-boundary), random per request without a session.
+boundary), random per request without a session. An arm whose model is not ready gets no
+traffic: the same draw picks among the ready arms, by their weights, so a session keeps one
+stand-in while its arm is down and returns to its arm once it is back.
 
 Online scoring: each prediction served for a session is kept (bounded, with a TTL). Every
 later request of the session fills in the future steps its tracks now cover (the same
@@ -51,7 +53,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -87,14 +89,45 @@ class Router:
         self._rng = rng or random.Random()
 
     def choose(self, tenant: str, session_id: str | None) -> str:
+        """The policy's arm, whether or not its model is ready."""
+        return _pick(self._draw(tenant, session_id), self._arms, self._bounds)
+
+    def route(self, tenant: str, session_id: str | None, ready: Collection[str]) -> Route:
+        """The arm that serves: the policy's if its model is ready, else the same draw among
+        the ``ready`` arms' weights; the policy's arm when none is ready (which refuses)."""
+        u = self._draw(tenant, session_id)
+        chosen = _pick(u, self._arms, self._bounds)
+        standing = [name for name in self._arms if name in ready]
+        if chosen in ready or not standing:
+            return Route(chosen, None)
+        bounds = np.cumsum([self.weights[name] for name in standing])
+        return Route(_pick(u * float(bounds[-1]), standing, bounds), chosen)
+
+    def routed_weights(self, ready: Collection[str]) -> dict[str, float]:
+        """Each arm's share of the traffic while only the ``ready`` arms are served."""
+        total = sum(w for name, w in self.weights.items() if name in ready)
+        return {
+            name: (w / total if name in ready and total > 0 else 0.0)
+            for name, w in self.weights.items()
+        }
+
+    def _draw(self, tenant: str, session_id: str | None) -> float:
+        """A number in [0, 1): the session's hash (sticky), else random."""
         if session_id is None:
-            u = self._rng.random()
-        else:
-            digest = hashlib.sha256(f"{tenant}\x00{session_id}".encode()).digest()
-            u = int.from_bytes(digest[:8], "big") / 2.0**64
-        return self._arms[
-            min(int(np.searchsorted(self._bounds, u, side="right")), len(self._arms) - 1)
-        ]
+            return self._rng.random()
+        digest = hashlib.sha256(f"{tenant}\x00{session_id}".encode()).digest()
+        return int.from_bytes(digest[:8], "big") / 2.0**64
+
+
+@dataclass(frozen=True)
+class Route:
+    model: str  # the arm that serves the request
+    fallback_from: str | None  # the policy's arm, when its model was not ready
+
+
+def _pick(u: float, arms: Sequence[str], bounds: np.ndarray) -> str:
+    """The arm whose share of the cumulative ``bounds`` holds ``u``."""
+    return arms[min(int(np.searchsorted(bounds, u, side="right")), len(arms) - 1)]
 
 
 # -- pending predictions ---------------------------------------------------------------------
@@ -432,9 +465,15 @@ class OnlineScorer:
         weights: Mapping[str, float],
         versions: Mapping[str, str | None],
         tenant: str = DEFAULT_TENANT,
+        routed: Mapping[str, float] | None = None,
+        not_ready: Mapping[str, str] | None = None,
     ) -> ABReport:
         """The report of one tenant's requests and predictions: the fleet's, from the board,
-        or this replica's own when the board cannot be reached (``scope``)."""
+        or this replica's own when the board cannot be reached (``scope``). ``routed``: each
+        arm's share of the traffic now (default ``weights``); ``not_ready``: why an arm's
+        model is not ready on this replica."""
+        routed = weights if routed is None else routed
+        not_ready = not_ready or {}
         models = sorted(set(weights) | set(versions))
         scope: Scope = "local" if self.board.kind == "memory" else "shared"
         try:
@@ -447,7 +486,15 @@ class OnlineScorer:
                 totals = {m: t.copy() for (te, m), t in self._local.items() if te == tenant}
                 pending = {m: n for (te, m), n in self._pending.items() if te == tenant}
         arms = [
-            _arm_report(name, totals.get(name, Tally()), pending.get(name, 0), weights, versions)
+            _arm_report(
+                name,
+                totals.get(name, Tally()),
+                pending.get(name, 0),
+                weights,
+                versions,
+                float(routed.get(name, 0.0)),
+                not_ready.get(name),
+            )
             for name in sorted(set(weights) | set(totals) | {m for m, n in pending.items() if n})
         ]
         return ABReport(weights=dict(weights), arms=arms, scope=scope)
@@ -536,6 +583,8 @@ def _arm_report(
     pending: int,
     weights: Mapping[str, float],
     versions: Mapping[str, str | None],
+    routed_weight: float,
+    not_ready: str | None,
 ) -> ArmReport:
     lat = np.asarray(tally.latencies, np.float64) * 1000
 
@@ -558,4 +607,7 @@ def _arm_report(
         mean_top_ade=mean("top_ade"),
         mean_top_fde=mean("top_fde"),
         latency_ms=LatencyMs(p50=pct(50), p90=pct(90), p99=pct(99)),
+        ready=not_ready is None,
+        routed_weight=routed_weight,
+        not_ready=not_ready,
     )

@@ -118,14 +118,19 @@ class PredictionCore:
         stages.start()
         updates = self.validate(request, tenant)
         name = request.model or self.settings.default_model
+        fallback_from = None
         if name == "ab":
-            name = self.router.choose(tenant, request.session_id)
+            # an arm whose model is not ready gets no traffic: the ready arm stands in for it
+            route = self.router.route(tenant, request.session_id, self.registry.ready_models())
+            name, fallback_from = route.model, route.fallback_from
             self.metrics.ab_routed.labels(name).inc()
+            if fallback_from is not None:
+                self.metrics.ab_fallbacks.labels(fallback_from, name).inc()
         entry = self.registry.get(name)
         stages.lap("validate")
         tracks, cache = await self._merge(request, tenant, updates)
         stages.lap("cache")
-        job = self._predict_job(request, tenant, entry, tracks, cache, stages)
+        job = self._predict_job(request, tenant, entry, tracks, cache, stages, fallback_from)
         response = await self.batcher.submit(job)
         stages.add("queue", job.queue_s)
         for step, seconds in job.compute_s.items():
@@ -175,8 +180,12 @@ class PredictionCore:
         self.maps.delete(map_id, tenant)
 
     async def ab_report(self, tenant: str = DEFAULT_TENANT) -> ABReport:
-        versions = {name: e.version for name, e in self.registry.entries.items()}
-        return await self.scorer.report(self.router.weights, versions, tenant)
+        registry = self.registry
+        versions = {name: e.version for name, e in registry.entries.items()}
+        routed = self.router.routed_weights(registry.ready_models())
+        return await self.scorer.report(
+            self.router.weights, versions, tenant, routed, registry.not_ready()
+        )
 
     # -- validation ------------------------------------------------------------------------
 
@@ -305,6 +314,7 @@ class PredictionCore:
         tracks: dict[str, StoredTrack],
         cache: CacheStatus,
         stages: StageTimes,
+        fallback_from: str | None,
     ) -> Job[PredictResult]:
         """The request's model work as a batchable job: scene building, the forward pass
         (shared with the requests queued beside it) and the response, all in the worker.
@@ -326,6 +336,7 @@ class PredictionCore:
             started = time.perf_counter()
             served = None if prediction is None else _served_modes(prediction, request.num_modes)
             result = self._respond(request, tenant, entry, built[0], served, cache)
+            result.ab_fallback_from = fallback_from
             stages.add("respond", time.perf_counter() - started)
             return result
 

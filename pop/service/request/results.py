@@ -91,6 +91,7 @@ class PredictResult:
     predictions: AgentModes
     skipped: list[Skipped]
     cache: CacheStatus
+    ab_fallback_from: str | None = None  # model "ab": the policy's arm, not ready
 
     def json(self, packed: bool = False) -> bytes:
         """The JSON answer; ``packed``: trajectories as x and y columns."""
@@ -104,6 +105,7 @@ class PredictResult:
                 "predictions": self.predictions.json_value(packed),
                 "skipped": [s.model_dump() for s in self.skipped],
                 "cache": self.cache,
+                "ab_fallback_from": self.ab_fallback_from,
             },
             option=JSON_OPTIONS,
         )

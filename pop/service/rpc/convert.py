@@ -303,7 +303,9 @@ def predict_response(r: PredictResult) -> pb.PredictResponse:
         time_step=r.time_step,
         skipped=_skipped(r.skipped),
         cache=r.cache,
-        **_present(session_id=r.session_id, timestamp=r.timestamp),
+        **_present(
+            session_id=r.session_id, timestamp=r.timestamp, ab_fallback_from=r.ab_fallback_from
+        ),
     )
     response.MergeFromString(_predictions(r.predictions, PREDICTIONS_FIELD))
     return response
@@ -380,6 +382,8 @@ def ab_report(r: ABReport) -> pb.ABReport:
                 scored_predictions=a.scored_predictions,
                 pending_predictions=a.pending_predictions,
                 unscorable_predictions=a.unscorable_predictions,
+                ready=a.ready,
+                routed_weight=a.routed_weight,
                 latency_ms=pb.LatencyMs(
                     **_present(p50=a.latency_ms.p50, p90=a.latency_ms.p90, p99=a.latency_ms.p99)
                 ),
@@ -389,6 +393,7 @@ def ab_report(r: ABReport) -> pb.ABReport:
                     mean_min_fde=a.mean_min_fde,
                     mean_top_ade=a.mean_top_ade,
                     mean_top_fde=a.mean_top_fde,
+                    not_ready=a.not_ready,
                 ),
             )
             for a in r.arms

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import shutil
 import time
 from collections import Counter
 
@@ -127,3 +128,59 @@ def test_a_prediction_whose_agent_vanished_is_scored_on_what_was_seen(registry, 
     assert arm["mean_top_ade"] == pytest.approx(dist[0].mean(), abs=1e-3)
     assert arm["mean_top_fde"] == pytest.approx(dist[0, -1], abs=1e-3)
     assert arm["mean_min_ade"] == pytest.approx(dist[best].mean(), abs=1e-3)
+
+
+def test_an_arm_that_is_not_ready_gets_no_traffic_and_the_report_says_so(tmp_path) -> None:
+    """Issue 20, finding 8: with pop's checkpoint missing, ``model: "ab"`` sent the sessions
+    of pop's arm to it, each a 503. Now every A/B request is served by the ready arm, the
+    answer and the metrics say which arm it stood in for, and the report (HTTP and gRPC) says
+    that pop is not ready and gets no traffic; a request naming pop still gets its 503."""
+    import grpc
+
+    from pop.model.checkpoint import shipped_checkpoint
+    from pop.service.assembly import assemble
+    from pop.service.ops.settings import Settings
+    from pop.v1 import prediction_pb2 as pb
+    from pop.v1 import prediction_pb2_grpc as pb_grpc
+    from tests.helpers.messages import request_message
+    from tests.helpers.processes import LiveServer, wait_until
+
+    for suffix in (".pt", ".json"):
+        shutil.copy(shipped_checkpoint("hivt").with_suffix(suffix), tmp_path)
+    point = {"t": 0.0, "x": 0.0, "y": 0.0, "vx": 10.0, "vy": 0.0}
+    agents = [{"id": "1", "type": "vehicle", "history": [point]}]
+    settings = Settings(checkpoint_dir=tmp_path, ab_weights={"hivt": 0.5, "pop": 0.5})
+    with LiveServer(assemble(settings), wait_ready=False) as server:
+        assert wait_until(lambda: server.http.get("/readyz").json()["status"] == "failed", 60)
+        stood_in = 0
+        with grpc.insecure_channel(server.grpc_target) as channel:
+            stub = pb_grpc.PredictionServiceStub(channel)
+            for k in range(40):
+                body = {"model": "ab", "session_id": f"ab-{k}", "agents": agents}
+                answer = server.predict(body)  # 200, or it fails here
+                assert answer["model"] == "hivt"
+                over_grpc = stub.Predict(request_message(body), timeout=30)
+                assert over_grpc.model == "hivt"
+                fallback = answer["ab_fallback_from"]
+                assert fallback in (None, "pop")
+                assert over_grpc.ab_fallback_from == (fallback or "")
+                assert over_grpc.HasField("ab_fallback_from") == (fallback is not None)
+                stood_in += fallback == "pop"
+            report = {a.model: a for a in stub.GetABReport(pb.GetABReportRequest()).arms}
+        assert 0 < stood_in < 40  # the sessions of pop's arm, and only those
+        assert server.metric("pop_ab_fallbacks_total", model="pop", served="hivt") == 2 * stood_in
+        assert server.metric("pop_ab_routed_total", model="hivt") == 80
+        assert server.metric("pop_ab_routed_total", model="pop") == 0
+        named = server.http.post("/v1/predict", json={"model": "pop", "agents": agents})
+        assert named.status_code == 503 and named.json()["error"] == "model_unavailable"
+
+        arms = {a["model"]: a for a in server.http.get("/v1/ab/report").json()["arms"]}
+        assert arms["pop"]["weight"] == 0.5 and arms["pop"]["ready"] is False
+        assert arms["pop"]["routed_weight"] == 0.0
+        assert arms["pop"]["not_ready"] == "checkpoint pop.pt: checkpoint file not found"
+        assert arms["hivt"]["ready"] is True and arms["hivt"]["routed_weight"] == 1.0
+        assert arms["hivt"]["not_ready"] is None and arms["hivt"]["requests"] == 80
+        assert not report["pop"].ready and report["pop"].routed_weight == 0.0
+        assert report["pop"].not_ready == arms["pop"]["not_ready"]
+        assert report["hivt"].ready and report["hivt"].routed_weight == 1.0
+        assert not report["hivt"].HasField("not_ready")

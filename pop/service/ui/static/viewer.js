@@ -374,7 +374,10 @@ async function loadReport() {
     const fmt = (v, d = 2) => (v === null || v === undefined ? "–" : v.toFixed(d));
     for (const arm of report.arms) {
       const row = body.insertRow();
-      const cells = [arm.model, (arm.model_version || "–").slice(0, 12), fmt(arm.weight),
+      // an arm whose model is not ready gets no traffic: say so beside its weight
+      const weight = arm.ready === false ? `${fmt(arm.weight)} (not ready: 0)` : fmt(arm.weight);
+      if (arm.ready === false) row.title = arm.not_ready || "not ready";
+      const cells = [arm.model, (arm.model_version || "–").slice(0, 12), weight,
         arm.requests, arm.scored_predictions, arm.pending_predictions,
         arm.unscorable_predictions, fmt(arm.mean_min_ade), fmt(arm.mean_min_fde),
         fmt(arm.mean_top_ade), fmt(arm.mean_top_fde), fmt(arm.latency_ms.p50, 1),
