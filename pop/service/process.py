@@ -102,17 +102,25 @@ class Server(uvicorn.Server):
         log.info("gRPC server on %s:%d", self.config.host, self.grpc.port)
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
-        deadline = time.monotonic() + GRACE_S
+        started = time.monotonic()
+        deadline = started + GRACE_S
         admission = self.service.admission
         admission.drain()
         if self.grpc is not None:
             await self.grpc.drain()
-        if not await admission.settle(deadline, QUIET_S):
-            log.warning(
-                "drain: %d calls still running after %g s; they are cancelled",
-                admission.in_flight,
-                GRACE_S,
-            )
+        settled = await admission.settle(deadline, QUIET_S)
+        refused = admission.refused
+        log.log(
+            logging.INFO if settled else logging.WARNING,
+            "drain: %d of the %d calls in flight at the signal finished in %.2f s%s; "
+            "refused while draining: %d HTTP, %d gRPC",
+            admission.in_flight_at_drain - admission.in_flight,
+            admission.in_flight_at_drain,
+            time.monotonic() - started,
+            "" if settled else f" (grace over: {admission.in_flight} still running are cancelled)",
+            refused.get("http", 0),
+            refused.get("grpc", 0),
+        )
         if self.grpc is not None:
             await self.grpc.stop(max(0.0, deadline - time.monotonic()))
         # uvicorn's own wait for connections, within what is left of the same grace

@@ -27,6 +27,8 @@ class Admission:
     def __init__(self, metrics: Metrics) -> None:
         self.metrics = metrics
         self.in_flight = 0
+        self.in_flight_at_drain = 0  # what the drain waits for
+        self.refused: dict[str, int] = {}  # per transport, since the drain began
         self._draining = asyncio.Event()
         self._last_call = time.monotonic()  # the newest admission, refusal or end of a call
 
@@ -36,6 +38,8 @@ class Admission:
 
     def drain(self) -> None:
         """Refuse new calls from now on (idempotent)."""
+        if not self.draining:
+            self.in_flight_at_drain = self.in_flight
         self._draining.set()
 
     async def wait_draining(self) -> None:
@@ -48,6 +52,7 @@ class Admission:
         self._last_call = time.monotonic()
         if self.draining:
             self.metrics.refused.labels(transport, Draining.code).inc()
+            self.refused[transport] = self.refused.get(transport, 0) + 1
             raise Draining.at(
                 "",
                 "the server is shutting down: send the call to another replica",
