@@ -376,7 +376,10 @@ class GrpcPredictionClient:
     is sent with every call (e.g. a tenant header behind a gateway), and ``api_key`` (else
     ``$POP_API_KEY``) as ``authorization: Bearer``. ``tls`` (or ``ca_file``, a CA to trust
     instead of the system's, or ``client_cert``, certificate and key PEM files for mutual TLS)
-    makes the channel secure."""
+    makes the channel secure. ``options`` are more channel arguments, after the client's own
+    (:func:`channel_options`): e.g. ``("grpc.use_local_subchannel_pool", 1)`` gives the
+    client a connection of its own, where by default the channels of one process to one
+    target with the same arguments share one."""
 
     def __init__(
         self,
@@ -389,12 +392,13 @@ class GrpcPredictionClient:
         tls: bool = False,
         ca_file: str | Path | None = None,
         client_cert: CertFiles | None = None,
+        options: Sequence[tuple[str, Any]] = (),
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retry = retry or RetryPolicy()
         self.metadata = (*authorization(api_key).items(), *metadata)
-        options = channel_options(self.retry)
+        options = [*channel_options(self.retry), *options]
         if tls or ca_file is not None or client_cert is not None:
             credentials = grpc.ssl_channel_credentials(*grpc_credentials(ca_file, client_cert))
             self.channel = grpc.secure_channel(target, credentials, options=options)
