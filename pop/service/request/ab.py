@@ -97,8 +97,10 @@ class Router:
         the ``ready`` arms' weights; the policy's arm when none is ready (which refuses)."""
         u = self._draw(tenant, session_id)
         chosen = _pick(u, self._arms, self._bounds)
+        if chosen in ready:
+            return Route(chosen, None)
         standing = [name for name in self._arms if name in ready]
-        if chosen in ready or not standing:
+        if not standing:
             return Route(chosen, None)
         bounds = np.cumsum([self.weights[name] for name in standing])
         return Route(_pick(u * float(bounds[-1]), standing, bounds), chosen)
