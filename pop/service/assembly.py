@@ -7,7 +7,8 @@ look up one of their own, so both see one model registry, one inference worker, 
 store, one set of keys and one set of per-tenant limits.
 
     settings ─► Service: metrics, registry ─► batcher (the one inference worker)
-                         store, maps, router, scorer (board), tenants, limits
+                         store, maps, router, scorer (board), tenants, limits,
+                         admission (both transports' calls in flight; the drain)
                          core = PredictionCore(all of the above)
 """
 
@@ -22,6 +23,7 @@ from opentelemetry.sdk.trace.export import SpanExporter
 
 from pop.service.inference.batching import MicroBatcher
 from pop.service.inference.registry import ModelRegistry
+from pop.service.ops.admission import Admission
 from pop.service.ops.auth import Tenants
 from pop.service.ops.limits import TenantLimits
 from pop.service.ops.metrics import Metrics
@@ -52,6 +54,7 @@ class Service:
     scorer: OnlineScorer
     tenants: Tenants
     limits: TenantLimits
+    admission: Admission
     core: PredictionCore
     tracing: Tracing | None  # None: POP_TRACES=off
     _loading: asyncio.Task[None] | None = field(default=None, repr=False)
@@ -138,6 +141,7 @@ def assemble(
         scorer=scorer,
         tenants=tenants,
         limits=limits,
+        admission=Admission(metrics),
         core=core,
         tracing=tracing,
     )

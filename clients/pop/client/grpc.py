@@ -219,6 +219,7 @@ def predict_result(r: pb.PredictResponse) -> PredictResult:
         skipped=_skipped(r.skipped),
         cache=r.cache,
         objects=_objects(r.objects),
+        ab_fallback_from=_optional(r, "ab_fallback_from"),
     )
 
 
@@ -283,6 +284,9 @@ def ab_report(r: pb.ABReport) -> ABReport:
                 mean_top_ade=_optional(a, "mean_top_ade"),
                 mean_top_fde=_optional(a, "mean_top_fde"),
                 latency_ms=LatencyMs(*(_optional(a.latency_ms, k) for k in ("p50", "p90", "p99"))),
+                ready=a.ready if a.HasField("ready") else True,  # absent from older servers
+                routed_weight=_optional(a, "routed_weight"),
+                not_ready=_optional(a, "not_ready"),
             )
             for a in r.arms
         ),
@@ -420,7 +424,10 @@ class GrpcPredictionClient:
     is sent with every call (e.g. a tenant header behind a gateway), and ``api_key`` (else
     ``$POP_API_KEY``) as ``authorization: Bearer``. ``tls`` (or ``ca_file``, a CA to trust
     instead of the system's, or ``client_cert``, certificate and key PEM files for mutual TLS)
-    makes the channel secure."""
+    makes the channel secure. ``options`` are more channel arguments, after the client's own
+    (:func:`channel_options`): e.g. ``("grpc.use_local_subchannel_pool", 1)`` gives the
+    client a connection of its own, where by default the channels of one process to one
+    target with the same arguments share one."""
 
     def __init__(
         self,
@@ -433,12 +440,13 @@ class GrpcPredictionClient:
         tls: bool = False,
         ca_file: str | Path | None = None,
         client_cert: CertFiles | None = None,
+        options: Sequence[tuple[str, Any]] = (),
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retry = retry or RetryPolicy()
         self.metadata = (*authorization(api_key).items(), *metadata)
-        options = channel_options(self.retry)
+        options = [*channel_options(self.retry), *options]
         if tls or ca_file is not None or client_cert is not None:
             credentials = grpc.ssl_channel_credentials(*grpc_credentials(ca_file, client_cert))
             self.channel = grpc.secure_channel(target, credentials, options=options)
@@ -572,7 +580,9 @@ class StreamSession:
     a refused frame raises (an :class:`~pop.client.types.InvalidRequest` naming the field)
     and the stream goes on. When the stream ends with UNAVAILABLE (the server drains for a
     restart), the next frame reopens it with backoff: the session's tracks live in the
-    service's track cache, not in the stream."""
+    service's track cache, not in the stream. A frame not answered within ``frame_timeout``
+    raises :class:`~pop.client.types.Timeout` and cancels the stream (its late answer would
+    otherwise be taken for the next frame's); the next frame opens a new one."""
 
     def __init__(
         self,
@@ -599,6 +609,7 @@ class StreamSession:
         self._open()
 
     def _open(self) -> None:
+        self._cancelled = False  # by a frame's timeout: the next frame opens a new stream
         self._outgoing: queue.Queue[Any] = queue.Queue()
         self._incoming: queue.Queue[Any] = queue.Queue()
         self._call = self.client.stub.StreamPredict(
@@ -639,6 +650,9 @@ class StreamSession:
             self.point_outputs, self.answer_shape,
         )  # fmt: skip
         message = pb.StreamFrame(sequence=next(self._sequence), request=request_message(request))
+        if self._cancelled:
+            self.reconnects += 1
+            self._open()
         attempt = 0
         while True:
             try:
@@ -658,6 +672,7 @@ class StreamSession:
             answer = self._incoming.get(timeout=self.frame_timeout)
         except queue.Empty:
             self._call.cancel()
+            self._cancelled = True
             raise Timeout(
                 f"no answer to frame {message.sequence} within {self.frame_timeout:g} s",
                 status="DEADLINE_EXCEEDED",

@@ -117,6 +117,12 @@ class Metrics:
         self.ab_routed = Counter(
             "pop_ab_routed", "requests routed by the A/B policy", ["model"], registry=r
         )
+        self.ab_fallbacks = Counter(
+            "pop_ab_fallbacks",
+            "A/B requests whose arm (model) was not ready, served by a ready arm (served)",
+            ["model", "served"],
+            registry=r,
+        )
         self.ab_publications = Counter(
             "pop_ab_publications",
             "publications of A/B tallies to the scoreboard, one per tenant and flush (with "
@@ -162,8 +168,15 @@ class Metrics:
         self.refused = Counter(
             "pop_refused",
             "calls refused before they ran, by transport and reason (the error code: "
-            "unauthenticated, rate_limited, malformed_request, invalid_request)",
+            "unauthenticated, rate_limited, malformed_request, invalid_request, draining)",
             ["transport", "reason"],
+            registry=r,
+        )
+        # pop/service/ops/admission.py: what a drain waits for (open paths not counted)
+        self.calls_in_flight = Gauge(
+            "pop_calls_in_flight",
+            "calls begun and not yet ended, by transport (http, grpc; a stream: while open)",
+            ["transport"],
             registry=r,
         )
         self.grpc_frames = Counter(

@@ -234,6 +234,7 @@ class PredictResult:
     skipped: list[Skipped]
     cache: CacheStatus
     answer_shape: AnswerShape = DEFAULT_ANSWER_SHAPE
+    ab_fallback_from: str | None = None  # model "ab": the policy's arm, not ready
 
     def json(self, packed: bool = False) -> bytes:
         """The JSON answer; ``packed``: trajectories as x and y columns."""
@@ -250,6 +251,8 @@ class PredictResult:
             answer["predictions"] = self.predictions.json_value(packed)
         answer["skipped"] = [s.model_dump() for s in self.skipped]
         answer["cache"] = self.cache
+        if self.ab_fallback_from is not None:  # absent otherwise: the usual answer as it was
+            answer["ab_fallback_from"] = self.ab_fallback_from
         return orjson.dumps(answer, option=JSON_OPTIONS)
 
 

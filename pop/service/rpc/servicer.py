@@ -20,6 +20,7 @@ import grpc
 
 from pop.service.errors import NotFound, Overloaded, RequestError, ServiceError, TooLarge
 from pop.service.ops import request_ids
+from pop.service.ops.admission import Admission
 from pop.service.ops.auth import Tenants
 from pop.service.ops.metrics import Metrics, StageTimes
 from pop.service.ops.request_ids import request_id
@@ -123,20 +124,18 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
         tenants: Tenants,
         metrics: Metrics,
         settings: Settings,
+        admission: Admission,
         tracing: Tracing | None = None,
     ) -> None:
         self.core = core
         self.tenants = tenants
         self.metrics = metrics
         self.settings = settings
+        # once the server drains, every open stream ends after the frame it is answering
+        # (UNAVAILABLE, so that the client reconnects, to another replica if there is one)
+        self.admission = admission
         self.tracing = tracing  # None: traces off
         self.open_streams = 0
-        self._draining = asyncio.Event()
-
-    def drain(self) -> None:
-        """Shutdown: every open stream ends after the frame it is answering (UNAVAILABLE, so
-        that the client reconnects, to another replica if there is one)."""
-        self._draining.set()
 
     # -- unary -----------------------------------------------------------------------------
 
@@ -211,7 +210,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 tenant = self._tenant(context)
                 async for result in self._answer(frames, tenant, stream, context, outcome):
                     yield result
-                if self._draining.is_set():
+                if self.admission.draining:
                     outcome.code = grpc.StatusCode.UNAVAILABLE
                     await context.abort(outcome.code, SHUTDOWN_MESSAGE)
         finally:
@@ -230,13 +229,13 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
         side or the server drains; with traces on, each frame is a span (a stream may live
         for hours), its parent the caller's context of the stream."""
         incoming = aiter(frames)
-        drained = asyncio.ensure_future(self._draining.wait())
+        drained = asyncio.ensure_future(self.admission.wait_draining())
+        next_frame: asyncio.Future[pb.StreamFrame] | None = None
         try:
             while True:
                 next_frame = asyncio.ensure_future(anext(incoming))
                 await asyncio.wait({next_frame, drained}, return_when=asyncio.FIRST_COMPLETED)
                 if not next_frame.done():
-                    next_frame.cancel()
                     return
                 try:
                     frame = next_frame.result()
@@ -272,6 +271,8 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
                 yield result
         finally:
             drained.cancel()
+            if next_frame is not None:
+                _abandon(next_frame)
 
     async def _frame(
         self, frame: pb.StreamFrame, tenant: str, stream: _StreamState, stages: StageTimes
@@ -362,6 +363,16 @@ class _StreamState:
     def __init__(self) -> None:
         self.session_id: str | None = None
         self.timestamp: float | None = None
+
+
+def _abandon(read: asyncio.Future) -> None:
+    """Cancel the read of a stream's next frame that nobody will wait for any more, and take
+    its outcome whenever it comes. When the call ends (the client cancels, its deadline
+    passes) while the read is pending, the read still finishes, with StopAsyncIteration (the
+    request stream ended) or an error; left alone, asyncio logs it as "Task exception was
+    never retrieved" (issue 20, finding 8)."""
+    read.cancel()
+    read.add_done_callback(lambda done: done.cancelled() or done.exception())
 
 
 def _check_map_id(map_id: str) -> None:

@@ -313,8 +313,9 @@ def test_the_json_answer_is_the_documented_schema() -> None:
     result, traj = _answer([None, "vehicle", None], [Skipped(agent_id="d", reason="no history")])
     raw = result.json()
     value = orjson.loads(raw)
-    # every field but those a request asks for (answer_shape, point_outputs)
-    assert set(value) == set(PredictResponse.model_fields) - {"objects"}
+    # every field but those a request asks for (answer_shape, point_outputs) and the A/B
+    # fallback, there only when an arm stood in for another
+    assert set(value) == set(PredictResponse.model_fields) - {"objects", "ab_fallback_from"}
     answer = PredictResponse.model_validate_json(raw)
     assert set(value["predictions"][0]) == set(type(answer.predictions[0]).model_fields)
     mode = answer.predictions[0].modes[0]
