@@ -19,9 +19,10 @@ kind goes over gRPC (``pop.client``'s ``GrpcPredictionClient``, its retries on U
 as any client has them); the odd sessions are gRPC's, the even HTTP's.
 
 ``--redis-faults`` starts a ``redis-server`` of the soak's own for the server's track cache and
-scoreboard, and every ``--fault-every`` seconds injects the next fault in turn: frozen
-(SIGSTOP) for ``--fault-hold`` seconds, then killed (SIGKILL) and restarted empty after as
-long. The service must answer through both (``cache: "unavailable"``), so a fault is no error.
+scoreboard, and ``--fault-every`` seconds after the start and after each fault's end injects the
+next fault in turn: frozen (SIGSTOP) for ``--fault-hold`` seconds, then killed (SIGKILL) and
+restarted empty after as long (so with 60 and 5 the faults begin at 60, 125, 190, ... s). The
+service must answer through both (``cache: "unavailable"``), so a fault is no error.
 
 An error is any answer other than 200 / OK, or no answer (timeout, connection). Latency is
 the wall time of the call. RSS is VmRSS of the server process, read from /proc at each
@@ -433,7 +434,9 @@ def main() -> None:
         "--no-grpc", action="store_true", help="HTTP only (a started server gets both)"
     )
     parser.add_argument("--redis-faults", action="store_true", help="a faulty redis of its own")
-    parser.add_argument("--fault-every", type=float, default=60.0, help="seconds between faults")
+    parser.add_argument(
+        "--fault-every", type=float, default=60.0, help="seconds from a fault's end to the next"
+    )
     parser.add_argument("--fault-hold", type=float, default=5.0, help="seconds each fault lasts")
     parser.add_argument("--plot", type=Path, default=None, help="write the PNG here")
     parser.add_argument("--json", type=Path, default=None, help="write the report here")
