@@ -26,6 +26,10 @@ def test_a_rolling_restart_of_two_replicas_fails_no_request(tmp_path) -> None:
         drain = restart.drain
         assert drain, f"{restart.name}: no drain line in the replica's log"
         assert drain["finished"] == drain["in_flight"]  # nothing was cut off by the grace
-    # both replicas served, and the clients moved to the other one at each restart
-    assert all(sum(p.connections[t]) for p in restarts for t in ("http", "grpc"))
+    # the clients of each transport moved to the other replica at a restart. Not at each: a
+    # balancer that saw replica 0 unready at the start (a loaded machine, its probe timed
+    # out) put every client on replica 1, and only the second restart moves them
+    for transport in ("http", "grpc"):
+        moved = [sum(p.connections[transport]) for p in restarts]
+        assert sum(moved) > 0, (transport, moved)
     assert {s.transport for s in samples} == {"http", "grpc"}
