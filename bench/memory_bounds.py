@@ -33,16 +33,9 @@ import numpy as np
 import orjson
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from servers import ServerProcess  # noqa: E402
+from servers import ServerProcess, rss_mib  # noqa: E402
 
 DOCS = Path("docs/performance")
-
-
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
 class Probe:

@@ -85,6 +85,14 @@ class ServerProcess:
         return httpx.get(f"{self.url}/metrics", timeout=10).text
 
 
+def rss_mib(pid: int) -> float:
+    """VmRSS of process ``pid`` (on this machine), MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
 def metric(text: str, name: str, **labels: str) -> float:
     from prometheus_client.parser import text_string_to_metric_families
 

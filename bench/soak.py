@@ -54,7 +54,7 @@ from pop.client import Agent, GrpcPredictionClient, Lane, Point, ServiceError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from servers import ServerProcess, free_port  # noqa: E402
+from servers import ServerProcess, free_port, rss_mib  # noqa: E402
 
 LANES = {
     "lanes": [
@@ -62,13 +62,6 @@ LANES = {
         {"id": "side", "centerline": [[-100.0, 4.0], [300.0, 4.0]]},
     ]
 }
-
-
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
 @dataclass

@@ -189,6 +189,7 @@ class ServeProcess:
         import sys
 
         self.port, self.grpc_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
         self.grpc_target = f"127.0.0.1:{self.grpc_port}"
         self.log_path = log_path
         self._log = log_path.open("w")
@@ -203,6 +204,18 @@ class ServeProcess:
 
     def log(self) -> str:
         return self.log_path.read_text()
+
+    def ready(self) -> bool:
+        """``/readyz`` answers 200 (False while the process does not listen yet)."""
+        import httpx
+
+        try:
+            return httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def wait_ready(self, timeout_s: float = 120.0) -> None:
+        assert wait_until(self.ready, timeout_s), self.log()
 
     def __enter__(self) -> ServeProcess:
         return self

@@ -129,8 +129,8 @@ def test_json_logs_are_one_object_a_line_with_the_request_id(tmp_path) -> None:
     """POP_LOG_FORMAT=json: the service's lines and uvicorn's alike; a request's lines name
     the id its answer carries."""
     with ServeProcess(tmp_path / "serve.log", {"POP_LOG_FORMAT": "json"}) as served:
-        base = f"http://127.0.0.1:{served.port}"
-        assert wait_until(lambda: _ready(base), 90), served.log()
+        base = served.url
+        served.wait_ready(90)
         answer = httpx.get(f"{base}/v1/models", headers={"x-request-id": "log-check-1"})
         assert answer.headers["x-request-id"] == "log-check-1"
         assert wait_until(lambda: "log-check-1" in served.log(), 10), served.log()
@@ -144,10 +144,3 @@ def test_json_logs_are_one_object_a_line_with_the_request_id(tmp_path) -> None:
         e for e in entries if e["logger"] == "uvicorn.access" and "/v1/models" in e["message"]
     ]
     assert access and access[0]["time"].endswith("Z")
-
-
-def _ready(base: str) -> bool:
-    try:
-        return httpx.get(f"{base}/readyz", timeout=2).status_code == 200
-    except httpx.TransportError:
-        return False

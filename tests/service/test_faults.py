@@ -244,19 +244,10 @@ def test_a_missing_model_file_keeps_the_service_unready_and_names_it(checkpoint_
         assert models["pop"]["error"] == error and models["hivt"]["ready"]
 
 
-def _ready(port: int) -> bool:
-    import httpx
-
-    try:
-        return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200
-    except httpx.TransportError:
-        return False
-
-
 def test_sigterm_lets_an_http_request_in_flight_finish(tmp_path) -> None:
     with ServeProcess(tmp_path / "serve.log") as served:
         proc, port = served.proc, served.port
-        assert wait_until(lambda: _ready(port), 90), served.log()
+        served.wait_ready(90)
         import json
 
         payload = json.dumps(

@@ -15,19 +15,6 @@ import pytest
 from tests.helpers.processes import ServeProcess, wait_until
 
 
-def wait_ready(served: ServeProcess) -> str:
-    url = f"http://127.0.0.1:{served.port}"
-
-    def ready() -> bool:
-        try:
-            return httpx.get(f"{url}/readyz", timeout=2).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-    assert wait_until(ready, timeout_s=120), served.log()
-    return url
-
-
 def requests_by_status(url: str, path: str) -> dict[str, float]:
     from prometheus_client.parser import text_string_to_metric_families
 
@@ -54,7 +41,7 @@ def hang_up_mid_body(port: int, path: str = "/v1/predict", declared: int = 200_0
 def served(tmp_path_factory: pytest.TempPathFactory):
     log = tmp_path_factory.mktemp("hostile") / "serve.log"
     with ServeProcess(log, {"POP_API_KEYS": "k1=tenant-a"}) as served:
-        wait_ready(served)
+        served.wait_ready()
         yield served
 
 

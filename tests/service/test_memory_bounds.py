@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -21,7 +22,11 @@ import pytest
 
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
+from tests.helpers.paths import REPO
 from tests.helpers.processes import ServeProcess, wait_until
+
+sys.path.insert(0, str(REPO / "bench"))
+from servers import rss_mib  # noqa: E402
 
 TENANT = "x-tenant"
 MAP_BUDGET = 8 << 20  # POP_MAX_MAP_BYTES_PER_TENANT: one map of 400,000 points fits, two not
@@ -31,13 +36,6 @@ STORE_BYTES = 8 << 20  # POP_MEMORY_STORE_MAX_BYTES: three sessions of 50 agents
 # bounds each flood below grows RSS by 150-300 MiB
 RSS_GROWTH_MIB = 64
 LANES, LANE_POINTS = 2000, 200  # a map of 400,000 points, 6 MiB of JSON
-
-
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
 class PeakRss:
@@ -109,16 +107,8 @@ def metric(base: str, name: str, **labels: str) -> float:
 @contextlib.contextmanager
 def _serve(log: Path, env: dict[str, str]) -> Iterator[tuple[ServeProcess, str]]:
     with ServeProcess(log, {"POP_TENANT_HEADER": TENANT, **env}) as served:
-        base = f"http://127.0.0.1:{served.port}"
-
-        def ready() -> bool:
-            try:
-                return httpx.get(f"{base}/readyz", timeout=2).status_code == 200
-            except httpx.TransportError:
-                return False
-
-        assert wait_until(ready, 120), served.log()
-        yield served, base
+        served.wait_ready()
+        yield served, served.url
         assert "Traceback" not in served.log(), served.log()
 
 
