@@ -88,3 +88,29 @@ def hidden_history(original: Scene, observed: Scene) -> np.ndarray:
     """(A, NUM_HISTORY) steps that were recorded but hidden: the reconstruction targets."""
     h = slice(original.current_step - NUM_HISTORY + 1, original.current_step + 1)
     return original.agents.valid[:, h] & ~observed.agents.valid[:, h]
+
+
+def complete_view(scene: Scene) -> Scene:
+    """What the privileged teacher sees: every agent present now with its true, complete
+    history (``scene.true_history``, the simulator's) instead of what the tracker reported;
+    the future is untouched. Rows absent now keep their reported history, so the two views
+    hold the same agents at the current step. A scene without a true history (a real
+    recording) is its own complete view."""
+    truth = scene.true_history
+    if truth is None:
+        return scene
+    now = scene.current_step
+    h = slice(now - NUM_HISTORY + 1, now + 1)
+    present = scene.agents.valid[:, now] & truth.valid[:, -1]
+    out = copy.copy(scene)
+    agents = copy.copy(scene.agents)
+    agents.valid = scene.agents.valid.copy()
+    agents.position = scene.agents.position.copy()
+    agents.heading = scene.agents.heading.copy()
+    agents.velocity = scene.agents.velocity.copy()
+    agents.valid[present, h] = truth.valid[present]
+    agents.position[present, h] = truth.position[present]
+    agents.heading[present, h] = truth.heading[present]
+    agents.velocity[present, h] = truth.velocity[present]
+    out.agents = agents
+    return out

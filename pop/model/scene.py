@@ -371,6 +371,18 @@ class Scene:
     ego_index: int = -1  # row of the ego (recording) vehicle, -1 if none
     current_step: int = CURRENT_STEP
     metadata: dict[str, str] = field(default_factory=dict)
+    # the simulator's ground truth of every row's history (the NUM_HISTORY steps up to the
+    # current one), where ``agents`` holds what a perception stack reported: what the
+    # privileged teacher sees. None where the recorded history is all there is (real logs).
+    true_history: Agents | None = None
+
+    def __post_init__(self) -> None:
+        if self.true_history is not None:
+            want = (len(self.agents), NUM_HISTORY)
+            if self.true_history.valid.shape != want:
+                raise ValueError(
+                    f"Scene.true_history has shape {self.true_history.valid.shape}, expected {want}"
+                )
 
     @property
     def num_steps(self) -> int:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pop.model.scene import NUM_STEPS, Agents, LaneGraph, Scene
+from pop.model.scene import NUM_HISTORY, NUM_STEPS, Agents, LaneGraph, Scene
 
 SHARD_VERSION = 1
 _LANE_FIELDS = (
@@ -65,8 +65,12 @@ def write_shard(path: Path, network: str, items: Sequence[ShardScene], info: dic
         return np.concatenate([getattr(s.agents, name) for s in scenes])
 
     lane_counts = np.array([len(it.lane_indices) for it in items], np.int64)
+    truth: dict[str, np.ndarray] = {}
+    if scenes and all(s.true_history is not None for s in scenes):
+        truth = _truth_arrays([s.true_history for s in scenes if s.true_history is not None])
     _atomic_savez(
         path,
+        **truth,
         version=np.array(SHARD_VERSION),
         info=np.array(json.dumps({"network": network, **info})),
         scene_id=np.asarray([s.scene_id for s in scenes], dtype=str),
@@ -92,6 +96,19 @@ def write_shard(path: Path, network: str, items: Sequence[ShardScene], info: dic
         if items
         else np.zeros(0, np.int32),
     )
+
+
+def _truth_arrays(histories: list[Agents]) -> dict[str, np.ndarray]:
+    """The privileged ground-truth histories, stored as their valid samples like the agents."""
+    valid = np.concatenate([h.valid for h in histories])
+    row, slot = np.nonzero(valid)
+    return {
+        "truth_sample_offsets": _offsets(valid.sum(axis=1)),
+        "truth_sample_slot": slot.astype(np.uint8),
+        "truth_sample_position": np.concatenate([h.position for h in histories])[row, slot],
+        "truth_sample_heading": np.concatenate([h.heading for h in histories])[row, slot],
+        "truth_sample_velocity": np.concatenate([h.velocity for h in histories])[row, slot],
+    }
 
 
 class Shard:
@@ -133,6 +150,21 @@ class Shard:
         agents.object_type[:] = d["object_type"][a0:a1]
         agents.category[:] = d["category"][a0:a1]
         l0, l1 = d["lane_offsets"][i], d["lane_offsets"][i + 1]
+        truth = None
+        if "truth_sample_offsets" in d:
+            t0, t1 = d["truth_sample_offsets"][a0], d["truth_sample_offsets"][a1]
+            t_row = np.repeat(
+                np.arange(num_agents), np.diff(d["truth_sample_offsets"][a0 : a1 + 1])
+            )
+            t_slot = d["truth_sample_slot"][t0:t1].astype(np.int64)
+            truth = Agents.empty(num_agents, NUM_HISTORY)
+            truth.ids = list(agents.ids)
+            truth.position[t_row, t_slot] = d["truth_sample_position"][t0:t1]
+            truth.heading[t_row, t_slot] = d["truth_sample_heading"][t0:t1]
+            truth.velocity[t_row, t_slot] = d["truth_sample_velocity"][t0:t1]
+            truth.valid[t_row, t_slot] = True
+            truth.object_type[:] = agents.object_type
+            truth.category[:] = agents.category
         return Scene(
             scene_id=str(d["scene_id"][i]),
             source=self.info.get("source", "sumo"),
@@ -143,6 +175,7 @@ class Shard:
             ego_index=int(d["ego_index"][i]),
             current_step=int(d["current_step"][i]),
             metadata={"network": self.network, "shard": self.path.name},
+            true_history=truth,
         )
 
     def __iter__(self) -> Iterator[Scene]:

@@ -327,6 +327,11 @@ def _window(
     # the tail of the future on the grid is exactly NUM_FUTURE steps
     assert agents.valid.shape[1] == NUM_HISTORY + NUM_FUTURE
 
+    truth = _true_history(tracks, np.append(sel_run, ego), first)
+    truth.ids = list(agents.ids)
+    truth.object_type[:] = agents.object_type
+    truth.category[:] = agents.category
+
     focal_now = agents.position[0, CURRENT_STEP].astype(np.float64)
     lane_indices = lanes_near(segments, focal_now, config.lane_radius_m)
     scene = Scene(
@@ -338,5 +343,23 @@ def _window(
         focal_index=0,
         ego_index=e,
         metadata={"sensor_range_m": f"{config.sensor.range_m:g}"},
+        true_history=truth,
     )
     return Window(scene, lane_indices)
+
+
+def _true_history(tracks: Tracks, run_rows: np.ndarray, first: int) -> Agents:
+    """The simulator's exact history of each run row over the window's NUM_HISTORY steps,
+    wherever the road user existed, whether or not the sensor saw it: a re-identified
+    track's row holds the whole drive before its re-identification too."""
+    hist = slice(first, first + NUM_HISTORY)
+    valid = tracks.valid[run_rows, hist] & ~tracks.tainted[run_rows, hist]
+    heading = tracks.heading[run_rows, hist]
+    truth = Agents.empty(len(run_rows), NUM_HISTORY)
+    truth.valid[:] = valid
+    truth.position[:] = np.where(valid[..., None], tracks.position[run_rows, hist], 0.0)
+    truth.heading[:] = np.where(valid, heading, 0.0)
+    truth.velocity[:] = np.where(
+        valid[..., None], velocity_of(tracks.speed[run_rows, hist], heading), 0.0
+    )
+    return truth
