@@ -42,7 +42,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     build.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     build.add_argument(
         "--plan",
-        choices=["full", "classic", "tiny", "tiny-classic"],  # pop.model.data.sumo.build.PLANS
+        choices=[
+            "full",
+            "lean",
+            "classic",
+            "tiny",
+            "tiny-classic",
+        ],  # pop.model.data.sumo.build.PLANS
         default="full",
         help="full (default): observed traffic + NGSIM; classic: the earlier cars-only set",
     )
@@ -255,7 +261,7 @@ def _data_build(args: argparse.Namespace) -> int:
 
     data_dir = args.data_dir or default_data_dir()
     started = time.time()
-    plan = PLANS[args.plan](args.ngsim_dir) if args.plan == "full" else PLANS[args.plan]()
+    plan = PLANS[args.plan](args.ngsim_dir) if args.plan in ("full", "lean") else PLANS[args.plan]()
     manifests = build_dataset(data_dir, plan, workers=args.workers)
     elapsed = time.time() - started
     for split, m in manifests.items():

@@ -46,6 +46,9 @@ class NetworkConfig:
     decoder: str = "refine"
     type_scales: bool = True  # per-type learned scale of the motion residual and spread
     temperature: float = 1.0  # mode logits are divided by it; fitted on val after training
+    # a dedicated single-trajectory head trained for displacement (the planner's one answer),
+    # refining the probability-weighted mean of the modes
+    point_head: bool = True
 
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:
@@ -64,7 +67,7 @@ class NetworkConfig:
 
 
 DECODERS = ("refine", "single")
-LEGACY_FIELDS = {"decoder": "single", "type_scales": False, "temperature": 1.0}
+LEGACY_FIELDS = {"decoder": "single", "type_scales": False, "temperature": 1.0, "point_head": False}
 
 
 @dataclass
@@ -79,6 +82,7 @@ class Output:
     recon_loc: torch.Tensor | None = None  # (B, A, K, 50, 2) history in the agent frame
     recon_scale: torch.Tensor | None = None
     recon_logits: torch.Tensor | None = None
+    point: torch.Tensor | None = None  # (B, A, 60, 2) the single best guess (point head)
 
 
 EDGE_FEATURES = 7  # rel x, rel y, distance, cos dθ, sin dθ, neighbour vx, vy (centre frame)
@@ -330,6 +334,37 @@ class ModeDecoder(nn.Module):
         return torch.cumsum(steps, dim=-2)
 
 
+class PointHead(nn.Module):
+    """One trajectory per agent, trained for displacement: the mixture's mean (detached, so
+    the modes are not pulled towards it) plus a learned correction from the agent's encoding
+    and that mean. The mean of a multimodal mixture can lie between its modes; the head
+    learns where the single best guess lies instead."""
+
+    def __init__(self, hidden: int, steps: int):
+        super().__init__()
+        self.steps = steps
+        self.embed = nn.Sequential(
+            nn.Linear(steps * 2, hidden), nn.LayerNorm(hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden),
+        )  # fmt: skip
+        self.out = nn.Sequential(
+            nn.Linear(2 * hidden, hidden), nn.LayerNorm(hidden), nn.ReLU(),
+            nn.Linear(hidden, steps * 2),
+        )  # fmt: skip
+
+    def forward(
+        self, h: torch.Tensor, loc: torch.Tensor, logits: torch.Tensor, unit: torch.Tensor
+    ) -> torch.Tensor:
+        """h (..., D), loc (..., K, T, 2), logits (..., K), unit (..., 1) → (..., T, 2)."""
+        weights = torch.softmax(logits.detach(), dim=-1)
+        mean = (weights.unsqueeze(-1).unsqueeze(-1) * loc.detach()).sum(-3)
+        scale = unit.unsqueeze(-1)  # (..., 1, 1)
+        seen = (mean / scale).flatten(-2) / 10.0
+        increments = self.out(torch.cat([h, self.embed(seen)], dim=-1))
+        steps = increments.view(*increments.shape[:-1], self.steps, 2)
+        return mean + torch.cumsum(steps, dim=-2) * scale
+
+
 class TrajectoryNetwork(nn.Module):
     # buffers (register_buffer below), declared so that type checkers see tensors
     future_time: torch.Tensor
@@ -368,6 +403,7 @@ class TrajectoryNetwork(nn.Module):
         self.global_norm = nn.LayerNorm(d)
         self.decoder = ModeDecoder(d, config.modes, NUM_FUTURE, refine=config.decoder == "refine")
         self.recon_decoder = ModeDecoder(d, config.modes, NUM_HISTORY, reverse=True)
+        self.point_head = PointHead(d, NUM_FUTURE) if config.point_head else None
         if config.type_scales:
             initial = torch.ones(NUM_AGENT_TYPES)
             for object_type, value in TYPE_MOTION_SCALE.items():
@@ -397,6 +433,8 @@ class TrajectoryNetwork(nn.Module):
             loc=loc, scale=scale, logits=logits / self.config.temperature, h_a=h_a, h_m=h_m,
             h_f=h_f, proposal_loc=proposal if self.config.decoder == "refine" else None,
         )  # fmt: skip
+        if self.point_head is not None:
+            out.point = self.point_head(h_g, loc, logits, unit)
         if reconstruct:
             recon_prior = velocity.unsqueeze(-2) * self.history_time.view(-1, 1)
             out.recon_loc, out.recon_scale, out.recon_logits, _, _ = self.recon_decoder(

@@ -64,6 +64,7 @@ class NgsimJob:
 
     split: str
     xml: Path
+    stride_steps: int = 10  # "now" every this many clip frames
 
     @property
     def shard_name(self) -> str:
@@ -179,6 +180,36 @@ def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
     return BuildPlan("full", tuple(jobs))
 
 
+# the runs of the full plan that the lean plan keeps, by (split, network, seed)
+LEAN_RUNS = {
+    ("train", "berlin-walk", 0), ("train", "berlin-walk", 6), ("train", "berlin-walk", 12),
+    ("train", "berlin-a10", 1), ("train", "grid-0-walk", 0), ("train", "spider-7-walk", 7),
+    ("train", "rand-14-walk", 14),
+    ("val", "berlin-walk", 100), ("val", "grid-100-walk", 100),
+    ("test", "braunschweig-walk", 201), ("test", "ingolstadt-walk", 301),
+}  # fmt: skip
+LEAN_MAX_WINDOWS = 3000  # per run
+LEAN_NGSIM_TRAIN_STRIDE = 2  # 0.2 s between the "now"s of the real train windows
+
+
+def lean_plan(ngsim_dir: Path | None = None) -> BuildPlan:
+    """Real data at the centre: the full plan's real recordings, the NGSIM train recordings
+    cut every 0.2 s instead of 1 s (5x the windows; neighbours overlap, each one's "now" and
+    horizon differ), and 11 of its 52 SUMO runs (7 train, 2 val, 2 test, the same networks
+    and cities) of at most 3,000 windows each: about 20,000 simulated train windows, so that
+    a stage sees its training set several times in an hour on two cores."""
+    jobs: list[Job | NgsimJob] = []
+    for job in full_plan(ngsim_dir).jobs:
+        if isinstance(job, Job):
+            if (job.split, job.run.network, job.run.seed) in LEAN_RUNS:
+                jobs.append(replace(job, max_windows=min(job.max_windows, LEAN_MAX_WINDOWS)))
+        elif isinstance(job, NgsimJob) and job.split == "train":
+            jobs.append(replace(job, stride_steps=LEAN_NGSIM_TRAIN_STRIDE))
+        else:
+            jobs.append(job)
+    return BuildPlan("lean", tuple(jobs))
+
+
 def _ngsim_jobs(ngsim_dir: Path | None) -> list[NgsimJob]:
     from pop.model.data.ngsim import default_ngsim_dir, ngsim_plan
 
@@ -282,6 +313,7 @@ PLANS: dict[str, Callable[..., BuildPlan]] = {
     "full": full_plan,
     "classic": classic_plan,
     "tiny": tiny_plan,
+    "lean": lean_plan,
     "tiny-classic": tiny_classic_plan,
 }
 
@@ -332,8 +364,9 @@ def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
 
         t0 = time.time()
         summary = build_ngsim_shard(
-            job.xml, data_dir / job.split / job.shard_name, data_dir / "networks", split=job.split
-        )
+            job.xml, data_dir / job.split / job.shard_name, data_dir / "networks", split=job.split,
+            stride_steps=job.stride_steps,
+        )  # fmt: skip
         return {**summary, "split": job.split, "run": job.xml.stem,
                 "total_s": round(time.time() - t0, 2)}  # fmt: skip
     t0 = time.time()
