@@ -175,7 +175,19 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--sim-only",
         action="store_true",
-        help="leave out the real NGSIM windows of the train split (the ablation of docs/model.md)",
+        help="leave out the real windows (NGSIM, ETH/UCY) of the train split (an ablation)",
+    )
+    train.add_argument(
+        "--real-share",
+        type=float,
+        default=None,
+        help="the real windows' share of every batch (default: the preset's, 0.3)",
+    )
+    train.add_argument(
+        "--tracker-teacher",
+        action="store_true",
+        help="the teacher learns from (and is shown) the tracker's histories instead of the "
+        "simulator's complete true ones: the baseline trained on the student's partial data",
     )
     train.add_argument("--scenes-per-epoch", type=int, default=None, help="override the preset")
     train.add_argument(
@@ -287,6 +299,12 @@ def _train(args: argparse.Namespace) -> int:
         config = replace(config, threads=args.threads)
     if args.sim_only:
         config = replace(config, real_windows=False)
+    if args.real_share is not None:
+        if not 0.0 <= args.real_share < 1.0:
+            raise SystemExit(f"pop train: --real-share {args.real_share}: choose 0 <= r < 1")
+        config = replace(config, real_share=args.real_share)
+    if args.tracker_teacher:
+        config = replace(config, privileged=False)
     if args.scenes_per_epoch is not None:
         config = replace(config, scenes_per_epoch=args.scenes_per_epoch)
     if args.batch_size is not None:

@@ -25,7 +25,7 @@ import torch
 
 from pop.model.scene import NUM_FUTURE, NUM_HISTORY, LaneGraph, ObjectType, Scene, modelled_types
 
-HISTORY_FEATURES = 10  # see _history_features
+HISTORY_FEATURES = 10  # see history_features
 
 
 @dataclass(frozen=True)
@@ -117,8 +117,7 @@ def build_features(
     position = np.where(valid[..., None], a.position[rows, hist] - origin, 0.0).astype(np.float32)
     heading = np.where(valid, a.heading[rows, hist], 0.0).astype(np.float32)
     velocity = np.where(valid[..., None], a.velocity[rows, hist], 0.0).astype(np.float32)
-    pos_now, head_now = position[:, -1], heading[:, -1]
-    history = _history_features(position, heading, velocity, valid, pos_now, head_now)
+    history = history_features(position, heading, velocity, valid)
 
     members = (
         spatial_blocks(position[:, -1], config.block_size)
@@ -157,6 +156,7 @@ def build_features(
         block_lanes=block_lanes,
     )  # fmt: skip
     if with_future and scene.num_steps >= now + 1 + NUM_FUTURE:
+        pos_now, head_now = position[:, -1], heading[:, -1]
         fut = slice(now + 1, now + 1 + NUM_FUTURE)
         fvalid = a.valid[rows, fut]
         rel = a.position[rows, fut] - origin - pos_now[:, None]
@@ -179,18 +179,15 @@ def rotate(vectors: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.stack([c * x - s * y, s * x + c * y], axis=-1)
 
 
-def _history_features(
-    position: np.ndarray,
-    heading: np.ndarray,
-    velocity: np.ndarray,
-    valid: np.ndarray,
-    pos_now: np.ndarray,
-    head_now: np.ndarray,
+def history_features(
+    position: np.ndarray, heading: np.ndarray, velocity: np.ndarray, valid: np.ndarray
 ) -> np.ndarray:
-    """Per step, in the agent's frame: position (2, in units of 10 m), motion vector from the
+    """(A, 50, HISTORY_FEATURES) of scene-centred histories (zeros where invalid) whose last
+    step is the current one, valid for every agent. Per step, in the agent's frame: position (2, in units of 10 m), motion vector from the
     previous step (2, metres; zero unless both steps are visible), velocity (2, units of
     10 m/s), heading as cos/sin (2), visible flag, motion-valid flag. The units keep every
     input near 1 in magnitude."""
+    pos_now, head_now = position[:, -1], heading[:, -1]
     local = to_agent_frame(position, pos_now, head_now)
     motion_valid = np.zeros_like(valid)
     motion_valid[:, 1:] = valid[:, 1:] & valid[:, :-1]

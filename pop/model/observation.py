@@ -70,12 +70,18 @@ def observe(scene: Scene, length: int) -> Scene:
     )
 
 
+def random_lengths(num: int, config: MaskConfig, rng: np.random.Generator) -> np.ndarray:
+    """The training mask's observation lengths of ``num`` agents: k ~ U{min..max}, a share
+    left complete (``NUM_HISTORY``)."""
+    lengths = rng.integers(config.min_length, config.max_length + 1, size=num)
+    lengths[rng.random(num) < config.complete_share] = NUM_HISTORY
+    return lengths
+
+
 def random_observation(scene: Scene, config: MaskConfig, rng: np.random.Generator) -> Scene:
     """The training mask: per agent k ~ U{min..max}, a share left complete, optional
     scattered drops inside the kept window; the current step always stays."""
-    num = len(scene.agents)
-    lengths = rng.integers(config.min_length, config.max_length + 1, size=num)
-    lengths[rng.random(num) < config.complete_share] = NUM_HISTORY
+    lengths = random_lengths(len(scene.agents), config, rng)
     valid = observation_lengths_mask(scene.agents.valid, scene.current_step, lengths)
     if config.scatter_drop_prob > 0:
         drop = rng.random(valid.shape) < config.scatter_drop_prob

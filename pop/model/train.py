@@ -43,15 +43,9 @@ from torch import nn
 from tqdm import tqdm
 
 from pop.model.checkpoint import load_checkpoint, save_checkpoint
-from pop.model.data.store import Shard, SplitReader
-from pop.model.features import (
-    Batch,
-    FeatureConfig,
-    build_features,
-    collate,
-    reconstruction_targets,
-    select_agents,
-)
+from pop.model.data.store import SplitReader
+from pop.model.feature_cache import FeatureCache, build_cache, cache_dir, view_features
+from pop.model.features import Batch, FeatureConfig, build_features, collate
 from pop.model.losses import (
     LossWeights,
     distillation_loss,
@@ -59,7 +53,7 @@ from pop.model.losses import (
     reconstruction_loss,
 )
 from pop.model.network import NetworkConfig, TrajectoryNetwork, count_parameters
-from pop.model.observation import MaskConfig, random_observation
+from pop.model.observation import MaskConfig, random_lengths, random_observation
 from pop.model.scene import Scene
 
 STAGES = ("hivt", "pop-ssl", "pop")
@@ -83,8 +77,14 @@ class TrainConfig:
     mask: MaskConfig = field(default_factory=MaskConfig)
     weights: LossWeights = field(default_factory=LossWeights)
     threads: int = 2
-    # the real NGSIM windows of the train split (shards ``ngsim_*``) beside the simulated ones
+    # the real windows of the train split (NGSIM, ETH/UCY) beside the simulated ones
     real_windows: bool = True
+    # their share of every batch (the real pool is cycled; an epoch is one pass over the
+    # simulated windows): real windows are few, and what the models are judged on
+    real_share: float = 0.3
+    # the teacher (hivt) learns from, and in stage 3 is shown, every agent's complete true
+    # history (the paper's teacher); False: the tracker's histories, as the student sees them
+    privileged: bool = True
 
     @property
     def masked(self) -> bool:
@@ -108,13 +108,10 @@ def preset(stage: str, name: str) -> TrainConfig:
             network=NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1),
         )
     if name == "shipped":
-        # about 45 minutes per stage on this 2-core machine with stages 1 and 2 side by side
-        # (one thread each, ~40 scenes/s each; stage 3 also runs the teacher): 12,000 scenes
-        # per epoch, so that the validation curve gets a point every 375 steps
-        epochs = {"hivt": 9, "pop-ssl": 8, "pop": 6}[stage]
-        return TrainConfig(
-            stage=stage, epochs=epochs, scenes_per_epoch=12_000, lr=7e-4, warmup_steps=150
-        )
+        # three passes over the simulated train windows of `pop data build --plan lean`
+        # (with 30 % real windows in every batch): about 40 minutes a stage on this 2-core
+        # machine, stages 1 and 2 side by side with one thread each, stage 3 alone
+        return TrainConfig(stage=stage, epochs=3, lr=7e-4, warmup_steps=150)
     raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
 
 
@@ -134,71 +131,69 @@ def param_groups(net: nn.Module, weight_decay: float) -> list[dict]:
     ]
 
 
-class ScenePlan:
-    """A deterministic, shuffled visit order over a split, read shard group by shard group
-    (random access across shards would reload a shard per scene)."""
-
-    GROUP = 6  # shards mixed together at a time
+class BatchPlan:
+    """A deterministic, shuffled visit order over a cached split, batch by batch: every
+    batch of ``batch`` scenes holds ``round(real_share × batch)`` real windows (drawn from
+    their own shuffled pool, cycled) and simulated ones for the rest; an epoch is one pass
+    over the simulated windows (all real ones when there are none)."""
 
     def __init__(
         self,
-        reader: SplitReader,
+        real: np.ndarray,
+        batch: int,
         seed: int,
         epoch: int,
         limit: int | None,
+        real_share: float,
         real_windows: bool = True,
     ):
         rng = np.random.default_rng([seed, epoch])
-        shard_order = rng.permutation(len(reader.shard_names))
+        real = np.asarray(real, bool)
+        sim, rec = np.flatnonzero(~real), np.flatnonzero(real)
         if not real_windows:
-            from pop.model.evaluate import ngsim_shards
-
-            real = set(ngsim_shards(reader))
-            shard_order = np.array([k for k in shard_order if int(k) not in real], np.int64)
-        self.items: list[tuple[int, int]] = []
-        for g in range(0, len(shard_order), self.GROUP):
-            group = shard_order[g : g + self.GROUP]
-            items = [(int(k), i) for k in group for i in range(int(reader.counts[k]))]
-            self.items += [items[j] for j in rng.permutation(len(items))]
-        if limit is not None:
-            self.items = self.items[:limit]
-        self.reader = reader
-        self._cache: dict[int, Shard] = {}
+            rec = rec[:0]
+        n_real = int(round(real_share * batch)) if len(rec) and len(sim) else 0
+        if not len(sim):
+            n_real = batch
+        n_sim = batch - n_real
+        sim = rng.permutation(sim)
+        steps = math.ceil(len(sim) / n_sim) if n_sim else math.ceil(len(rec) / batch)
+        need = steps * n_real
+        cycles = [rng.permutation(rec) for _ in range(math.ceil(need / max(len(rec), 1)))]
+        pool = np.concatenate(cycles)[:need] if cycles else np.zeros(0, np.int64)
+        items: list[int] = []
+        for i in range(steps):
+            items += sim[i * n_sim : (i + 1) * n_sim].tolist()
+            items += pool[i * n_real : (i + 1) * n_real].tolist()
+        self.items = items[:limit] if limit is not None else items
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def scenes(self, start: int, stop: int) -> list[Scene]:
-        out = []
-        for k, i in self.items[start:stop]:
-            if k not in self._cache:
-                if len(self._cache) >= self.GROUP * 2:
-                    self._cache.pop(next(iter(self._cache)))
-                self._cache[k] = self.reader.shard(k)
-            out.append(self._cache[k][i])
-        return out
-
 
 def prepare_batch(
-    scenes: list[Scene], config: TrainConfig, rng: np.random.Generator, teacher_view: bool
+    scenes: list[dict[str, np.ndarray]],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    teacher_view: bool,
 ):
-    """(student batch, teacher batch or None). Every agent present now is a target."""
-    student_feats, teacher_feats, recon = [], [], []
-    for scene in scenes:
-        # the focal and the nearest others present now, up to max_agents: all are targets
-        targets = select_agents(scene, np.array([scene.focal_index]), config.features)
-        observed = random_observation(scene, config.mask, rng) if config.masked else scene
-        f = build_features(observed, targets, config.features)
-        student_feats.append(f)
-        if config.stage == "pop-ssl":
-            recon.append(reconstruction_targets(scene, observed, f))
+    """(student batch, teacher batch or None) of scenes given as their cached arrays
+    (:func:`pop.model.feature_cache.scene_arrays`). Every agent present now is a target.
+    The student of stages 2 and 3 sees a random observation mask of the tracker's
+    histories; the teacher (stage 1, and the frozen one of stage 3) the complete true
+    histories when ``config.privileged``, else the tracker's, unmasked."""
+    teacher_name = "complete" if config.privileged else "observed"
+    student_view = teacher_name if config.stage == "hivt" else "observed"
+    student, teacher, recon = [], [], []
+    for arrays in scenes:
+        lengths = random_lengths(len(arrays["valid"]), config.mask, rng) if config.masked else None
+        seen = view_features(arrays, student_view, lengths)
+        student.append(seen.features)
+        recon.append((seen.recon_target, seen.recon_mask))
         if teacher_view:
-            t = build_features(scene, targets, config.features)
-            # the mask never hides the current step, so both see the same agents and lanes
-            assert np.array_equal(t.agent_rows, f.agent_rows)
-            teacher_feats.append(t)
-    student = collate(student_feats, recon if config.stage == "pop-ssl" else None)
-    return student, collate(teacher_feats) if teacher_view else None
+            teacher.append(view_features(arrays, teacher_name).features)
+    batch = collate(student, recon if config.stage == "pop-ssl" else None)
+    return batch, collate(teacher) if teacher_view else None
 
 
 def to_device(batch: Batch, device: torch.device) -> Batch:
@@ -466,7 +461,13 @@ def _train(
     run_dir.mkdir(parents=True, exist_ok=True)
     if world.distributed:
         import torch.distributed as dist
-    reader = SplitReader(data_dir, "train")
+    # features of every train scene, built once (the first run of a dataset pays for it) by
+    # rank 0; every rank then maps the same files
+    if world.writer:
+        build_cache(data_dir, "train", config.features, progress=progress)
+    if world.distributed:
+        dist.barrier()
+    cache = FeatureCache(cache_dir(data_dir, "train", config.features))
     val_reader = SplitReader(data_dir, "val")
     stride = max(1, len(val_reader) // max(config.val_scenes, 1))
     val_scenes = [val_reader[i] for i in range(0, len(val_reader), stride)][: config.val_scenes]
@@ -491,10 +492,12 @@ def _train(
     net.train()
     opt = torch.optim.AdamW(param_groups(net, config.weight_decay), lr=config.lr)
     global_batch = config.batch_size * world.size
-    steps_per_epoch = math.ceil(
-        len(ScenePlan(reader, config.seed, 0, config.scenes_per_epoch, config.real_windows))
-        / global_batch
-    )
+
+    def batch_plan(epoch: int) -> BatchPlan:
+        return BatchPlan(cache.real, global_batch, config.seed, epoch, config.scenes_per_epoch,
+                         config.real_share, config.real_windows)  # fmt: skip
+
+    steps_per_epoch = math.ceil(len(batch_plan(0)) / global_batch)
     total_steps = steps_per_epoch * config.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: learning_rate_factor(s, total_steps, config.warmup_steps)
@@ -556,14 +559,15 @@ def _train(
     last_val: dict = {}
     while step < total_steps:
         epoch = step // steps_per_epoch
-        plan = ScenePlan(reader, config.seed, epoch, config.scenes_per_epoch, config.real_windows)
+        plan = batch_plan(epoch)
         sums: dict[str, float] = {}
         count = 0
         epoch_start = time.time()
         while step < (epoch + 1) * steps_per_epoch:
             t0 = time.time()
             i = step - epoch * steps_per_epoch
-            scenes = plan.scenes(*world.share(i * global_batch, global_batch, len(plan)))
+            lo, hi = world.share(i * global_batch, global_batch, len(plan))
+            scenes = [cache.arrays(k) for k in plan.items[lo:hi]]
             seed = [config.seed, epoch, i] + ([world.rank] if world.distributed else [])
             rng = np.random.default_rng(seed)
             batch, teacher_batch = prepare_batch(scenes, config, rng, teacher is not None)
@@ -619,14 +623,24 @@ def _train(
         "train_config": config.to_dict(),
         "parameters": count_parameters(net),
         "training": {
-            "data": "pop data build --plan full: SUMO traffic through an observer's "
-            "perception stack"
-            + (", and real NGSIM windows (CommonRoad)" if config.real_windows else ""),
+            "data": "pop data build: SUMO traffic through an observer's perception stack"
+            + (
+                f", and real windows ({config.real_share:.0%} of every batch): NGSIM "
+                "(CommonRoad) vehicles and ETH/UCY pedestrians"
+                if config.real_windows
+                else ""
+            )
+            + (
+                "; the teacher sees the simulator's complete true histories"
+                if config.privileged
+                else ""
+            ),
             "split": "train (Berlin, the A10, generated networks"
-            + (", NGSIM train groups" if config.real_windows else "")
+            + (", NGSIM train groups, ETH/UCY train scenes" if config.real_windows else "")
             + "); validation on val",
             "train_manifest_sha256": dataset_fingerprint(data_dir, "train"),
-            "train_scenes_available": len(reader),
+            "train_scenes_available": len(cache),
+            "train_real_scenes": int(cache.real.sum()),
             "scenes_seen": total_steps * global_batch,
             "steps": total_steps,
             "seconds": round(elapsed, 1),
