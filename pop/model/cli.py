@@ -1,4 +1,4 @@
-"""The model's commands of ``pop``: ``pop data build|stats|compare|fit-noise|show``,
+"""The model's commands of ``pop``: ``pop data build|stats|compare|fit-noise|fit-drivers|show``,
 ``pop train STAGE``, ``pop curves``, ``pop ablation``, ``pop export``, ``pop eval``.
 
 :func:`add_commands` adds them to a parser's subcommands; the ``pop`` command itself
@@ -52,6 +52,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=None,
         help="the CommonRoad NGSIM recordings of the full plan (default: $POP_NGSIM_DIR, else "
         "../shared/data/commonroad-ngsim when it exists; none: SUMO only)",
+    )
+    build.add_argument(
+        "--drivers-file",
+        type=Path,
+        default=None,
+        help="fitted drivers (JSON of pop data fit-drivers) of the full/tiny plans' runs "
+        "(default: $POP_DRIVERS_FILE, else pop/model/data/sumo/drivers.json)",
     )
     build.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     build.set_defaults(handler=_data_build)
@@ -124,6 +131,17 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         help="folders of CommonRoad .xml files (sub-folders included)",
     )
     fit.set_defaults(handler=_data_fit_noise)
+
+    drivers = data_commands.add_parser(
+        "fit-drivers", help="SUMO driver parameters fitted to the NGSIM tracks (docs/data.md)"
+    )
+    drivers.add_argument(
+        "--ngsim-dir", type=Path, default=None, help="default: $POP_NGSIM_DIR or ../shared/..."
+    )
+    drivers.add_argument(
+        "--out", type=Path, default=Path("pop/model/data/sumo/drivers.json"), help="JSON to write"
+    )
+    drivers.set_defaults(handler=_data_fit_drivers)
 
     show = data_commands.add_parser("show", help="render one scene to PNG")
     show.add_argument(
@@ -251,11 +269,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 
 
 def _data_build(args: argparse.Namespace) -> int:
-    from pop.model.data.sumo.build import PLANS, build_dataset
+    from pop.model.data.sumo.build import PLANS, build_dataset, with_drivers
 
     data_dir = args.data_dir or default_data_dir()
     started = time.time()
     plan = PLANS[args.plan](args.ngsim_dir) if args.plan == "full" else PLANS[args.plan]()
+    plan = with_drivers(plan, args.drivers_file)
     manifests = build_dataset(data_dir, plan, workers=args.workers)
     elapsed = time.time() - started
     for split, m in manifests.items():
@@ -535,6 +554,33 @@ def _data_fit_noise(args: argparse.Namespace) -> int:
                 f"| {name} | {group} | {stats.samples} | {stats.position_m:.5f} | "
                 f"{stats.heading_rad:.5f} |"
             )
+    return 0
+
+
+def _data_fit_drivers(args: argparse.Namespace) -> int:
+    import datetime
+    import sys
+
+    from pop.model.data.ngsim import default_ngsim_dir
+    from pop.model.data.sumo.driver_fit import (
+        drivers_json,
+        fit_ngsim,
+        markdown_table,
+        write_drivers,
+    )
+
+    source = args.ngsim_dir or default_ngsim_dir()
+    if source is None:
+        print("no NGSIM folder: pass --ngsim-dir or set POP_NGSIM_DIR", file=sys.stderr)
+        return 2
+    fit = fit_ngsim(Path(source))
+    command = "pop data fit-drivers" + (f" --ngsim-dir {args.ngsim_dir}" if args.ngsim_dir else "")
+    today = datetime.date.today().isoformat()
+    write_drivers(drivers_json(fit, command, today, Path(source).name), args.out)
+    print(markdown_table(fit))
+    for key, value in fit.extra.items():
+        print(f"{key}: {value:.4g}")
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -277,6 +277,21 @@ def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
     )
 
 
+def with_drivers(plan: BuildPlan, drivers_file: Path | None) -> BuildPlan:
+    """``plan`` with its varied runs' drivers from ``drivers_file`` (None: unchanged, so
+    ``$POP_DRIVERS_FILE`` or the committed drivers.json). Shards already built keep the
+    drivers they were simulated with: the shard name does not carry the file."""
+    if drivers_file is None:
+        return plan
+    jobs = tuple(
+        replace(job, run=replace(job.run, drivers_file=str(Path(drivers_file).resolve())))
+        if isinstance(job, Job) and job.run.varied
+        else job
+        for job in plan.jobs
+    )
+    return replace(plan, jobs=jobs)
+
+
 # each takes its own optional arguments (full_plan: the NGSIM folder)
 PLANS: dict[str, Callable[..., BuildPlan]] = {
     "full": full_plan,

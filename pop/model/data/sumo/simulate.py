@@ -16,7 +16,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pop.model.data.sumo.networks import kerb_lines, network_file, sumo_binary, sumo_env, sumo_home
-from pop.model.data.sumo.vtypes import BICYCLE_TYPE, vtype_additional
+from pop.model.data.sumo.vtypes import BICYCLE_TYPE, DriverParameters, vtype_additional
 from pop.model.scene import TIME_STEP, ObjectType
 
 # A step longer than this at 0.1 s is not driving: a teleport or an insertion artefact.
@@ -38,6 +38,9 @@ class SimulationRun:
     lateral_resolution_m: float = 0.0  # > 0: SUMO's sublane model instead of lane changes
     stop_share: float = 0.0  # share of cars that park at the kerb on the way and pull out
     parked_per_km: float = 0.0  # cars parked along kerbs for the whole run (static)
+    # the varied fleet's fitted drivers: a drivers.json (empty: $POP_DRIVERS_FILE, else the
+    # committed pop/model/data/sumo/drivers.json; see vtypes.DriverParameters)
+    drivers_file: str = ""
 
     @property
     def varied(self) -> bool:
@@ -93,7 +96,8 @@ def simulate(run: SimulationRun, work_dir: Path, network_dir: Path) -> Tracks:
     """Run ``run`` in ``work_dir`` (scratch files) and return its tracks."""
     work_dir.mkdir(parents=True, exist_ok=True)
     net = network_file(run.network, network_dir)
-    additional, vtypes = vtype_additional(run.seed, varied=run.varied)
+    drivers = DriverParameters.load(run.drivers_file or None) if run.varied else None
+    additional, vtypes = vtype_additional(run.seed, varied=run.varied, drivers=drivers)
     types_file = work_dir / "types.add.xml"
     types_file.write_text(additional)
     routes = work_dir / "routes.rou.xml"

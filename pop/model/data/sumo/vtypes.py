@@ -1,9 +1,18 @@
 """Vehicle types for the SUMO runs: IDM car following with a spread of driver and vehicle
-parameters, drawn per run from its seed so that runs differ in their driver populations."""
+parameters, drawn per run from its seed so that runs differ in their driver populations.
+
+The perception plan's drivers (``varied``) are centred on parameters fitted to the real
+NGSIM tracks (:class:`DriverParameters`, from ``drivers.json`` beside this module, written
+by ``pop data fit-drivers``; another file through ``$POP_DRIVERS_FILE`` or
+``SimulationRun.drivers_file``). The classic plan keeps the hand-set :data:`FLEET`.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -48,6 +57,64 @@ FLEET: tuple[VehicleClass, ...] = (
 
 VARIANTS_PER_CLASS = 3
 
+DRIVERS_FILE = Path(__file__).with_name("drivers.json")
+
+# The middle of the hand-set car ranges above: every class's fitted range is its hand-set
+# range times fitted / this, so vans, trucks and buses keep their ratios to the cars.
+_CAR = FLEET[0]
+
+
+def _middle(values: tuple[float, float]) -> float:
+    return (values[0] + values[1]) / 2
+
+
+@dataclass(frozen=True)
+class DriverParameters:
+    """Car drivers' IDM and lane-changing parameters (docs/data.md, "Drivers fitted to
+    NGSIM"): the centres the fleet's per-variant ranges are scaled to."""
+
+    accel: float  # m/s^2
+    decel: float  # comfortable deceleration, m/s^2
+    tau: float  # desired time headway, s
+    min_gap: float  # standstill gap, m
+    speed_factor_mean: float
+    speed_factor_dev: float
+    lc_speed_gain: float = 1.0
+    lc_keep_right: float = 1.0
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> DriverParameters:
+        """``path``, else ``$POP_DRIVERS_FILE``, else the committed :data:`DRIVERS_FILE`."""
+        chosen = path or os.environ.get("POP_DRIVERS_FILE") or DRIVERS_FILE
+        parameters = json.loads(Path(chosen).read_text())["parameters"]
+        return cls(**{key: float(value) for key, value in parameters.items()})
+
+
+def fitted_fleet(drivers: DriverParameters) -> tuple[VehicleClass, ...]:
+    """:data:`FLEET` with each class's driver ranges scaled from the hand-set car to
+    ``drivers`` (vehicle sizes, shares and top speeds unchanged)."""
+
+    def scaled(values: tuple[float, float], fitted: float, car: tuple[float, float]):
+        ratio = fitted / _middle(car)
+        return (round(values[0] * ratio, 3), round(values[1] * ratio, 3))
+
+    mean_ratio = drivers.speed_factor_mean / _CAR.speed_factor[0]
+    dev_ratio = drivers.speed_factor_dev / _CAR.speed_factor[1]
+    return tuple(
+        replace(
+            cls,
+            accel=scaled(cls.accel, drivers.accel, _CAR.accel),
+            decel=scaled(cls.decel, drivers.decel, _CAR.decel),
+            tau=scaled(cls.tau, drivers.tau, _CAR.tau),
+            min_gap=scaled(cls.min_gap, drivers.min_gap, _CAR.min_gap),
+            speed_factor=(
+                round(cls.speed_factor[0] * mean_ratio, 3),
+                round(cls.speed_factor[1] * dev_ratio, 3),
+            ),
+        )
+        for cls in FLEET
+    )
+
 
 @dataclass(frozen=True)
 class VehicleType:
@@ -57,7 +124,9 @@ class VehicleType:
     width: float = 1.8
 
 
-def vtype_additional(seed: int, varied: bool = False) -> tuple[str, dict[str, VehicleType]]:
+def vtype_additional(
+    seed: int, varied: bool = False, drivers: DriverParameters | None = None
+) -> tuple[str, dict[str, VehicleType]]:
     """The additional-file XML of a ``DEFAULT_VEHTYPE`` distribution, and its types by id.
 
     ``DEFAULT_VEHTYPE`` applies to every vehicle without an explicit type, so the routes
@@ -69,12 +138,20 @@ def vtype_additional(seed: int, varied: bool = False) -> tuple[str, dict[str, Ve
     assertive or timid lane changing, a wider speed spread; and adds the cyclists
     (``BICYCLE_TYPE``) and a ``DEFAULT_PEDTYPE`` distribution of walkers. Those draws come
     from a second generator, so the classic fleet of a seed stays what it was.
+
+    ``drivers`` centres the fleet on fitted parameters (:func:`fitted_fleet`); a varied
+    fleet without them loads :meth:`DriverParameters.load`, a classic one keeps
+    :data:`FLEET`.
     """
+    if varied and drivers is None:
+        drivers = DriverParameters.load()
+    fleet = fitted_fleet(drivers) if drivers else FLEET
+    lc_gain = drivers.lc_speed_gain if drivers else 1.0
     rng = np.random.default_rng(seed)
     extra = np.random.default_rng([seed, 1])
     lines = ["<additional>", '  <vTypeDistribution id="DEFAULT_VEHTYPE">']
     types: dict[str, VehicleType] = {}
-    for cls in FLEET:
+    for cls in fleet:
         for k in range(VARIANTS_PER_CLASS):
             tid = f"{cls.name}{k}"
             length = float(rng.uniform(*cls.length))
@@ -89,17 +166,22 @@ def vtype_additional(seed: int, varied: bool = False) -> tuple[str, dict[str, Ve
                 "tau": f"{rng.uniform(*cls.tau):.2f}",
                 "minGap": f"{rng.uniform(*cls.min_gap):.2f}",
                 "delta": "4",
-                "speedFactor": f"normc({mean},{dev},{mean - 3 * dev:.2f},{mean + 3 * dev:.2f})",
+                "speedFactor": (
+                    f"normc({mean},{dev},{max(mean - 3 * dev, 0.4):.2f},{mean + 3 * dev:.2f})"
+                ),
                 "length": f"{length:.2f}",
                 "width": f"{cls.width}",
                 "maxSpeed": f"{cls.max_speed}",
                 "lcStrategic": f"{rng.uniform(0.7, 1.3):.2f}",
-                "lcSpeedGain": f"{rng.uniform(0.5, 2.0):.2f}",
+                "lcSpeedGain": f"{lc_gain * rng.uniform(0.5, 2.0):.2f}",
                 "lcCooperative": f"{rng.uniform(0.5, 1.0):.2f}",
                 "probability": f"{cls.share / VARIANTS_PER_CLASS:.4f}",
             }
+            if drivers:
+                attrs["lcKeepRight"] = f"{drivers.lc_keep_right:.2f}"
             if varied:
-                attrs.update(_driver_spread(extra, cls))
+                # a fitted deviation is the real spread already; the hand-set one is doubled
+                attrs.update(_driver_spread(extra, cls, 1.0 if drivers else 2.0))
             body = " ".join(f"{key}={quoteattr(value)}" for key, value in attrs.items())
             lines.append(f"    <vType {body}/>")
             types[tid] = VehicleType(tid, cls.object_type, round(length, 2), cls.width)
@@ -115,13 +197,13 @@ LATERAL_ALIGNMENTS = ("center", "arbitrary", "nice", "right", "compact")
 LATERAL_SHARES = (0.35, 0.3, 0.15, 0.1, 0.1)
 
 
-def _driver_spread(rng: np.random.Generator, cls: VehicleClass) -> dict[str, str]:
+def _driver_spread(rng: np.random.Generator, cls: VehicleClass, dev_scale: float) -> dict[str, str]:
     """Per variant: an aggressive-to-timid temperament scaling impatience and assertiveness,
-    a lateral alignment, and a speed spread twice the classic one."""
+    a lateral alignment, and the class's speed spread times ``dev_scale``."""
     temper = float(rng.uniform(0.0, 1.0))  # 0 timid .. 1 aggressive
     mean, dev = cls.speed_factor
     mean = mean * (0.92 + 0.16 * temper)
-    dev = 2.0 * dev
+    dev = dev_scale * dev
     return {
         "speedFactor": f"normc({mean:.2f},{dev:.2f},{max(mean - 3 * dev, 0.4):.2f},"
         f"{mean + 3 * dev:.2f})",
