@@ -42,9 +42,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     build.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     build.add_argument(
         "--plan",
-        choices=["full", "classic", "tiny", "tiny-classic"],  # pop.model.data.sumo.build.PLANS
+        choices=["full", "real", "classic", "tiny", "tiny-classic"],  # sumo.build.PLANS
         default="full",
-        help="full (default): observed traffic + NGSIM; classic: the earlier cars-only set",
+        help="full (default): observed traffic + NGSIM + ETH/UCY; real: NGSIM + ETH/UCY alone "
+        "(no SUMO); classic: the earlier cars-only set",
     )
     build.add_argument(
         "--ngsim-dir",
@@ -52,6 +53,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=None,
         help="the CommonRoad NGSIM recordings of the full plan (default: $POP_NGSIM_DIR, else "
         "../shared/data/commonroad-ngsim when it exists; none: SUMO only)",
+    )
+    build.add_argument(
+        "--ethucy-dir",
+        type=Path,
+        default=None,
+        help="the ETH/UCY pedestrian recordings of the full and real plans (default: "
+        "$POP_ETHUCY_DIR, else ../shared/data/eth-ucy when it exists; none: no walkers)",
     )
     build.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     build.set_defaults(handler=_data_build)
@@ -255,7 +263,10 @@ def _data_build(args: argparse.Namespace) -> int:
 
     data_dir = args.data_dir or default_data_dir()
     started = time.time()
-    plan = PLANS[args.plan](args.ngsim_dir) if args.plan == "full" else PLANS[args.plan]()
+    if args.plan in ("full", "real"):
+        plan = PLANS[args.plan](args.ngsim_dir, args.ethucy_dir)
+    else:
+        plan = PLANS[args.plan]()
     manifests = build_dataset(data_dir, plan, workers=args.workers)
     elapsed = time.time() - started
     for split, m in manifests.items():

@@ -1,12 +1,13 @@
 """Build the dataset: a deterministic plan of SUMO runs per split (and, in the full plan, the
-real NGSIM recordings), executed in parallel processes, one shard per run or recording,
-resumable (finished shards are kept and skipped).
+real NGSIM and ETH/UCY recordings), executed in parallel processes, one shard per run or
+recording, resumable (finished shards are kept and skipped).
 
 Two plans of SUMO runs exist. ``full`` (the default) sees every window through an observer's
 perception stack (``pop.model.data.sumo.observed``) in traffic with walkers, cyclists, parked cars
 and the sublane model; ``classic`` is the earlier dataset (every vehicle as SUMO knows it, cars
 only, lane centres), kept buildable for comparison. ``tiny`` and ``tiny-classic`` are their
-seconds-long versions for tests."""
+seconds-long versions for tests. ``real`` is the real recordings alone (NGSIM vehicles, ETH/UCY
+walkers): no SUMO run, built in seconds."""
 
 from __future__ import annotations
 
@@ -75,21 +76,45 @@ class NgsimJob:
 
 
 @dataclass(frozen=True)
+class EthucyJob:
+    """One real ETH/UCY pedestrian recording cut into windows (``pop.model.data.ethucy``)."""
+
+    split: str
+    path: Path
+
+    @property
+    def shard_name(self) -> str:
+        from pop.model.data.ethucy import SHARD_PREFIX
+
+        return f"{SHARD_PREFIX}{self.path.stem}.npz"
+
+    @property
+    def network(self) -> str:
+        from pop.model.data.ethucy import network_name
+
+        return network_name(self.path)
+
+
+AnyJob = Job | NgsimJob | EthucyJob
+
+
+@dataclass(frozen=True)
 class BuildPlan:
     name: str
-    jobs: tuple[Job | NgsimJob, ...]
+    jobs: tuple[AnyJob, ...]
     window: WindowConfig = field(default_factory=WindowConfig)
     observer: ObserverConfig = field(default_factory=ObserverConfig)
 
 
-def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
+def full_plan(ngsim_dir: Path | None = None, ethucy_dir: Path | None = None) -> BuildPlan:
     """The shipped dataset, seen through an observer's perception stack: train = Berlin, the
     A10 and generated networks with walkers, cyclists and parked cars, plus the real NGSIM
     recordings of ``ngsim_dir`` (default ``pop.model.data.ngsim.default_ngsim_dir()``; none when
     it is not there) split by their overlap groups; val = held-out seeds of those networks and
     the NGSIM validation recordings; test = Braunschweig and Ingolstadt, cities that training
-    never sees."""
-    jobs: list[Job | NgsimJob] = []
+    never sees. The ETH/UCY walkers of ``ethucy_dir`` (default
+    ``pop.model.data.ethucy.default_ethucy_dir()``) go to their leave-one-out splits."""
+    jobs: list[AnyJob] = []
 
     def run(split: str, network: str, density: float, seed: int, windows: int, **traffic) -> None:
         jobs.append(Job(split, SimulationRun(network, density, seed, **traffic), windows, True))
@@ -176,7 +201,13 @@ def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
             **urban,
         )
     jobs += _ngsim_jobs(ngsim_dir)
+    jobs += _ethucy_jobs(ethucy_dir)
     return BuildPlan("full", tuple(jobs))
+
+
+def real_plan(ngsim_dir: Path | None = None, ethucy_dir: Path | None = None) -> BuildPlan:
+    """The real recordings of the full plan alone, in the same splits: no SUMO run."""
+    return BuildPlan("real", (*_ngsim_jobs(ngsim_dir), *_ethucy_jobs(ethucy_dir)))
 
 
 def _ngsim_jobs(ngsim_dir: Path | None) -> list[NgsimJob]:
@@ -186,6 +217,15 @@ def _ngsim_jobs(ngsim_dir: Path | None) -> list[NgsimJob]:
     if source is None or not Path(source).exists():
         return []
     return [NgsimJob(split, Path(xml)) for split, xml in ngsim_plan(Path(source))]
+
+
+def _ethucy_jobs(ethucy_dir: Path | None) -> list[EthucyJob]:
+    from pop.model.data.ethucy import default_ethucy_dir, ethucy_plan
+
+    source = ethucy_dir or default_ethucy_dir()
+    if source is None or not Path(source).exists():
+        return []
+    return [EthucyJob(split, path) for split, path in ethucy_plan(Path(source))]
 
 
 def classic_plan() -> BuildPlan:
@@ -277,9 +317,10 @@ def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
     )
 
 
-# each takes its own optional arguments (full_plan: the NGSIM folder)
+# each takes its own optional arguments (full_plan, real_plan: the NGSIM and ETH/UCY folders)
 PLANS: dict[str, Callable[..., BuildPlan]] = {
     "full": full_plan,
+    "real": real_plan,
     "classic": classic_plan,
     "tiny": tiny_plan,
     "tiny-classic": tiny_classic_plan,
@@ -325,8 +366,15 @@ def _record(log: Path, summary: dict, bar: tqdm, scenes: int) -> None:
     bar.set_postfix(scenes=scenes, last=summary["run"])
 
 
-def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
+def _run_job(args: tuple[AnyJob, Path, BuildPlan]) -> dict:
     job, data_dir, plan = args
+    if isinstance(job, EthucyJob):
+        from pop.model.data.ethucy import build_ethucy_shard
+
+        summary = build_ethucy_shard(
+            job.path, data_dir / job.split / job.shard_name, data_dir / "networks", job.split
+        )
+        return {**summary, "run": job.path.stem, "total_s": summary["seconds"]}
     if isinstance(job, NgsimJob):
         from pop.model.data.ngsim import build_ngsim_shard
 
@@ -386,7 +434,7 @@ def _run_job(args: tuple[Job | NgsimJob, Path, BuildPlan]) -> dict:
     }
 
 
-def _observed(jobs: list[Job | NgsimJob]) -> bool:
+def _observed(jobs: list[AnyJob]) -> bool:
     return any(isinstance(j, Job) and j.observed for j in jobs)
 
 
