@@ -9,7 +9,11 @@ annotation, which splits the walker into tracks ``<id>``, ``<id>~1``, ``<id>~2``
 Each track is resampled linearly to the 10 Hz grid (a 0.4 s sample lands on every
 ``STEPS_PER_SAMPLE``-th slot), velocity is the central difference of the 10 Hz positions
 and heading its direction (a walker slower than ``MIN_HEADING_SPEED`` keeps the heading
-it had). There is no map: every scene has an empty lane graph.
+it had; before its first motion it faces +x). At "now" of a window the central difference
+would reach 0.1 s into the future (interpolated from the next frame, 0.4 s ahead), so there
+velocity is the backward difference (zero for a walker first seen now) and heading follows
+it: nothing at or before "now" depends on what comes after. There is no map: every scene
+has an empty lane graph.
 
 Training windows (:func:`ethucy_windows`) put "now" on every ``stride_frames``-th frame,
 keep the walkers present now (nearest the focal first, at most ``MAX_AGENTS``) with what
@@ -196,14 +200,11 @@ def _central_velocity(position: np.ndarray) -> np.ndarray:
 
 
 def _headings(velocity: np.ndarray) -> np.ndarray:
-    """Direction of motion; slower than ``MIN_HEADING_SPEED`` the last one is kept (before
-    the first motion, the first one; a walker that never moves faces +x)."""
+    """Direction of motion; slower than ``MIN_HEADING_SPEED`` the last one is kept, and
+    +x before the first motion (taking the first motion's would show the future)."""
     moving = np.linalg.norm(velocity, axis=-1) >= MIN_HEADING_SPEED
-    if not moving.any():
-        return np.zeros(len(velocity))
-    direction = np.arctan2(velocity[:, 1], velocity[:, 0])
-    last_moving = np.maximum.accumulate(np.where(moving, np.arange(len(velocity)), -1))
-    last_moving[last_moving < 0] = np.argmax(moving)
+    direction = np.where(moving, np.arctan2(velocity[:, 1], velocity[:, 0]), 0.0)
+    last_moving = np.maximum.accumulate(np.where(moving, np.arange(len(velocity)), 0))
     return wrap_angle(direction[last_moving])
 
 
@@ -262,7 +263,22 @@ def _present_now(clip: Scene, slot: int) -> Scene | None:
     present = np.flatnonzero(clip.agents.valid[:, slot])
     if len(present) == 0:
         return None
-    return clip_window(replace(clip, agents=clip.agents.select(present)), slot)
+    window = clip_window(replace(clip, agents=clip.agents.select(present)), slot)
+    _backward_now(window.agents)
+    return window
+
+
+def _backward_now(a: Agents) -> None:
+    """Velocity and heading at "now" from the past alone (see the module docstring)."""
+    now, before = CURRENT_STEP, CURRENT_STEP - 1
+    seen = a.valid[:, before]
+    a.velocity[:, now] = np.where(
+        seen[:, None], (a.position[:, now] - a.position[:, before]) / TIME_STEP, 0.0
+    )
+    moving = np.linalg.norm(a.velocity[:, now], axis=-1) >= MIN_HEADING_SPEED
+    direction = np.arctan2(a.velocity[:, now, 1], a.velocity[:, now, 0])
+    kept = np.where(seen, a.heading[:, before], 0.0)
+    a.heading[:, now] = np.where(moving, direction, kept)
 
 
 def _finish(window: Scene, focal: int, clip: Scene, slot: int, scorable: np.ndarray) -> Scene:

@@ -78,6 +78,24 @@ def test_velocity_is_the_central_difference_and_a_standing_walker_keeps_its_head
     np.testing.assert_allclose(a.heading[0], np.pi / 2, atol=1e-6)
 
 
+def test_nothing_at_now_depends_on_the_future(tmp_path: Path) -> None:
+    # +x at 1 m/s for 5 frames, then +y: "now" on the corner sees +x only
+    rows = [(10 * k, 1, 0.4 * k, 0.0) for k in range(5)]
+    rows += [(10 * (5 + k), 1, 1.6, 0.4 * (k + 1)) for k in range(12)]
+    rows += [(40, 2, 9.0, 9.0), (50, 2, 9.0, 9.4)]  # first seen at the corner's frame
+    scene = next(
+        s
+        for s in ethucy_windows(_write(tmp_path / "corner.txt", rows))
+        if s.metadata["current_frame"] == "40"
+    )
+    a = scene.agents
+    np.testing.assert_allclose(a.velocity[0, CURRENT_STEP], [1.0, 0.0], atol=1e-5)
+    assert a.heading[0, CURRENT_STEP] == pytest.approx(0.0, abs=1e-6)
+    newcomer = a.ids.index("2")
+    np.testing.assert_allclose(a.velocity[newcomer, CURRENT_STEP], [0.0, 0.0])
+    assert a.heading[newcomer, CURRENT_STEP] == 0.0
+
+
 def test_a_gap_splits_a_walker_into_two_tracks(tmp_path: Path) -> None:
     rows = [(f, 3, 0.1 * f, 0.0) for f in (100, 110, 120)]
     rows += [(f, 3, 0.1 * f, 1.0) for f in (150, 160)]  # two frames missing
