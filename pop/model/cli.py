@@ -42,15 +42,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     build.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     build.add_argument(
         "--plan",
-        choices=[
-            "full",
-            "lean",
-            "classic",
-            "tiny",
-            "tiny-classic",
-        ],  # pop.model.data.sumo.build.PLANS
+        choices=["full", "lean", "real", "classic", "tiny", "tiny-classic"],  # build.PLANS
         default="full",
-        help="full (default): observed traffic + NGSIM; classic: the earlier cars-only set",
+        help="full (default): observed traffic + NGSIM + ETH/UCY; real: NGSIM + ETH/UCY alone "
+        "(no SUMO); classic: the earlier cars-only set",
     )
     build.add_argument(
         "--ngsim-dir",
@@ -65,6 +60,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=None,
         help="fitted drivers (JSON of pop data fit-drivers) of the full/tiny plans' runs "
         "(default: $POP_DRIVERS_FILE, else pop/model/data/sumo/drivers.json)",
+    )
+    build.add_argument(
+        "--ethucy-dir",
+        type=Path,
+        default=None,
+        help="the ETH/UCY pedestrian recordings of the full and real plans (default: "
+        "$POP_ETHUCY_DIR, else ../shared/data/eth-ucy when it exists; none: no walkers)",
     )
     build.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     build.set_defaults(handler=_data_build)
@@ -291,7 +293,10 @@ def _data_build(args: argparse.Namespace) -> int:
 
     data_dir = args.data_dir or default_data_dir()
     started = time.time()
-    plan = PLANS[args.plan](args.ngsim_dir) if args.plan in ("full", "lean") else PLANS[args.plan]()
+    if args.plan in ("full", "lean", "real"):
+        plan = PLANS[args.plan](args.ngsim_dir, args.ethucy_dir)
+    else:
+        plan = PLANS[args.plan]()
     plan = with_drivers(plan, args.drivers_file)
     manifests = build_dataset(data_dir, plan, workers=args.workers)
     elapsed = time.time() - started
