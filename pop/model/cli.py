@@ -251,6 +251,18 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         help="score every N-th NGSIM window of the val split (default: all, about 90 "
         "windows of some 20 scored agents each in the full build)",
     )
+    ev.add_argument(
+        "--ethucy-dir",
+        type=Path,
+        default=None,
+        help="ETH/UCY recordings (default: $POP_ETHUCY_DIR, else ../shared/data/eth-ucy when "
+        "it exists; none: the ETH/UCY section is skipped)",
+    )
+    ev.add_argument(
+        "--ethucy-test",
+        default=None,
+        help="the held-out ETH/UCY recording (default: the build's test recording, crowds_zara01)",
+    )
     ev.add_argument("--output", type=Path, default=Path("docs/results.md"))
     ev.add_argument("--plot", type=Path, default=Path("docs/results_min_ade.png"))
     ev.add_argument("--reliability-plot", type=Path, default=Path("docs/results_reliability.png"))
@@ -381,7 +393,8 @@ def _export(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     """Three sections: the SUMO split on its focal agents, then every scored agent of the
     real recordings, AV2 (complete futures) and the NGSIM windows of the val split (whose
-    clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none."""
+    clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none;
+    then the held-out ETH/UCY recording in the field's own protocol, where it is found."""
     import datetime
 
     import torch
@@ -393,12 +406,15 @@ def _eval(args: argparse.Namespace) -> int:
         NGSIM_MIN_FUTURE_STEPS,
         NGSIM_SPLIT,
         SCORED,
+        ethucy_section,
         evaluate,
+        insert_markdown_section,
         ngsim_shards,
         plot_min_ade,
         plot_reliability,
         results_to_dict,
         split_scenes,
+        without_ethucy_shards,
         write_results_markdown,
     )
     from pop.model.prediction import Predictor
@@ -409,7 +425,9 @@ def _eval(args: argparse.Namespace) -> int:
     data_dir = args.data_dir or default_data_dir()
     neural = [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
     predictors: list[Predictor] = [ConstantVelocityPredictor(), *neural]
-    subset, count = split_scenes(SplitReader(data_dir, args.split), args.every)
+    # the held-out ETH/UCY recording is in the test split too; it has its own section
+    reader = SplitReader(data_dir, args.split)
+    subset, count = split_scenes(reader, args.every, without_ethucy_shards(reader))
     sections = {
         "sumo": evaluate(
             predictors,
@@ -465,12 +483,28 @@ def _eval(args: argparse.Namespace) -> int:
     write_results_markdown(results, args.output, header)
     plot_min_ade(results, args.plot)
     plot_reliability(results, args.reliability_plot)
-    args.output.with_suffix(".json").write_text(
-        json.dumps({name: results_to_dict(r) for name, r in sections.items()}, indent=1)
-    )
+    numbers: dict[str, object] = {name: results_to_dict(r) for name, r in sections.items()}
+    recording = _ethucy_recording(args.ethucy_dir, args.ethucy_test)
+    if recording is not None:
+        lines, numbers["ethucy"] = ethucy_section(predictors, recording)
+        insert_markdown_section(args.output, lines)
+    else:
+        print("pop eval: no ETH/UCY recordings found: ETH/UCY section skipped")
+    args.output.with_suffix(".json").write_text(json.dumps(numbers, indent=1))
     print(args.output.read_text())
     print(f"plots: {args.plot}, {args.reliability_plot}")
     return 0
+
+
+def _ethucy_recording(source_dir: Path | None, stem: str | None) -> Path | None:
+    """The held-out ETH/UCY file, or None where there is no such folder or file."""
+    from pop.model.data.ethucy import TEST_RECORDING, default_ethucy_dir
+
+    source_dir = source_dir or default_ethucy_dir()
+    if source_dir is None:
+        return None
+    path = Path(source_dir) / f"{stem or TEST_RECORDING}.txt"
+    return path if path.is_file() else None
 
 
 def _argv_tail() -> list[str]:

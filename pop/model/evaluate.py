@@ -799,3 +799,39 @@ def plot_reliability(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")
+
+
+# --- ETH/UCY: the field's pedestrian protocol (kept apart: pop.model.data.ethucy scores) ---
+
+
+def without_ethucy_shards(reader: SplitReader) -> list[int]:
+    """The shards of ``reader`` that are not ETH/UCY walkers (by the build's file names),
+    so a section about one source does not mix the held-out recording into it."""
+    from pop.model.data.ethucy import SHARD_PREFIX
+
+    return [k for k, name in enumerate(reader.shard_names) if not name.startswith(SHARD_PREFIX)]
+
+
+def ethucy_section(
+    predictors: Sequence[Predictor], recording: Path, stride_frames: int = 1
+) -> tuple[list[str], list[dict[str, Any]]]:
+    """Markdown lines and JSON rows of the field's protocol on one held-out recording
+    (8 observed frames, 12 predicted, at 4.8 s), one row per predictor."""
+    from dataclasses import asdict
+
+    from pop.model.data.ethucy import ethucy_eval_windows, format_ethucy_scores, score_ethucy
+
+    windows = ethucy_eval_windows(recording, stride_frames)
+    scores = [score_ethucy(p, windows) for p in predictors]
+    table = format_ethucy_scores(scores, recording.stem)
+    lines = ["## ETH/UCY pedestrians (real, leave-one-out)", "", *table, ""]
+    return lines, [asdict(s) for s in scores]
+
+
+def insert_markdown_section(path: str | Path, lines: Sequence[str]) -> None:
+    """Add ``lines`` to a results document that :func:`write_results_markdown` wrote, before
+    :data:`KEPT_SECTIONS_MARKER` where there is one (so a rerun replaces them)."""
+    path = Path(path)
+    head, marker, kept = path.read_text(encoding="utf-8").partition(KEPT_SECTIONS_MARKER)
+    text = head.rstrip("\n") + "\n\n" + "\n".join(lines).rstrip("\n") + "\n"
+    path.write_text(text + ("\n" + marker + kept if marker else ""), encoding="utf-8")

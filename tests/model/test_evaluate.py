@@ -498,6 +498,7 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     args = ["eval", "--checkpoints", "pop", "--data-dir", str(data), "--av2", str(AV2)]
     args += ["--output", str(docs / "results.md"), "--plot", str(docs / "min_ade.png")]
     args += ["--reliability-plot", str(docs / "reliability.png")]
+    args += ["--ethucy-dir", str(FIXTURES / "eth-ucy")]
     assert cli.main(args) == 0
     text = (docs / "results.md").read_text()
     sections = [line for line in text.splitlines() if line.startswith("## ")]
@@ -505,11 +506,17 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
         "## SUMO test split (unseen cities: Braunschweig, Ingolstadt)",
         f"## Argoverse 2 (real, 4 scenes in {AV2})",
         "## NGSIM val windows (real, 2 recordings)",
+        "## ETH/UCY pedestrians (real, leave-one-out)",
     ]
     assert "- checkpoint `pop.pt`: sha256 `abababababababab`, 7 parameters" in text
     assert "windows of 2 recordings (every 1)" in text
     summary = json.loads((docs / "results.json").read_text())
-    assert list(summary) == ["sumo", "av2", "ngsim"]
+    assert list(summary) == ["sumo", "av2", "ngsim", "ethucy"]
+    # the fixture's one protocol window scores walkers 1 and 2
+    assert [(e["predictor"], e["agents"]) for e in summary["ethucy"]] == [
+        ("constant-velocity", 2),
+        ("pop", 2),
+    ]
     assert summary["sumo"]["agents"] == "focal" and summary["sumo"]["scenes"] == 4
     assert summary["av2"]["agents"] == "scored"
     assert summary["av2"]["metrics"]["pop"]["50"]["count"] == 9
@@ -527,4 +534,4 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     kept["shards"] = [s for s in kept["shards"] if not s["file"].startswith("ngsim_")]
     manifest.write_text(json.dumps(kept))
     assert cli.main(args) == 0
-    assert list(json.loads((docs / "results.json").read_text())) == ["sumo", "av2"]
+    assert list(json.loads((docs / "results.json").read_text())) == ["sumo", "av2", "ethucy"]

@@ -216,3 +216,24 @@ def test_the_build_writes_shards_that_split_reader_reads(tmp_path: Path) -> None
             assert read.agents.valid.sum() == cut.agents.valid.sum()
             assert (read.agents.object_type == ObjectType.PEDESTRIAN).all()
     assert (data / "networks" / "ethucy-crowds_zara01.npz").exists()
+
+
+def test_pop_eval_keeps_ethucy_apart_and_its_section_before_the_kept_ones(
+    tmp_path: Path,
+) -> None:
+    from pop.model.evaluate import (
+        KEPT_SECTIONS_MARKER,
+        insert_markdown_section,
+        without_ethucy_shards,
+    )
+
+    data = tmp_path / "data"
+    jobs = (EthucyJob("test", ZARA),)
+    build_dataset(data, BuildPlan("test", jobs), workers=1, progress=False)
+    assert without_ethucy_shards(SplitReader(data, "test")) == []
+    doc = tmp_path / "results.md"
+    doc.write_text(f"# results\n\n## SUMO\n\n{KEPT_SECTIONS_MARKER}\n## closed loop\n")
+    insert_markdown_section(doc, ["## ETH/UCY", "", "| table |"])
+    text = doc.read_text()
+    assert text.index("## SUMO") < text.index("## ETH/UCY") < text.index(KEPT_SECTIONS_MARKER)
+    assert text.endswith(f"{KEPT_SECTIONS_MARKER}\n## closed loop\n")
