@@ -71,10 +71,6 @@ EVAL_FUTURE_FRAMES = 12
 EVAL_HISTORY_STEPS = (EVAL_OBSERVED_FRAMES - 1) * STEPS_PER_SAMPLE + 1  # 29 slots, now included
 EVAL_FUTURE_STEPS = EVAL_FUTURE_FRAMES * STEPS_PER_SAMPLE  # 48 slots after now
 
-RECORDINGS = (
-    "biwi_eth", "biwi_hotel", "crowds_zara01", "crowds_zara02", "crowds_zara03",
-    "students001", "students003", "uni_examples",
-)  # fmt: skip
 TEST_RECORDING = "crowds_zara01"
 VAL_RECORDING = "biwi_hotel"
 
@@ -250,7 +246,7 @@ def ethucy_eval_windows(
             continue
         valid = np.zeros_like(window.agents.valid)
         valid[:, seen] = window.agents.valid[:, seen]
-        complete = valid[:, seen].all(axis=1)
+        complete = np.asarray(valid[:, seen].all(axis=1))
         if not complete.any():
             continue
         window.agents.valid[:] = valid
