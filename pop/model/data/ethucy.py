@@ -430,8 +430,8 @@ def format_ethucy_scores(scores: Sequence[EthucyScores], recording: str) -> list
     """A markdown table, one row per predictor."""
     lines = [
         f"ETH/UCY `{recording}` (held out), {scores[0].windows if scores else 0} windows, "
-        f"{scores[0].agents if scores else 0} walkers: 8 observed frames (3.2 s), "
-        "12 predicted (4.8 s), metres",
+        f"{scores[0].agents if scores else 0} scored (window, walker) pairs: 8 observed frames "
+        "(3.2 s), 12 predicted (4.8 s), metres",
         "",
         "| predictor | ADE | FDE | minADE | minFDE |",
         "|---|---:|---:|---:|---:|",
