@@ -108,6 +108,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--max-scenes", type=int, default=2000, help="per split, spread evenly over its runs"
     )
     compare.add_argument("--plot", type=Path, default=None, help="PNG, one panel per distribution")
+    compare.add_argument(
+        "--future-plot", type=Path, default=None, help="PNG, the future's distributions"
+    )
     compare.add_argument("--markdown", type=Path, default=None, help="also write the table here")
     compare.add_argument("--json", type=Path, default=None, help="every number, as JSON")
     compare.set_defaults(handler=_data_compare)
@@ -515,6 +518,9 @@ def _data_compare(args: argparse.Namespace) -> int:
     if args.plot:
         likeness.plot_likeness(sources, args.plot)
         print(f"plot: {args.plot}")
+    if args.future_plot:
+        likeness.plot_future(sources, args.future_plot)
+        print(f"plot: {args.future_plot}")
     return 0
 
 

@@ -45,6 +45,26 @@ Choices, so that every source is measured the same way:
   ``3/35 * |p[t-2] - 4p[t-1] + 6p[t] - 4p[t+1] + p[t+2]|``): it is exactly 0 for any
   motion of constant acceleration, circles included to micrometres, so what remains is
   high-frequency position noise, not manoeuvres.
+- **The future** is measured per agent present at "now" from its true future
+  positions, on the same groups. Speeds there are backward means over
+  ``SPEED_WINDOW`` (5) steps, ``|p[t] - p[t-5]| / 0.5 s``, so that one step of tracker
+  noise cannot make a standing car "go"; an agent needs the 5 steps before "now"
+  observed. A quantity at a horizon of 3 s needs the future observed without a gap to
+  ``now + 3 s``, one at 6 s (and every share) the whole 6 s: the short NGSIM windows hold
+  ten times more agents with 3 s of future than with 6 s. The **distance ratio** is the
+  future path length over ``speed now × horizon`` (1: constant velocity), only for agents
+  faster than ``STOP_SPEED`` (0.5 m/s) now, since below that the path is mostly noise and
+  the ratio unbounded. **Stop-to-go** is the share of the agents slower than
+  ``STOP_SPEED`` now that exceed ``GO_SPEED`` (2 m/s) at some future step, **go-to-stop**
+  that of the agents faster than ``GO_SPEED`` now that fall under ``STOP_SPEED``.
+  **Turning** is the share, of the agents that move at ``YAW_MIN_SPEED`` or more at some
+  step of [now, now + 6 s], whose course changes by ``TURN_DEG`` (30°) or more between
+  the first and the last such step. The **lateral displacement** of a vehicle is its
+  distance at 6 s minus its distance now to the lanes it follows: the car lanes within
+  ``LANE_SEED_M`` of the nearest one at "now" and their successors as far as its path
+  reaches. The nearest lane at 6 s would hide every lane change (the car is on the
+  centre of the next lane); from the followed lanes a change reads as the lane spacing
+  and a turn at a junction as 0.
 - **Types** are pooled into vehicle (vehicle, bus), pedestrian, cyclist (cyclist,
   motorcyclist) and other (static, background, construction, riderless bicycle,
   unknown); kinematics are measured for the first three only.
@@ -67,11 +87,14 @@ from tqdm import tqdm
 from pop.model.data.store import SplitReader
 from pop.model.scene import (
     AGENT_GROUPS,
+    NUM_FUTURE,
     NUM_HISTORY,
     TIME_STEP,
     LaneType,
     Scene,
     agent_groups,
+    history_lengths,
+    lanes_near,
     point_segment_distance,
     wrap_angle,
 )
@@ -85,6 +108,15 @@ OFF_LANE_M = 5.0  # m: farther from every car lane than this is off the mapped r
 HISTORY_BIN_STARTS = (1, 2, 5, 10, 20, NUM_HISTORY)
 HISTORY_BIN_LABELS = ("1", "2–4", "5–9", "10–19", "20–49", "50")
 REFERENCE = "av2"
+# the future is compared to both real sources: AV2 holds a handful of agents with a full
+# future, NGSIM (read as "commonroad") hundreds
+FUTURE_REFERENCES = (REFERENCE, "commonroad")
+SPEED_WINDOW = 5  # steps of the backward mean speed in the future measures
+STOP_SPEED = 0.5  # m/s: slower is standing
+GO_SPEED = 2.0  # m/s: faster is going
+TURN_DEG = 30.0  # course change over the 6 s future that counts as a turn
+LANE_SEED_M = 1.0  # m: lanes this much farther than the nearest one also count as followed
+HORIZONS = (30, NUM_FUTURE)  # future steps: 3 s and 6 s
 
 _CAR_LANES = (LaneType.VEHICLE, LaneType.BUS)
 _SEGMENT_PAIRS_PER_CHUNK = 2_000_000  # points x segments per distance block (~100 MB peak)
@@ -106,6 +138,38 @@ QUANTITIES = (
     Quantity("yaw_rate", f"yaw rate (abs., ≥ {YAW_MIN_SPEED:g} m/s)", "rad/s", MOVING_GROUPS),
     Quantity("lateral_offset", "offset from lane centre (abs.)", "m", ("vehicle",)),
     Quantity("jitter", "jitter (5-step quadratic residual)", "m", MOVING_GROUPS),
+)
+
+
+def _horizon(steps: int) -> str:
+    return f"{steps * TIME_STEP:g}s"
+
+
+FUTURE_QUANTITIES = (
+    *(
+        Quantity(
+            f"distance_ratio_{_horizon(h)}",
+            f"distance / const. velocity, {_horizon(h)}",
+            "",
+            MOVING_GROUPS,
+        )
+        for h in HORIZONS
+    ),
+    *(
+        Quantity(
+            f"speed_change_{_horizon(h)}", f"speed change, {_horizon(h)}", "m/s", MOVING_GROUPS
+        )
+        for h in HORIZONS
+    ),
+    Quantity(
+        "lane_displacement", "lateral displacement from the followed lanes, 6s", "m", ("vehicle",)
+    ),
+)
+# shares: each agent is a 0/1 sample of the population the share is taken over
+FUTURE_SHARES = (
+    Quantity("stop_to_go", f"stop-to-go (of < {STOP_SPEED:g} m/s now)", "", MOVING_GROUPS),
+    Quantity("go_to_stop", f"go-to-stop (of > {GO_SPEED:g} m/s now)", "", MOVING_GROUPS),
+    Quantity("turning", f"turning ≥ {TURN_DEG:g}° in 6s (of moving)", "", MOVING_GROUPS),
 )
 
 
@@ -175,6 +239,7 @@ def measure_scene(scene: Scene) -> SceneMeasures:
         values["lateral_offset", "vehicle"] = distance[distance <= OFF_LANE_M]
     else:
         values["lateral_offset", "vehicle"] = np.zeros(0)
+    values.update(measure_future(scene, rows, group, lengths))
     return SceneMeasures(
         history=history,
         agents_now=agents_now,
@@ -184,11 +249,104 @@ def measure_scene(scene: Scene) -> SceneMeasures:
     )
 
 
-def lane_distances(points: np.ndarray, scene: Scene) -> np.ndarray | None:
+def measure_future(
+    scene: Scene, rows: np.ndarray, group: np.ndarray, lengths: np.ndarray
+) -> dict[tuple[str, str], np.ndarray]:
+    """The future samples of the agents ``rows`` (their ``group`` and history ``lengths``
+    given), keyed as ``SceneMeasures.values``; shares as 0/1 samples."""
+    now = scene.current_step
+    horizon = min(NUM_FUTURE, scene.num_steps - 1 - now)
+    valid = scene.agents.valid[rows]
+    # unbroken future from now + 1: the history length of the time-reversed future
+    future = history_lengths(valid[:, now + 1 : now + 1 + horizon][:, ::-1])
+    seen = (lengths > SPEED_WINDOW) & (future >= min(HORIZONS))
+    pos = scene.agents.position[rows][seen, now - SPEED_WINDOW : now + 1 + horizon]
+    pos = pos.astype(np.float64)
+    group, future = group[seen], future[seen]
+    back = pos[:, SPEED_WINDOW:] - pos[:, :-SPEED_WINDOW]  # (A, horizon + 1): now .. end
+    speed = np.linalg.norm(back, axis=-1) / (SPEED_WINDOW * TIME_STEP)
+    path = np.cumsum(np.linalg.norm(np.diff(pos[:, SPEED_WINDOW:], axis=1), axis=-1), axis=1)
+    full = future >= NUM_FUTURE
+
+    samples: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # key → (value, mask) per agent
+    for h in HORIZONS:
+        if h > horizon:
+            continue
+        ok = future >= h
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = path[:, h - 1] / (speed[:, 0] * h * TIME_STEP)
+        samples[f"distance_ratio_{_horizon(h)}"] = (ratio, ok & (speed[:, 0] > STOP_SPEED))
+        samples[f"speed_change_{_horizon(h)}"] = (speed[:, h] - speed[:, 0], ok)
+    if horizon >= NUM_FUTURE:
+        after = speed[:, 1 : NUM_FUTURE + 1]
+        standing, going = speed[:, 0] < STOP_SPEED, speed[:, 0] > GO_SPEED
+        samples["stop_to_go"] = ((after > GO_SPEED).any(axis=1), full & standing)
+        samples["go_to_stop"] = ((after < STOP_SPEED).any(axis=1), full & going)
+        moving = speed[:, : NUM_FUTURE + 1] >= YAW_MIN_SPEED
+        first = moving.argmax(axis=1)
+        last = NUM_FUTURE - moving[:, ::-1].argmax(axis=1)
+        course = np.arctan2(back[..., 1], back[..., 0])
+        index = np.arange(len(course))
+        turn = np.abs(wrap_angle(course[index, last] - course[index, first]))
+        samples["turning"] = (turn >= math.radians(TURN_DEG), full & moving.any(axis=1))
+
+    values: dict[tuple[str, str], np.ndarray] = {}
+    for g in MOVING_GROUPS:
+        in_group = group == GROUPS.index(g)
+        for key, (value, mask) in samples.items():
+            values[key, g] = value[mask & in_group].astype(np.float64)
+    if horizon >= NUM_FUTURE:
+        vehicles = np.flatnonzero(full & (group == GROUPS.index("vehicle")))
+        values["lane_displacement", "vehicle"] = _lane_displacements(
+            scene, pos[vehicles, SPEED_WINDOW], pos[vehicles, -1], path[vehicles, -1]
+        )
+    return values
+
+
+def _lane_displacements(
+    scene: Scene, start: np.ndarray, end: np.ndarray, reach: np.ndarray
+) -> np.ndarray:
+    """Per vehicle: distance of ``end`` minus that of ``start`` to the lanes followed from
+    ``start`` for ``reach`` metres of path (see the module's notes); vehicles off lanes at
+    the start, or in a scene without car lanes, are left out."""
+    lanes = scene.lanes
+    nearest = lane_distances(start, scene)
+    if nearest is None:
+        return np.zeros(0)
+    segments = lanes.segment_arrays()
+    car = np.isin(lanes.lane_type, _CAR_LANES)
+    first_point = lanes.points[lanes.offsets[:-1].clip(max=len(lanes.points) - 1)]
+    out = []
+    for p, q, d, r in zip(start, end, nearest, reach, strict=True):
+        if d > OFF_LANE_M:
+            continue
+        seeds = lanes_near(segments, p, d + LANE_SEED_M)
+        followed = set(seeds[car[seeds]].tolist())
+        # successors that begin within the path's length of the start, straight line
+        # (never longer than along the lanes), so every lane the path can reach is in
+        stack = list(followed)
+        while stack:
+            for j in lanes.successors_of(stack.pop()).tolist():
+                near = np.linalg.norm(first_point[j] - p) <= r + LANE_SEED_M
+                if j not in followed and car[j] and near:
+                    followed.add(j)
+                    stack.append(j)
+        both = lane_distances(np.stack([p, q]), scene, np.fromiter(followed, np.int64))
+        assert both is not None  # the nearest car lane is among the followed ones
+        out.append(both[1] - both[0])
+    return np.asarray(out, np.float64)
+
+
+def lane_distances(
+    points: np.ndarray, scene: Scene, lanes: np.ndarray | None = None
+) -> np.ndarray | None:
     """Distance (m) of each point (N, 2) to the nearest car/bus-lane centreline segment of
-    the scene, or None when the scene has no such segment (nothing to measure against)."""
+    the scene (of its lanes ``lanes`` if given), or None when there is no such segment
+    (nothing to measure against)."""
     starts, ends, lane = scene.lanes.segment_arrays()
     car = np.isin(scene.lanes.lane_type[lane], _CAR_LANES)
+    if lanes is not None:
+        car &= np.isin(lane, lanes)
     starts, ends = starts[car].astype(np.float64), ends[car].astype(np.float64)
     if len(starts) == 0:
         return None
@@ -357,16 +515,29 @@ def _summary(x: np.ndarray) -> dict[str, float]:
     return {"n": len(x), "mean": float(x.mean()), "median": float(median), "p90": float(p90)}
 
 
-def likeness_report(sources: Sequence[SourceSamples], reference: str = REFERENCE) -> dict:
+def _binary_counts(source: SourceSamples, quantity: str, group: str) -> np.ndarray:
+    """A share's 0/1 samples as counts (no, yes), for the total variation."""
+    yes = int(source.values(quantity, group).sum())
+    return np.array([len(source.values(quantity, group)) - yes, yes])
+
+
+def likeness_report(
+    sources: Sequence[SourceSamples],
+    reference: str = REFERENCE,
+    future_references: Sequence[str] = FUTURE_REFERENCES,
+) -> dict:
     """All numbers of the comparison, JSON-ready; distances are to the source named
-    ``reference`` (NaN where it or the compared sample is empty, None for itself)."""
-    ref = next((s for s in sources if s.name == reference), None)
+    ``reference``, those of the future to each of ``future_references`` (NaN where it or
+    the compared sample is empty, None for itself)."""
+    by_name = {s.name: s for s in sources}
 
     def dist(
         fn: Callable[[np.ndarray, np.ndarray], float],
         s: SourceSamples,
         get: Callable[[SourceSamples], np.ndarray],
+        to: str = reference,
     ) -> float | None:
+        ref = by_name.get(to)
         if ref is None:
             return math.nan
         return None if s is ref else fn(get(s), get(ref))
@@ -395,6 +566,24 @@ def likeness_report(sources: Sequence[SourceSamples], reference: str = REFERENCE
                         wasserstein1, s, partial(SourceSamples.values, quantity=q.key, group=g)
                     ),
                 }
+        future: dict[str, dict[str, dict[str, dict]]] = {"continuous": {}, "shares": {}}
+        for q in FUTURE_QUANTITIES:
+            future["continuous"][q.key] = {}
+            for g in q.groups:
+                get = partial(SourceSamples.values, quantity=q.key, group=g)
+                future["continuous"][q.key][g] = {
+                    **_summary(get(s)),
+                    "w1": {r: dist(wasserstein1, s, get, r) for r in future_references},
+                }
+        for q in FUTURE_SHARES:
+            future["shares"][q.key] = {}
+            for g in q.groups:
+                binary = partial(_binary_counts, quantity=q.key, group=g)
+                future["shares"][q.key][g] = {
+                    "n": int(binary(s).sum()),
+                    "share": _shares(binary(s))[1],
+                    "tv": {r: dist(total_variation, s, binary, r) for r in future_references},
+                }
         out.append(
             {
                 "name": s.name,
@@ -412,11 +601,13 @@ def likeness_report(sources: Sequence[SourceSamples], reference: str = REFERENCE
                 },
                 "history": history,
                 "continuous": continuous,
+                "future": future,
                 "off_lane_share": s.off_lane / s.lane_checked if s.lane_checked else math.nan,
             }
         )
     return {
         "reference": reference,
+        "future_references": [r for r in future_references if r in by_name],
         "method": {
             "history_bins": list(HISTORY_BIN_LABELS),
             "yaw_min_speed_mps": YAW_MIN_SPEED,
@@ -424,6 +615,17 @@ def likeness_report(sources: Sequence[SourceSamples], reference: str = REFERENCE
             "off_lane_m": OFF_LANE_M,
             "ego": "excluded from every distribution",
             "kinematics": "finite differences of positions over observed history steps",
+            "future": {
+                "horizons_s": [h * TIME_STEP for h in HORIZONS],
+                "speed_window_steps": SPEED_WINDOW,
+                "stop_speed_mps": STOP_SPEED,
+                "go_speed_mps": GO_SPEED,
+                "turn_deg": TURN_DEG,
+                "lane_seed_m": LANE_SEED_M,
+                "agents": "present now with the 5 steps before observed and the future "
+                "observed without a gap to the horizon (6 s for the shares)",
+                "distance_ratio": f"only agents faster than {STOP_SPEED:g} m/s now",
+            },
         },
         "sources": [_floats(x) for x in out],
     }
@@ -455,7 +657,8 @@ def format_markdown(report: dict) -> str:
     sources = report["sources"]
     ref = report["reference"]
     names = [f"{s['name']} (real)" if s["real"] else s["name"] for s in sources]
-    rows = ["| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(sources)]
+    header = ["| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(sources)]
+    rows = list(header)
 
     def row(label: str, cells: Iterable[str]) -> None:
         rows.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -517,7 +720,114 @@ def format_markdown(report: dict) -> str:
         "m/s; lane offset is the unsigned distance to the nearest car/bus-lane centreline, up "
         f"to {OFF_LANE_M:g} m; jitter is the residual against a 5-step local quadratic fit.",
     ]
-    return "\n".join(rows + notes)
+    return "\n".join(rows + notes + ["", *_future_markdown(report, header)])
+
+
+def _future_markdown(report: dict, header: list[str]) -> list[str]:
+    """The future table: one row per future quantity and group, each cell with its
+    distance to every future reference."""
+    sources = report["sources"]
+    refs = report["future_references"]
+    rows = list(header)
+
+    def distances(source: dict, kind: str, d: dict[str, float | None]) -> str:
+        # the source's own slot reads "·"; a missing sample "—"
+        text = " / ".join("·" if source["name"] == r else _num(d[r]) for r in refs)
+        return f" · {kind} {text}" if refs else ""
+
+    for q in FUTURE_QUANTITIES:
+        for g in q.groups:
+            cells = []
+            for s in sources:
+                c = s["future"]["continuous"][q.key][g]
+                text = "—" if not c["n"] else f"{_num(c['median'])} ({_num(c['p90'])})"
+                cells.append(text + distances(s, "W1", c["w1"]) if c["n"] else text)
+            unit = f" {q.unit}" if q.unit else ""  # ratios have none
+            rows.append(f"| {q.label}{unit}, {g}s | " + " | ".join(cells) + " |")
+    for q in FUTURE_SHARES:
+        for g in q.groups:
+            cells = []
+            for s in sources:
+                c = s["future"]["shares"][q.key][g]
+                text = "—" if not c["n"] else f"{_pct(c['share'])} of {c['n']}"
+                cells.append(text + distances(s, "TV", c["tv"]) if c["n"] else text)
+            rows.append(f"| {q.label}, {g}s | " + " | ".join(cells) + " |")
+    notes = [
+        "",
+        'Future, from the true positions after "now": cells are median (p90) or a share of '
+        f"the agents it is taken over; distances to {' / '.join(f'`{r}`' for r in refs)} "
+        "(`·`: the source itself). Agents present now with the 5 steps before observed; "
+        f"speeds are {SPEED_WINDOW}-step backward means; a 3 s quantity needs 3 s of future "
+        "observed, a 6 s one and every share the whole 6 s. The distance ratio (path length "
+        "over speed now × horizon, 1 at constant velocity) is taken over agents faster than "
+        f"{STOP_SPEED:g} m/s now; stop-to-go: < {STOP_SPEED:g} m/s now, > {GO_SPEED:g} m/s "
+        f"later; go-to-stop the reverse; turning: course change ≥ {TURN_DEG:g}° between the "
+        f"first and last step at ≥ {YAW_MIN_SPEED:g} m/s; lateral displacement: distance to "
+        "the lanes followed from now (the nearest car lanes and their successors) at 6 s minus "
+        "now, so a lane change reads as the lane spacing.",
+    ]
+    return ["Future:", "", *rows, *notes]
+
+
+class _Panels:
+    """A grid of panels, every source overlaid in one style throughout: the reference in
+    bold black, the other real sources dashed."""
+
+    def __init__(self, sources: Sequence[SourceSamples], count: int, reference: str) -> None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.sources = sources
+        self.cols = 4
+        self.rows = math.ceil(count / self.cols)
+        self.fig = Figure(figsize=(4.2 * self.cols, 3.2 * self.rows))
+        FigureCanvasAgg(self.fig)
+        palette = iter(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
+                        "tab:brown", "tab:pink", "tab:olive", "tab:cyan",
+                        "tab:gray"] * 4)  # fmt: skip
+        self.styles = {
+            s.name: {"color": "black", "linewidth": 2.6, "zorder": 5}
+            if s.name == reference
+            else {"color": next(palette), "linewidth": 1.2, "linestyle": "--" if s.real else "-"}
+            for s in sources
+        }
+        self.width = 0.8 / max(len(sources), 1)
+
+    def axis(self, n: int, title: str) -> Any:
+        ax = self.fig.add_subplot(self.rows, self.cols, n + 1)
+        ax.set_title(title, fontsize=9)
+        ax.grid(True, alpha=0.3)
+        return ax
+
+    def bars(self, ax: Any, labels: Sequence[str], shares: dict[str, np.ndarray]) -> None:
+        for i, s in enumerate(self.sources):
+            x = np.arange(len(labels)) + (i - (len(self.sources) - 1) / 2) * self.width
+            ax.bar(x, shares[s.name], self.width, color=self.styles[s.name]["color"], label=s.name)
+        ax.set_xticks(np.arange(len(labels)), labels)
+
+    def cdf(self, ax: Any, per_source: dict[str, np.ndarray]) -> None:
+        present = [v for v in per_source.values() if len(v)]
+        # signed quantities (speed changes) start below 0; magnitudes at 0
+        low = min((np.percentile(v, 1) for v in present), default=0.0)
+        top = max((np.percentile(v, 99) for v in present), default=1.0)
+        low, top = min(float(low), 0.0), max(float(top), 1e-6)
+        for s in self.sources:
+            v = np.sort(per_source[s.name])
+            if len(v):
+                # from (first, 0): a source of one sample shows as a step, not nothing
+                y = np.arange(len(v) + 1) / len(v)
+                ax.step(np.r_[v[0], v], y, where="post", label=s.name, **self.styles[s.name])
+        pad = 0.05 * (top - low)
+        ax.set_xlim(low - pad if low < 0 else 0.0, top + pad)
+        ax.set_ylim(0, 1)
+
+    def save(self, path: Path, title: str, legend_axis: int) -> None:
+        handles, labels = self.fig.axes[legend_axis].get_legend_handles_labels()
+        self.fig.legend(handles, labels, loc="upper right", ncols=len(self.sources), fontsize=8)
+        self.fig.suptitle(title, x=0.3)
+        self.fig.tight_layout(rect=(0, 0, 1, 0.97))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.fig.savefig(path, dpi=110)
 
 
 def plot_likeness(sources: Sequence[SourceSamples], path: Path, reference: str = REFERENCE) -> None:
@@ -525,9 +835,6 @@ def plot_likeness(sources: Sequence[SourceSamples], path: Path, reference: str =
     the history bins and the CDF of history lengths 1..50, type shares, agents per scene,
     then the CDF of each continuous quantity (CDFs, not histograms, because the real
     fixtures hold a few hundred samples at most, too few to bin)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     panels: list[tuple[str, str, str]] = [
         ("bins", "", "history at now, AV2 bins"),
         ("history", "", "history at now (steps), CDF"),
@@ -540,66 +847,56 @@ def plot_likeness(sources: Sequence[SourceSamples], path: Path, reference: str =
         for g in q.groups
         if any(len(s.values(q.key, g)) for s in sources)
     ]
-    cols = 4
-    rows = math.ceil(len(panels) / cols)
-    fig = Figure(figsize=(4.2 * cols, 3.2 * rows))
-    FigureCanvasAgg(fig)
-    palette = iter(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
-                    "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"] * 4)  # fmt: skip
-    styles = {
-        s.name: {"color": "black", "linewidth": 2.6, "zorder": 5}
-        if s.name == reference
-        else {"color": next(palette), "linewidth": 1.2, "linestyle": "--" if s.real else "-"}
-        for s in sources
-    }
-    width = 0.8 / max(len(sources), 1)
-
-    def bars(ax: Any, labels: Sequence[str], shares: dict[str, np.ndarray]) -> None:
-        for i, s in enumerate(sources):
-            x = np.arange(len(labels)) + (i - (len(sources) - 1) / 2) * width
-            ax.bar(x, shares[s.name], width, color=styles[s.name]["color"], label=s.name)
-        ax.set_xticks(np.arange(len(labels)), labels)
-
-    def cdf(ax: Any, per_source: dict[str, np.ndarray]) -> None:
-        top = max((np.percentile(v, 99) for v in per_source.values() if len(v)), default=1.0)
-        for s in sources:
-            v = np.sort(per_source[s.name])
-            if len(v):
-                y = np.arange(1, len(v) + 1) / len(v)
-                ax.step(v, y, where="post", label=s.name, **styles[s.name])
-        ax.set_xlim(0, max(float(top), 1e-6) * 1.05)
-        ax.set_ylim(0, 1)
-
+    grid = _Panels(sources, len(panels), reference)
     for n, (key, group, title) in enumerate(panels):
-        ax = fig.add_subplot(rows, cols, n + 1)
+        ax = grid.axis(n, title)
         if key == "bins":
             shares = {s.name: np.nan_to_num(_shares(history_bins(_history_counts(s, "all"))))
                       for s in sources}  # fmt: skip
-            bars(ax, HISTORY_BIN_LABELS, shares)
+            grid.bars(ax, HISTORY_BIN_LABELS, shares)
         elif key == "history":
             steps = np.arange(1, NUM_HISTORY + 1)
             for s in sources:
                 counts = _history_counts(s, "all")[1:]
                 if counts.sum():
                     share = np.cumsum(counts) / counts.sum()
-                    ax.step(steps, share, where="post", label=s.name, **styles[s.name])
+                    ax.step(steps, share, where="post", label=s.name, **grid.styles[s.name])
             ax.set_ylim(0, 1)
         elif key == "types":
             shares = {s.name: np.nan_to_num(_shares(s.agents_now_matrix().sum(axis=0)))
                       for s in sources}  # fmt: skip
-            bars(ax, GROUPS, shares)
+            grid.bars(ax, GROUPS, shares)
         elif key == "count":
-            cdf(ax, {s.name: s.agents_now_matrix().sum(axis=1) for s in sources})
+            grid.cdf(ax, {s.name: s.agents_now_matrix().sum(axis=1) for s in sources})
         else:
-            cdf(ax, {s.name: s.values(key, group) for s in sources})
-        ax.set_title(title, fontsize=9)
-        ax.grid(True, alpha=0.3)
-    handles, labels = fig.axes[1].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper right", ncols=len(sources), fontsize=8)
-    fig.suptitle(f"Likeness to real recordings (bold black: {reference}; dashed: real)", x=0.3)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+            grid.cdf(ax, {s.name: s.values(key, group) for s in sources})
+    title = f"Likeness to real recordings (bold black: {reference}; dashed: real)"
+    grid.save(path, title, legend_axis=1)
+
+
+def plot_future(sources: Sequence[SourceSamples], path: Path, reference: str = REFERENCE) -> None:
+    """The future's distributions, as ``plot_likeness`` draws the history's: one bar panel
+    per share (groups side by side, the share of each source), then the CDF of each
+    continuous future quantity per group that any source has samples of."""
+    shares = list(FUTURE_SHARES)
+    panels = [
+        (q.key, g, f"{q.label}, {g}s{f' ({q.unit})' if q.unit else ''}")
+        for q in FUTURE_QUANTITIES
+        for g in q.groups
+        if any(len(s.values(q.key, g)) for s in sources)
+    ]
+    grid = _Panels(sources, len(shares) + len(panels), reference)
+    for n, q in enumerate(shares):
+        ax = grid.axis(n, f"{q.label}, share")
+        per_source = {
+            s.name: np.nan_to_num([_shares(_binary_counts(s, q.key, g))[1] for g in q.groups])
+            for s in sources
+        }
+        grid.bars(ax, q.groups, per_source)
+    for n, (key, group, title) in enumerate(panels, start=len(shares)):
+        grid.cdf(grid.axis(n, title), {s.name: s.values(key, group) for s in sources})
+    title = f"The future after now (bold black: {reference}; dashed: real)"
+    grid.save(path, title, legend_axis=0)
 
 
 def write_json(report: dict, path: Path) -> None:

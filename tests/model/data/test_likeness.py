@@ -12,11 +12,14 @@ import pytest
 
 from pop.model.cli import main
 from pop.model.data.likeness import (
+    FUTURE_QUANTITIES,
+    FUTURE_SHARES,
     GROUPS,
     HISTORY_BIN_LABELS,
     KINEMATICS_FIRST_STEP,
     SourceSamples,
     history_bins,
+    likeness_report,
     measure_scene,
     sample_split,
     total_variation,
@@ -155,6 +158,115 @@ def test_type_groups() -> None:
     assert ("speed", "other") not in m.values
 
 
+FUTURE_T = np.clip(T - CURRENT_STEP * TIME_STEP, 0.0, None)  # s after "now", 0 before
+
+
+def _future(scene: Scene) -> dict[str, np.ndarray]:
+    """The vehicle samples of every future quantity of a one-vehicle scene."""
+    m = measure_scene(scene)
+    keys = [q.key for q in (*FUTURE_QUANTITIES, *FUTURE_SHARES)]
+    return {k: m.values[k, "vehicle"] for k in keys if (k, "vehicle") in m.values}
+
+
+def test_future_at_constant_speed() -> None:
+    f = _future(_scene(*_straight()))
+    for key in ("distance_ratio_3s", "distance_ratio_6s"):
+        np.testing.assert_allclose(f[key], [1.0], atol=1e-5)
+    for key in ("speed_change_3s", "speed_change_6s", "lane_displacement"):
+        np.testing.assert_allclose(f[key], [0.0], atol=1e-4)
+    assert f["go_to_stop"].tolist() == f["turning"].tolist() == [0.0]
+    assert len(f["stop_to_go"]) == 0  # not standing now: not in that share's population
+
+
+def _braking() -> np.ndarray:
+    """10 m/s along x, braking at "now" to a stop 3 s later (15 m on)."""
+    tau = np.minimum(FUTURE_T, 3.0)
+    x = 10.0 * np.minimum(T, CURRENT_STEP * TIME_STEP) + 10.0 * tau - 0.5 * 10.0 / 3.0 * tau**2
+    return np.stack([x, np.zeros(NUM_STEPS)], -1)
+
+
+def test_future_braking_to_a_stop() -> None:
+    f = _future(_scene(_braking(), np.zeros(NUM_STEPS)))
+    assert f["go_to_stop"].tolist() == [1.0]
+    # 15 m travelled where constant velocity goes 30 m in 3 s, 60 m in 6 s
+    np.testing.assert_allclose(f["distance_ratio_3s"], [0.5], atol=1e-4)
+    np.testing.assert_allclose(f["distance_ratio_6s"], [0.25], atol=1e-4)
+    np.testing.assert_allclose(f["speed_change_6s"], [-10.0], atol=1e-4)
+    assert -10.0 < f["speed_change_3s"][0] < -9.0  # the 0.5 s mean ends on the last metre
+
+
+def test_future_standing_then_starting() -> None:
+    go = np.clip(FUTURE_T - 1.0, 0.0, None)  # 2 m/s² from 1 s after "now"
+    position = np.stack([0.5 * 2.0 * go**2, np.zeros(NUM_STEPS)], -1)
+    f = _future(_scene(position, np.zeros(NUM_STEPS)))
+    assert f["stop_to_go"].tolist() == [1.0]
+    assert len(f["go_to_stop"]) == len(f["distance_ratio_6s"]) == 0  # standing now
+    assert f["speed_change_6s"][0] == pytest.approx(2.0 * 4.75, abs=1e-3)  # mean of 4.5-5 s
+
+
+def test_future_quarter_turn() -> None:
+    radius = 30.0 / (math.pi / 2)  # 10 m/s through a quarter circle in 3 s
+    angle = np.minimum(10.0 * FUTURE_T / radius, math.pi / 2)
+    x0 = 10.0 * np.minimum(T, CURRENT_STEP * TIME_STEP)
+    straight_on = 10.0 * np.clip(FUTURE_T - 3.0, 0.0, None)
+    position = np.stack(
+        [x0 + radius * np.sin(angle), radius * (1 - np.cos(angle)) + straight_on], -1
+    )
+    f = _future(_scene(position, np.zeros(NUM_STEPS)))
+    assert f["turning"].tolist() == [1.0]
+    np.testing.assert_allclose(f["distance_ratio_6s"], [1.0], atol=0.01)  # chords of an arc
+    np.testing.assert_allclose(f["speed_change_6s"], [0.0], atol=1e-3)
+
+
+def test_future_lane_change_is_the_lane_spacing() -> None:
+    # lane 0 ends at x = 60 m and goes on as lane 1; lane 2 runs 3.5 m to the left
+    lanes = LaneGraph.from_lists(
+        ids=["0", "1", "2"],
+        centerlines=[np.array([[-100.0, 0.0], [60.0, 0.0]]),
+                     np.array([[60.0, 0.0], [300.0, 0.0]]),
+                     np.array([[-100.0, 3.5], [300.0, 3.5]])],
+        successors=[[1], [], []],
+    )  # fmt: skip
+    ahead, _ = _straight()  # 49 m at "now", on lane 0, 109 m after 6 s, on lane 1
+    f = _future(_scene(ahead, np.zeros(NUM_STEPS), lanes=lanes))
+    np.testing.assert_allclose(f["lane_displacement"], [0.0], atol=1e-5)  # lane 0 then 1
+    y = 3.5 * 0.5 * (1 - np.cos(math.pi * np.minimum(FUTURE_T, 3.0) / 3.0))  # 3 s change
+    change = np.stack([ahead[:, 0], y], -1)
+    f = _future(_scene(change, np.zeros(NUM_STEPS), lanes=lanes))
+    np.testing.assert_allclose(f["lane_displacement"], [3.5], atol=1e-5)
+
+
+def test_future_needs_the_observed_future() -> None:
+    valid = np.ones(NUM_STEPS, bool)
+    valid[CURRENT_STEP + 40] = False  # a gap after 4 s: the 3 s quantities only
+    f = _future(_scene(*_straight(), valid=valid))
+    assert len(f["distance_ratio_3s"]) == len(f["speed_change_3s"]) == 1
+    assert all(len(f[k]) == 0 for k in ("distance_ratio_6s", "go_to_stop", "turning"))
+    assert len(f["lane_displacement"]) == 0
+
+
+def test_future_shares_and_distances_to_each_real_source() -> None:
+    sources = []
+    for name, stopping in (("av2", 1), ("commonroad", 3), ("train", 0)):
+        source = SourceSamples(name, real=name != "train")
+        for i in range(4):  # ``stopping`` of the 4 brake to a stop, the others drive on
+            position = _braking() if i < stopping else _straight()[0]
+            source.add(_scene(position, np.zeros(NUM_STEPS)))
+        sources.append(source)
+    report = likeness_report(sources)
+    assert report["future_references"] == ["av2", "commonroad"]
+    av2, commonroad, train = (
+        s["future"]["shares"]["go_to_stop"]["vehicle"] for s in report["sources"]
+    )
+    assert (av2["share"], commonroad["share"], train["share"]) == (0.25, 0.75, 0.0)
+    assert train["n"] == 4
+    assert train["tv"] == {"av2": 0.25, "commonroad": 0.75}
+    assert av2["tv"] == {"av2": None, "commonroad": 0.5}
+    ratio = report["sources"][2]["future"]["continuous"]["distance_ratio_6s"]["vehicle"]
+    assert ratio["median"] == pytest.approx(1.0)
+    assert ratio["w1"]["commonroad"] == pytest.approx(0.75 * 0.75, abs=1e-4)  # 3 of 4 at 0.25
+
+
 def test_history_bins_on_a_hand_made_mask() -> None:
     runs = [1, 3, 2, 7, 15, 30, 50, 0]  # unbroken steps ending now; 0: absent now
     valid = np.zeros((len(runs), NUM_STEPS), bool)
@@ -225,13 +337,15 @@ def test_compare_cli_on_the_fixtures(
     out = tmp_path / "out"
     args = ["data", "compare", "--av2", str(FIXTURES / "av2"),
             "--commonroad", str(FIXTURES / "commonroad"), "--plot", str(out / "likeness.png"),
-            "--markdown", str(out / "likeness.md"),
+            "--markdown", str(out / "likeness.md"), "--future-plot", str(out / "future.png"),
             "--json", str(out / "likeness.json")]  # fmt: skip
     assert main(args) == 0
     table = (out / "likeness.md").read_text()
     assert table.splitlines()[0] == "| quantity | av2 (real) | commonroad (real) |"
     assert table in capsys.readouterr().out + "\n"
     assert (out / "likeness.png").read_bytes()[:8] == PNG_MAGIC
+    assert (out / "future.png").read_bytes()[:8] == PNG_MAGIC
+    assert "Future:" in table and "| go-to-stop (of > 2 m/s now), vehicles |" in table
     report = json.loads((out / "likeness.json").read_text())
     av2, commonroad = report["sources"]
     assert (av2["scenes"], commonroad["scenes"]) == (4, 2)
@@ -240,6 +354,12 @@ def test_compare_cli_on_the_fixtures(
     assert commonroad["continuous"]["speed"]["vehicle"]["w1"] > 0
     assert commonroad["continuous"]["speed"]["pedestrian"]["n"] == 0  # NGSIM: cars only
     assert av2["agents_now"]["share_by_type"]["pedestrian"] > 0
+    assert report["future_references"] == ["av2", "commonroad"]
+    ratio = av2["future"]["continuous"]["distance_ratio_6s"]["vehicle"]
+    assert ratio["n"] > 0 and ratio["w1"]["av2"] is None  # the reference itself
+    # the two CommonRoad fixtures' tracks end within 2 s of "now": nothing to compare
+    ratio = commonroad["future"]["continuous"]["distance_ratio_3s"]["vehicle"]
+    assert ratio["n"] == 0 and ratio["w1"] == {"av2": None, "commonroad": None}
 
 
 def test_compare_cli_before_and_after(tmp_path: Path) -> None:
@@ -255,5 +375,9 @@ def test_compare_cli_before_and_after(tmp_path: Path) -> None:
     speed = next(r for r in md.read_text().splitlines() if r.startswith("| speed m/s, vehicles"))
     before, after = speed.split(" | ")[1:3]
     assert before == after and "W1" in before
+    rows = md.read_text().splitlines()
+    change = next(r for r in rows if r.startswith("| speed change, 6s m/s, vehicles"))
+    before, after = change.split(" | ")[1:3]
+    assert before == after and "W1" in before and " / " in before  # to AV2 / to NGSIM
     with pytest.raises(FileNotFoundError):  # a named data dir must hold the splits asked for
         main([*args[:3], str(tmp_path / "empty"), *args[4:]])
