@@ -82,17 +82,33 @@ class BuildPlan:
     observer: ObserverConfig = field(default_factory=ObserverConfig)
 
 
-def full_plan(ngsim_dir: Path | None = None) -> BuildPlan:
+# Parked cars per km of kerb, as a share of the per-run values below. At the values as
+# written (10-30 per km) parked boxes were 84 % of the vehicles of a Berlin run (20/km) and the
+# median vehicle stood still (NGSIM's moves at 11 m/s); half of them keeps the occlusion
+# they exist for. Demand is the other knob of queues, left at 1.
+PARKED_SCALE = 0.5
+DEMAND_SCALE = 1.0
+
+
+def full_plan(
+    ngsim_dir: Path | None = None,
+    parked_scale: float = PARKED_SCALE,
+    demand_scale: float = DEMAND_SCALE,
+) -> BuildPlan:
     """The shipped dataset, seen through an observer's perception stack: train = Berlin, the
     A10 and generated networks with walkers, cyclists and parked cars, plus the real NGSIM
     recordings of ``ngsim_dir`` (default ``pop.model.data.ngsim.default_ngsim_dir()``; none when
     it is not there) split by their overlap groups; val = held-out seeds of those networks and
     the NGSIM validation recordings; test = Braunschweig and Ingolstadt, cities that training
-    never sees."""
+    never sees. ``parked_scale`` and ``demand_scale`` multiply every run's parked cars per
+    km and its vehicle demand."""
     jobs: list[Job | NgsimJob] = []
 
     def run(split: str, network: str, density: float, seed: int, windows: int, **traffic) -> None:
-        jobs.append(Job(split, SimulationRun(network, density, seed, **traffic), windows, True))
+        if "parked_per_km" in traffic:
+            traffic["parked_per_km"] *= parked_scale
+        simulated = SimulationRun(network, density * demand_scale, seed, **traffic)
+        jobs.append(Job(split, simulated, windows, True))
 
     # 8 minutes each (100 s of warm-up): dense traffic gives enough egos in that time
     urban = dict(lateral_resolution_m=0.8, stop_share=0.08, duration_s=480.0)
