@@ -13,7 +13,9 @@ dtype and shape. The inputs are the tensors of :class:`pop.model.features.Batch`
 the heading now, add the position now and the origin; for the scales,
 :func:`pop.model.predictor.world_covariances`).
 
-Format versions: 1 returned (loc, logits); 2 returns (loc, logits, scale). A file is loaded
+Format versions: 1 returned (loc, logits); 2 (loc, logits, scale); 3 returns (loc, logits,
+scale, point), ``point`` being the single best guess (the point head's, or the most probable
+mode of a network without one). A file is loaded
 only with a manifest of this version (:func:`load_exported`), so that a caller never unpacks
 the wrong number of outputs: an older file is exported again.
 
@@ -34,7 +36,7 @@ from pop.model.checkpoint import load_checkpoint, sha256_of, shipped_checkpoint
 from pop.model.predictor import BATCH_FIELDS, trace_network
 
 FORMATS = ("torchscript",)
-FORMAT_VERSION = 2  # the outputs' layout (the module's doc); a manifest without one is 1
+FORMAT_VERSION = 3  # the outputs' layout (the module's doc); a manifest without one is 1
 # per input of BATCH_FIELDS: dtype, shape (B scenes, A agents, L lane vectors, N blocks,
 # S agents per block, M agents a block attends to, K lane vectors a block attends to)
 INPUTS = {
@@ -61,6 +63,12 @@ OUTPUTS = {
         "float32",
         "B, A, K_modes, 60, 2",
         "Laplace scale b of loc per axis of each agent's frame, metres (variance 2 b²)",
+    ),
+    "point": (
+        "float32",
+        "B, A, 60, 2",
+        "the single best guess (what a planner that takes one trajectory should take), "
+        "in the frame of loc",
     ),
 }
 

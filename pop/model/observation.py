@@ -98,15 +98,17 @@ def hidden_history(original: Scene, observed: Scene) -> np.ndarray:
 
 def complete_view(scene: Scene) -> Scene:
     """What the privileged teacher sees: every agent present now with its true, complete
-    history (``scene.true_history``, the simulator's) instead of what the tracker reported;
-    the future is untouched. Rows absent now keep their reported history, so the two views
-    hold the same agents at the current step. A scene without a true history (a real
-    recording) is its own complete view."""
+    history (``scene.true_history``, the simulator's) instead of what the tracker reported,
+    up to the step before now; the current step stays the reported one (millimetres from
+    the truth), so both views hold the same agents at the same places now, hence the same
+    selection, lanes and agent frames. The future is untouched; rows absent now keep their
+    reported history. A scene without a true history (a real recording) is its own complete
+    view."""
     truth = scene.true_history
     if truth is None:
         return scene
     now = scene.current_step
-    h = slice(now - NUM_HISTORY + 1, now + 1)
+    h = slice(now - NUM_HISTORY + 1, now)
     present = scene.agents.valid[:, now] & truth.valid[:, -1]
     out = copy.copy(scene)
     agents = copy.copy(scene.agents)
@@ -114,9 +116,9 @@ def complete_view(scene: Scene) -> Scene:
     agents.position = scene.agents.position.copy()
     agents.heading = scene.agents.heading.copy()
     agents.velocity = scene.agents.velocity.copy()
-    agents.valid[present, h] = truth.valid[present]
-    agents.position[present, h] = truth.position[present]
-    agents.heading[present, h] = truth.heading[present]
-    agents.velocity[present, h] = truth.velocity[present]
+    agents.valid[present, h] = truth.valid[present, :-1]
+    agents.position[present, h] = truth.position[present, :-1]
+    agents.heading[present, h] = truth.heading[present, :-1]
+    agents.velocity[present, h] = truth.velocity[present, :-1]
     out.agents = agents
     return out

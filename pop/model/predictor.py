@@ -38,7 +38,7 @@ from pop.model.features import (
     spatial_blocks,
     stack_blocks,
 )
-from pop.model.network import TrajectoryNetwork
+from pop.model.network import Output, TrajectoryNetwork
 from pop.model.prediction import Prediction
 from pop.model.scene import NUM_HISTORY, Scene
 
@@ -127,14 +127,15 @@ class NeuralPredictor:
             path = shipped_checkpoint(str(name_or_path))
         return cls(load_checkpoint(path), threads=threads, jit=jit)
 
-    def forward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(loc (B, A, K, 60, 2), logits (B, A, K), scale (B, A, K, 60, 2)) of the network
-        on ``batch``: the Laplace locations and scales in each agent's frame, and the mode
-        scores."""
+    def forward(
+        self, batch: Batch
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(loc (B, A, K, 60, 2), logits (B, A, K), scale (B, A, K, 60, 2), point (B, A, 60,
+        2)) of the network on ``batch``: the Laplace locations and scales in each agent's
+        frame, the mode scores, and the single best guess (:func:`point_of`)."""
         if self.traced is not None:
             return self.traced(*(getattr(batch, name) for name in BATCH_FIELDS))
-        output = self.network(batch)
-        return output.loc, output.logits, output.scale
+        return _outputs(self.network(batch))
 
     @property
     def version(self) -> str:
@@ -146,20 +147,31 @@ class NeuralPredictor:
         agents: list[np.ndarray],
         timings: dict[str, float] | None = None,
         uncertainty: bool = False,
+        point_first: bool = True,
     ) -> list[Prediction]:
         """Per scene the prediction of its ``agents`` rows. ``timings`` gets the seconds of
         the three steps added under "features" (building and padding the inputs), "network"
         (the forward pass) and "world" (back to the world frame, modes sorted).
         ``uncertainty``: every prediction carries its points' covariances as well (off by
-        default: they are the world step's biggest array)."""
+        default: they are the world step's biggest array).
+
+        The modes come sorted by probability, and with ``point_first`` (the default, what
+        the service answers) the first trajectory is the point estimate (``point``): a
+        planner that takes one trajectory takes the first, the best single guess; it keeps
+        the most probable mode's probability and spread. ``point_first=False`` gives the
+        network's modes as they are (the evaluation compares both)."""
         out: list[Prediction] = []
         spent = timings if timings is not None else {}
         for start in range(0, len(scenes), self.batch_size):
             chunk = range(start, min(start + self.batch_size, len(scenes)))
             out.extend(
                 self._predict_batch(
-                    [scenes[i] for i in chunk], [agents[i] for i in chunk], spent, uncertainty
-                )
+                    [scenes[i] for i in chunk],
+                    [agents[i] for i in chunk],
+                    spent,
+                    uncertainty,
+                    point_first,
+                )  # fmt: skip
             )
         return out
 
@@ -170,6 +182,7 @@ class NeuralPredictor:
         agents: list[np.ndarray],
         spent: dict[str, float],
         uncertainty: bool,
+        point_first: bool,
     ) -> list[Prediction]:
         started = time.perf_counter()
         feats = [
@@ -178,9 +191,10 @@ class NeuralPredictor:
         ]
         batch = collate(feats)
         built = time.perf_counter()
-        loc, logits, scale = self.forward(batch)
+        loc, logits, scale, point = self.forward(batch)
         ran = time.perf_counter()
         local_traj = loc.numpy()  # (B, A, K, 60, 2)
+        local_point = point.numpy()  # (B, A, 60, 2)
         local_scale = scale.numpy()
         prob = torch.softmax(logits, dim=-1).numpy()
         results = []
@@ -189,13 +203,19 @@ class NeuralPredictor:
             p = prob[i, :n]
             order = np.argsort(-p, axis=1, kind="stable")  # modes by probability
             rows = np.arange(n)[:, None]
-            local = local_traj[i, rows, order].astype(np.float64)  # (n, K, 60, 2)
+            # the point estimate rides as a last mode through the same step to the world
+            local = np.concatenate(
+                [local_traj[i, rows, order], local_point[i, :n, None]], axis=1
+            ).astype(np.float64)  # (n, K + 1, 60, 2)
             heading = f.heading[:n, -1].astype(np.float64)
             c, s = np.cos(heading)[:, None, None], np.sin(heading)[:, None, None]
             world = np.empty(local.shape, np.float32)
             at = f.position[:n, -1] + f.origin  # (n, 2) float64
             world[..., 0] = c * local[..., 0] - s * local[..., 1] + at[:, None, None, 0]
             world[..., 1] = s * local[..., 0] + c * local[..., 1] + at[:, None, None, 1]
+            world, best_guess = world[:, :-1], world[:, -1]
+            if point_first:
+                world[:, 0] = best_guess
             covariances = (
                 world_covariances(local_scale[i, rows, order], heading) if uncertainty else None
             )
@@ -205,6 +225,7 @@ class NeuralPredictor:
                     trajectories=world,
                     probabilities=p[rows, order].astype(np.float32),
                     covariances=covariances,
+                    point=best_guess,
                 )
             )
         done = time.perf_counter()
@@ -229,17 +250,32 @@ def world_covariances(scale: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return out
 
 
+def point_of(output: Output) -> torch.Tensor:
+    """(B, A, 60, 2) the single best guess: the point head's, or without one (checkpoints
+    before it) the most probable mode."""
+    if output.point is not None:
+        return output.point
+    top = output.logits.argmax(-1)  # (B, A)
+    index = top[..., None, None, None].expand(*top.shape, 1, *output.loc.shape[-2:])
+    return output.loc.gather(2, index).squeeze(2)
+
+
+def _outputs(output: Output) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    return output.loc, output.logits, output.scale, point_of(output)
+
+
 class _Outputs(torch.nn.Module):
     """The network on the batch's tensors, returning what prediction needs (trace-able):
-    loc, logits, then scale (appended in export format 2, so the first two are format 1's)."""
+    loc, logits, scale, then point (export format 3: each format appends to the last)."""
 
     def __init__(self, network: TrajectoryNetwork):
         super().__init__()
         self.network = network
 
-    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        output = self.network(Batch(*tensors))
-        return output.loc, output.logits, output.scale
+    def forward(
+        self, *tensors: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        return _outputs(self.network(Batch(*tensors)))
 
 
 def example_batch(scenes: int = 2, agents: int = 3, lanes: int = 5, seed: int = 0) -> Batch:

@@ -44,7 +44,13 @@ from tqdm import tqdm
 
 from pop.model.checkpoint import load_checkpoint, save_checkpoint
 from pop.model.data.store import SplitReader
-from pop.model.feature_cache import FeatureCache, build_cache, cache_dir, view_features
+from pop.model.feature_cache import (
+    FeatureCache,
+    build_cache,
+    cache_dir,
+    scene_arrays,
+    view_features,
+)
 from pop.model.features import Batch, FeatureConfig, build_features, collate
 from pop.model.losses import (
     LossWeights,
@@ -115,6 +121,14 @@ def preset(stage: str, name: str) -> TrainConfig:
     raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
 
 
+def model_name(config: TrainConfig) -> str:
+    """The checkpoint's model name: its stage, except the teacher trained on the tracker's
+    histories (``--tracker-teacher``), the baseline of the privileged one: ``hivt-tracker``."""
+    if config.stage == "hivt" and not config.privileged:
+        return "hivt-tracker"
+    return config.stage
+
+
 def param_groups(net: nn.Module, weight_decay: float) -> list[dict]:
     """Decay on the weights of linear layers only (HiVT's split): no decay on biases, norms,
     embeddings or the free tokens."""
@@ -172,20 +186,22 @@ class BatchPlan:
 
 
 def prepare_batch(
-    scenes: list[dict[str, np.ndarray]],
+    scenes: list[dict[str, np.ndarray]] | list[Scene],
     config: TrainConfig,
     rng: np.random.Generator,
     teacher_view: bool,
 ):
     """(student batch, teacher batch or None) of scenes given as their cached arrays
-    (:func:`pop.model.feature_cache.scene_arrays`). Every agent present now is a target.
+    (:meth:`FeatureCache.arrays`) or as scenes (whose arrays are made the cache's way,
+    :func:`pop.model.feature_cache.scene_arrays`). Every agent present now is a target.
     The student of stages 2 and 3 sees a random observation mask of the tracker's
     histories; the teacher (stage 1, and the frozen one of stage 3) the complete true
     histories when ``config.privileged``, else the tracker's, unmasked."""
     teacher_name = "complete" if config.privileged else "observed"
     student_view = teacher_name if config.stage == "hivt" else "observed"
     student, teacher, recon = [], [], []
-    for arrays in scenes:
+    for item in scenes:
+        arrays = scene_arrays(item, config.features) if isinstance(item, Scene) else item
         lengths = random_lengths(len(arrays["valid"]), config.mask, rng) if config.masked else None
         seen = view_features(arrays, student_view, lengths)
         student.append(seen.features)
@@ -660,7 +676,9 @@ def _train(
         manifest["training"]["processes"] = world.size
         manifest["training"]["batch_per_process"] = config.batch_size
         if world.writer:
-            manifest = save_checkpoint(export_path, config.stage, net, config.features, manifest)
+            manifest = save_checkpoint(
+                export_path, model_name(config), net, config.features, manifest
+            )
         dist.barrier()  # the checkpoint exists when any rank returns
         return manifest
-    return save_checkpoint(export_path, config.stage, net, config.features, manifest)
+    return save_checkpoint(export_path, model_name(config), net, config.features, manifest)

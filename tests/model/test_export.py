@@ -38,7 +38,7 @@ def test_the_manifest_names_the_source_the_file_and_every_tensor(exported) -> No
     assert manifest["source_checkpoint"]["sha256"] == served.loaded.manifest["sha256"]
     assert [i["name"] for i in manifest["inputs"]] == list(BATCH_FIELDS)
     assert [o["name"] for o in manifest["outputs"]] == ["loc", "logits", "scale"]
-    assert manifest["format_version"] == FORMAT_VERSION == 2
+    assert manifest["format_version"] == FORMAT_VERSION == 3
     assert "/" not in manifest["file"] and "/" not in manifest["source_checkpoint"]["file"]
 
 
@@ -63,19 +63,20 @@ def test_a_fresh_process_runs_the_file_on_its_own(exported, tmp_path, av2_scene)
     torch.save(inputs, tmp_path / "inputs.pt")
     script = (
         "import sys, torch; m = torch.jit.load(sys.argv[1]); x = torch.load(sys.argv[2]);"
-        "loc, logits, scale = m(*x); torch.save([loc, logits, scale], sys.argv[3])"
+        "loc, logits, scale, point = m(*x); torch.save([loc, logits, scale, point], sys.argv[3])"
     )
     subprocess.run(
         [sys.executable, "-c", script, str(exported), str(tmp_path / "inputs.pt"),
          str(tmp_path / "outputs.pt")],
         cwd=tmp_path, check=True, timeout=120,
     )  # fmt: skip
-    loc, logits, scale = torch.load(tmp_path / "outputs.pt")
+    loc, logits, scale, point = torch.load(tmp_path / "outputs.pt")
     with torch.inference_mode():
-        want_loc, want_logits, want_scale = served.forward(batch)
+        want_loc, want_logits, want_scale, want_point = served.forward(batch)
     torch.testing.assert_close(loc, want_loc, atol=1e-4, rtol=0)
     torch.testing.assert_close(logits, want_logits, atol=1e-5, rtol=0)
     torch.testing.assert_close(scale, want_scale, atol=1e-4, rtol=0)
+    torch.testing.assert_close(point, want_point, atol=1e-4, rtol=0)
 
 
 def test_a_tampered_file_or_an_unknown_format_is_refused(exported, tmp_path) -> None:
@@ -93,5 +94,5 @@ def test_a_tampered_file_or_an_unknown_format_is_refused(exported, tmp_path) -> 
     manifest = json.loads(exported.with_suffix(".json").read_text())
     del manifest["format_version"]
     older.with_suffix(".json").write_text(json.dumps(manifest))
-    with pytest.raises(ExportError, match="format_version 1, this version reads 2"):
+    with pytest.raises(ExportError, match="format_version 1, this version reads 3"):
         load_exported(older)

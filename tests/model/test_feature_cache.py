@@ -100,7 +100,7 @@ def test_the_privileged_teacher_sees_the_true_history_the_student_does_not(data_
     for i, s in enumerate(scenes):
         rows = select_agents(s, np.array([s.focal_index]), config.features)
         np.testing.assert_array_equal(
-            teacher.history_valid[i, : len(rows)].numpy(), s.true_history.valid[rows]
+            teacher.history_valid[i, : len(rows), :-1].numpy(), s.true_history.valid[rows, :-1]
         )
         np.testing.assert_array_equal(
             student.history_valid[i, : len(rows)].numpy(),

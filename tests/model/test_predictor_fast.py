@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from pop.model.features import build_features, collate
-from pop.model.predictor import NeuralPredictor, example_batch
+from pop.model.predictor import NeuralPredictor, example_batch, point_of
 from pop.model.scene import CURRENT_STEP
 from tests.helpers.paths import REPO
 
@@ -31,11 +31,12 @@ def test_the_trace_gives_the_eager_outputs_at_any_size(pair, sizes) -> None:
     batch = example_batch(*sizes, seed=sum(sizes))
     batch.agent_mask[0, sizes[1] // 2 :] = False  # padded agents, as collate makes them
     with torch.inference_mode():
-        loc, logits, scale = fast.forward(batch)
+        loc, logits, scale, point = fast.forward(batch)
         ref = plain.network(batch)
     torch.testing.assert_close(loc, ref.loc, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(logits, ref.logits, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(scale, ref.scale, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(point, point_of(ref), atol=1e-5, rtol=1e-5)
 
 
 def test_fast_predictions_match_plain_ones(pair, av2_scene) -> None:
