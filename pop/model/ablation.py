@@ -1,32 +1,32 @@
-"""What each change of issue 15 did, measured on the same scenes: ``pop ablation``.
+"""What each change of issue 28 did, measured on the same scenes: ``pop ablation``.
 
-    pop ablation --before OLD/pop.pt [--sim-only runs/pop-sim.pt]
+    pop ablation --before OLD/pop.pt [--finetuned runs/pop-real.pt] [--sim-only runs/pop-sim.pt]
 
 Rows, each a predictor on the same masked scenes:
 
-1. ``before``: a checkpoint of the earlier design (one decoding pass scored from the mode
-   query alone, soft-target classification, vehicles only, the earlier data);
-2. ``proposals``: the shipped ``pop``'s first-pass proposals, ranked by the refined scores
-   (what the refinement adds to the trajectories);
-3. ``refined, T=1``: the refined modes with the logits as trained (what the mixture
-   classification gives before calibration);
-4. ``pop``: the shipped model, refined and with the temperature fitted on val;
-5. ``sim only`` (optional): ``pop`` trained without the real NGSIM windows.
+1. ``before``: the checkpoint shipped before (SUMO-centred data, the teacher on tracker
+   histories, no point head, equal loss weights, under one epoch a stage);
+2. ``pop, top mode first``: the shipped ``pop`` answering its most probable mode first
+   (what the point head changes: item 6);
+3. ``pop``: the shipped model, its point estimate first;
+4. ``fine-tuned on real`` (optional): ``pop`` trained on for a while on the real windows
+   alone (the other way to put real data at the centre: item 4);
+5. ``sim only`` (optional): ``pop`` trained without the real windows.
 
 Each on the SUMO val windows (focal agents), the AV2 fixtures and the NGSIM val windows
-(every scored agent), at k = 5, 50 and random; written as markdown and JSON.
+(every scored agent), at k = 5, 50 and random; written as markdown and JSON. What the fitted
+drivers changed is in the likeness report (docs/data.md), what the privileged teacher
+changed in the ``hivt`` and ``hivt-tracker`` rows of ``pop eval``, what the epochs changed
+in the training curves.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
-from torch import nn
-
 from pop.model.baselines import ConstantVelocityPredictor
-from pop.model.checkpoint import LoadedModel, load_checkpoint
+from pop.model.checkpoint import load_checkpoint
 from pop.model.data.av2 import load_av2_scenario
 from pop.model.data.store import SplitReader
 from pop.model.evaluate import (
@@ -39,7 +39,6 @@ from pop.model.evaluate import (
     ngsim_shards,
     split_scenes,
 )
-from pop.model.network import Output
 from pop.model.prediction import Predictor
 from pop.model.predictor import NeuralPredictor
 
@@ -47,38 +46,31 @@ ABLATION_LENGTHS = (5, 50, RANDOM)
 COLUMNS = ("minFDE1", "minFDE6", "brier-minFDE6", "top1-is-best", "ECE6")
 
 
-class ProposalView(nn.Module):
-    """A refining network that answers with its first-pass proposals, scored as refined."""
+class TopModeFirst(NeuralPredictor):
+    """A predictor that answers the network's modes as they are, the most probable first,
+    instead of its point estimate first."""
 
-    def __init__(self, network: nn.Module):
-        super().__init__()
-        self.network = network
-
-    def forward(self, batch, reconstruct: bool = False) -> Output:
-        out = self.network(batch, reconstruct)
-        return replace(out, loc=out.proposal_loc)
+    def predict(self, scenes, agents, timings=None, uncertainty=False, point_first=False):
+        return super().predict(scenes, agents, timings, uncertainty, point_first=False)
 
 
-def variants(before: Path, shipped: Path, sim_only: Path | None) -> list[NeuralPredictor]:
+def variants(
+    before: Path, shipped: Path, finetuned: Path | None, sim_only: Path | None
+) -> list[NeuralPredictor]:
     """The predictors of the rows (constant velocity is added by ``run_ablation``)."""
 
-    def named(loaded: LoadedModel, name: str) -> NeuralPredictor:
-        predictor = NeuralPredictor(loaded, jit=False)
+    def named(predictor: NeuralPredictor, name: str) -> NeuralPredictor:
         predictor.name = name
         return predictor
 
-    rows = [named(load_checkpoint(before), "before")]
-    proposals = load_checkpoint(shipped)
-    if proposals.network.config.decoder != "refine":
-        raise ValueError(f"{shipped}: the shipped checkpoint has no refinement stage")
-    proposals.network = ProposalView(proposals.network)  # type: ignore[assignment]
-    rows.append(named(proposals, "proposals"))
-    uncalibrated = load_checkpoint(shipped)
-    uncalibrated.network.config = replace(uncalibrated.network.config, temperature=1.0)
-    rows.append(named(uncalibrated, "refined, T=1"))
-    rows.append(named(load_checkpoint(shipped), "pop"))
+    rows = [named(NeuralPredictor(load_checkpoint(before), jit=False), "before")]
+    rows.append(named(TopModeFirst(load_checkpoint(shipped), jit=False), "pop, top mode first"))
+    rows.append(named(NeuralPredictor(load_checkpoint(shipped), jit=False), "pop"))
+    if finetuned is not None:
+        rows.append(named(NeuralPredictor(load_checkpoint(finetuned), jit=False),
+                          "fine-tuned on real"))  # fmt: skip
     if sim_only is not None:
-        rows.append(named(load_checkpoint(sim_only), "sim only"))
+        rows.append(named(NeuralPredictor(load_checkpoint(sim_only), jit=False), "sim only"))
     return rows
 
 
@@ -87,13 +79,14 @@ def run_ablation(
     shipped: Path,
     data_dir: Path,
     av2_dir: Path,
+    finetuned: Path | None = None,
     sim_only: Path | None = None,
     every: int = 10,
     seed: int = 0,
 ) -> dict[str, EvaluationResults]:
     predictors: list[Predictor] = [
         ConstantVelocityPredictor(),
-        *variants(before, shipped, sim_only),
+        *variants(before, shipped, finetuned, sim_only),
     ]
     val = SplitReader(data_dir, "val")
     real = set(ngsim_shards(val))
@@ -125,7 +118,7 @@ def run_ablation(
 
 def ablation_markdown(sections: dict[str, EvaluationResults], command: str) -> str:
     lines = [
-        "# What each change of the decoder and the data did (`pop ablation`)",
+        "# What each change of issue 28 did (`pop ablation`)",
         "",
         f"command: `{command}`",
         "",

@@ -130,6 +130,22 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     compare.add_argument("--json", type=Path, default=None, help="every number, as JSON")
     compare.set_defaults(handler=_data_compare)
 
+    export = data_commands.add_parser(
+        "export-scenes",
+        help="recorded scenes as JSON files for an evaluation client of the running service "
+        "(../shared/tools/service_eval.py's format)",
+    )
+    export.add_argument("scenes", nargs="*", type=Path, help="AV2 folders or CommonRoad XMLs")
+    export.add_argument(
+        "--ngsim-split",
+        choices=["train", "val"],
+        default=None,
+        help="also every NGSIM recording of this split, whole (cleaned as the build does)",
+    )
+    export.add_argument("--ngsim-dir", type=Path, default=None, help="NGSIM folder")
+    export.add_argument("--out", type=Path, required=True, help="folder of the JSON files")
+    export.set_defaults(handler=_data_export_scenes)
+
     fit = data_commands.add_parser(
         "fit-noise", help="tracker noise of real recordings, per agent type (docs/data.md)"
     )
@@ -204,7 +220,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--real-share",
         type=float,
         default=None,
-        help="the real windows' share of every batch (default: the preset's, 0.3)",
+        help="the real windows' share of every batch (default: the preset's, 0.3; 1: the "
+        "real windows alone, e.g. to fine-tune with --init)",
     )
     train.add_argument(
         "--tracker-teacher",
@@ -241,7 +258,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     ablation.add_argument("--before", type=Path, required=True, help="a checkpoint before")
     ablation.add_argument("--shipped", type=Path, default=Path("pop/model/checkpoints/pop.pt"))
-    ablation.add_argument("--sim-only", type=Path, default=None, help="pop without NGSIM")
+    ablation.add_argument(
+        "--finetuned", type=Path, default=None, help="pop trained on on the real windows alone"
+    )
+    ablation.add_argument("--sim-only", type=Path, default=None, help="pop without real windows")
     ablation.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     ablation.add_argument("--av2", type=Path, default=Path("tests/fixtures/av2"))
     ablation.add_argument("--every", type=int, default=10, help="every N-th SUMO val window")
@@ -339,8 +359,8 @@ def _train(args: argparse.Namespace) -> int:
     if args.sim_only:
         config = replace(config, real_windows=False)
     if args.real_share is not None:
-        if not 0.0 <= args.real_share < 1.0:
-            raise SystemExit(f"pop train: --real-share {args.real_share}: choose 0 <= r < 1")
+        if not 0.0 <= args.real_share <= 1.0:
+            raise SystemExit(f"pop train: --real-share {args.real_share}: choose 0 <= r <= 1")
         config = replace(config, real_share=args.real_share)
     if args.tracker_teacher:
         config = replace(config, privileged=False)
@@ -411,7 +431,7 @@ def _ablation(args: argparse.Namespace) -> int:
     torch.set_num_threads(os.cpu_count() or 1)  # as pop eval: the command owns the threads
     sections = run_ablation(
         args.before, args.shipped, args.data_dir or default_data_dir(), args.av2,
-        sim_only=args.sim_only, every=args.every,
+        finetuned=args.finetuned, sim_only=args.sim_only, every=args.every,
     )  # fmt: skip
     write_ablation(sections, args.output, " ".join(["pop", *sys.argv[1:]]))
     print(args.output.read_text())
@@ -603,6 +623,31 @@ def _data_compare(args: argparse.Namespace) -> int:
     if args.future_plot:
         likeness.plot_future(sources, args.future_plot)
         print(f"plot: {args.future_plot}")
+    return 0
+
+
+def _data_export_scenes(args: argparse.Namespace) -> int:
+    from pop.model.data.av2 import load_av2_scenario
+    from pop.model.data.commonroad import load_commonroad
+    from pop.model.data.export import write_scene_json
+    from pop.model.data.ngsim import clean_clip, default_ngsim_dir, ngsim_plan
+
+    scenes = [
+        load_commonroad(path) if path.suffix == ".xml" else load_av2_scenario(path)
+        for path in args.scenes
+    ]
+    if args.ngsim_split is not None:
+        source = args.ngsim_dir or default_ngsim_dir()
+        if source is None or not Path(source).exists():
+            raise SystemExit(f"pop data export-scenes: no NGSIM folder at {source}")
+        scenes += [
+            clean_clip(Path(xml)).clip
+            for split, xml in ngsim_plan(Path(source))
+            if split == args.ngsim_split
+        ]
+    for scene in scenes:
+        write_scene_json(scene, args.out)
+    print(f"{len(scenes)} scenes -> {args.out}")
     return 0
 
 

@@ -183,10 +183,10 @@ def history_features(
     position: np.ndarray, heading: np.ndarray, velocity: np.ndarray, valid: np.ndarray
 ) -> np.ndarray:
     """(A, 50, HISTORY_FEATURES) of scene-centred histories (zeros where invalid) whose last
-    step is the current one, valid for every agent. Per step, in the agent's frame: position (2, in units of 10 m), motion vector from the
-    previous step (2, metres; zero unless both steps are visible), velocity (2, units of
-    10 m/s), heading as cos/sin (2), visible flag, motion-valid flag. The units keep every
-    input near 1 in magnitude."""
+    step is the current one, valid for every agent. Per step, in the agent's frame: position
+    (2, in units of 10 m), motion vector from the previous step (2, metres; zero unless both
+    steps are visible), velocity (2, units of 10 m/s), heading as cos/sin (2), visible flag,
+    motion-valid flag. The units keep every input near 1 in magnitude."""
     pos_now, head_now = position[:, -1], heading[:, -1]
     local = to_agent_frame(position, pos_now, head_now)
     motion_valid = np.zeros_like(valid)

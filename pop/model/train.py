@@ -114,10 +114,12 @@ def preset(stage: str, name: str) -> TrainConfig:
             network=NetworkConfig(hidden=32, heads=2, temporal_layers=1, global_layers=1),
         )
     if name == "shipped":
-        # three passes over the simulated train windows of `pop data build --plan lean`
-        # (with 30 % real windows in every batch): about 40 minutes a stage on this 2-core
-        # machine, stages 1 and 2 side by side with one thread each, stage 3 alone
-        return TrainConfig(stage=stage, epochs=3, lr=7e-4, warmup_steps=150)
+        # passes over the simulated train windows of `pop data build --plan lean` (with
+        # 30 % real windows in every batch, 879 steps of 32 an epoch): about 35 minutes for
+        # stages 1 and 2 side by side with one thread each on this 2-core machine, and for
+        # stage 3 (which runs the teacher too) beside the tracker-history baseline
+        epochs = {"hivt": 6, "pop-ssl": 6, "pop": 5}[stage]
+        return TrainConfig(stage=stage, epochs=epochs, lr=7e-4, warmup_steps=150)
     raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
 
 

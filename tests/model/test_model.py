@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from pop.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, sha256_of
+from pop.model.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    sha256_of,
+    shipped_checkpoint,
+)
 from pop.model.data.store import SplitReader
 from pop.model.data.sumo.build import build_dataset, tiny_plan
 from pop.model.features import FeatureConfig, build_features, collate, reconstruction_targets
@@ -406,13 +412,18 @@ def test_checkpoint_round_trip_and_tamper_detection(tmp_path: Path, scenes) -> N
         load_checkpoint(path)
 
 
-def test_the_ablation_s_proposal_view_answers_with_the_first_pass(scenes) -> None:
-    from pop.model.ablation import ProposalView
+def test_the_ablation_s_top_mode_row_answers_the_modes_and_the_shipped_row_the_point(
+    scenes,
+) -> None:
+    from pop.model.ablation import TopModeFirst
 
-    torch.manual_seed(6)
-    net = TrajectoryNetwork(SMALL).eval()
-    batch = collate([build_features(scenes[1], _targets(scenes[1]), FeatureConfig())])
-    with torch.no_grad():
-        full, view = net(batch), ProposalView(net)(batch)
-    assert torch.equal(view.loc, full.proposal_loc) and torch.equal(view.logits, full.logits)
-    assert not torch.equal(full.loc, full.proposal_loc)  # the refinement does move them
+    scene = scenes[1]
+    rows = [np.array([scene.focal_index])]
+    loaded = load_checkpoint(shipped_checkpoint("pop"))
+    [shipped] = NeuralPredictor(loaded, jit=False).predict([scene], rows)
+    [top] = TopModeFirst(loaded, jit=False).predict([scene], rows)
+    assert shipped.point is not None
+    np.testing.assert_array_equal(shipped.trajectories[:, 0], shipped.point)
+    np.testing.assert_array_equal(top.trajectories[:, 1:], shipped.trajectories[:, 1:])
+    assert not np.array_equal(top.trajectories[:, 0], shipped.trajectories[:, 0])
+    np.testing.assert_array_equal(top.probabilities, shipped.probabilities)
