@@ -56,7 +56,7 @@ proto: install
 	$(BIN)/python proto/generate.py
 
 data: install
-	$(BIN)/pop data build --plan full
+	$(BIN)/pop data build --plan lean
 
 stats: install
 	$(BIN)/pop data stats --by-city --markdown docs/data_stats.md --plot docs/history_lengths.png --av2 tests/fixtures/av2

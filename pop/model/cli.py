@@ -210,6 +210,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         help="stage pop: the pop-ssl checkpoint (default: the shipped one)",
     )
     train.add_argument("--epochs", type=int, default=None, help="override the preset")
+    train.add_argument("--lr", type=float, default=None, help="peak learning rate (preset's)")
     train.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     train.add_argument(
         "--sim-only",
@@ -280,8 +281,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ev.add_argument(
         "--checkpoints",
         nargs="+",
-        default=["hivt", "pop-ssl", "pop"],
-        help="shipped model names or .pt paths (default: hivt pop-ssl pop)",
+        default=["hivt", "hivt-tracker", "pop-ssl", "pop"],
+        help="shipped model names or .pt paths (default: hivt hivt-tracker pop-ssl pop; "
+        "hivt-tracker is the teacher trained on the tracker's histories, shipped as a baseline "
+        "and not served)",
     )
     ev.add_argument("--data-dir", type=Path, default=None, help=data_dir_help)
     ev.add_argument("--split", default="test", help="the SUMO section's split (focal agents)")
@@ -354,6 +357,8 @@ def _train(args: argparse.Namespace) -> int:
     config = preset(args.stage, args.preset)
     if args.epochs is not None:
         config = replace(config, epochs=args.epochs)
+    if args.lr is not None:
+        config = replace(config, lr=args.lr)
     if args.threads is not None:
         config = replace(config, threads=args.threads)
     if args.sim_only:

@@ -85,6 +85,16 @@ class Output:
     point: torch.Tensor | None = None  # (B, A, 60, 2) the single best guess (point head)
 
 
+def point_of(output: Output) -> torch.Tensor:
+    """(B, A, 60, 2) the single best guess: the point head's, or without one (checkpoints
+    before it) the most probable mode."""
+    if output.point is not None:
+        return output.point
+    top = output.logits.argmax(-1)  # (B, A)
+    index = top[..., None, None, None].expand(*top.shape, 1, *output.loc.shape[-2:])
+    return output.loc.gather(2, index).squeeze(2)
+
+
 EDGE_FEATURES = 7  # rel x, rel y, distance, cos dθ, sin dθ, neighbour vx, vy (centre frame)
 LANE_EDGE_FEATURES = 5  # rel x, rel y, distance, lane vector x, y (agent frame)
 

@@ -38,7 +38,7 @@ from pop.model.features import (
     spatial_blocks,
     stack_blocks,
 )
-from pop.model.network import Output, TrajectoryNetwork
+from pop.model.network import Output, TrajectoryNetwork, point_of
 from pop.model.prediction import Prediction
 from pop.model.scene import NUM_HISTORY, Scene
 
@@ -248,16 +248,6 @@ def world_covariances(scale: np.ndarray, heading: np.ndarray) -> np.ndarray:
     out[..., 1] = c * s * (var_x - var_y)
     out[..., 2] = s * s * var_x + c * c * var_y
     return out
-
-
-def point_of(output: Output) -> torch.Tensor:
-    """(B, A, 60, 2) the single best guess: the point head's, or without one (checkpoints
-    before it) the most probable mode."""
-    if output.point is not None:
-        return output.point
-    top = output.logits.argmax(-1)  # (B, A)
-    index = top[..., None, None, None].expand(*top.shape, 1, *output.loc.shape[-2:])
-    return output.loc.gather(2, index).squeeze(2)
 
 
 def _outputs(output: Output) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -58,7 +58,7 @@ from pop.model.losses import (
     motion_forecasting_loss,
     reconstruction_loss,
 )
-from pop.model.network import NetworkConfig, TrajectoryNetwork, count_parameters
+from pop.model.network import NetworkConfig, TrajectoryNetwork, count_parameters, point_of
 from pop.model.observation import MaskConfig, random_lengths, random_observation
 from pop.model.scene import Scene
 
@@ -264,10 +264,10 @@ VAL_VIEWS = {"complete": False, "random": True}
 @torch.no_grad()
 def focal_outputs(
     net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig, masked: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The network on the focal agents of ``scenes``, complete or randomly masked (the same
     draw every call): locations (N, K, 60, 2) in the agent frame, logits (N, K), the truth
-    (N, 60, 2) and its validity (N, 60)."""
+    (N, 60, 2), its validity (N, 60), and the point estimate (N, 60, 2)."""
     was_training = net.training
     net.eval()
     device = next(net.parameters()).device
@@ -287,23 +287,29 @@ def focal_outputs(
         parts.append((
             out.loc[:, 0].cpu().numpy(), out.logits[:, 0].cpu().numpy(),
             batch.future[:, 0].numpy(), batch.future_valid[:, 0].numpy(),
+            point_of(out)[:, 0].cpu().numpy(),
         ))  # fmt: skip
     net.train(was_training)
-    loc, logits, future, valid = (np.concatenate(p) for p in zip(*parts, strict=True))
-    return loc, logits, future, valid
+    loc, logits, future, valid, point = (np.concatenate(p) for p in zip(*parts, strict=True))
+    return loc, logits, future, valid, point
 
 
 def validate(net: TrajectoryNetwork, scenes: list[Scene], config: TrainConfig) -> dict:
     """Focal-agent metrics (K = 1 and 6) on validation scenes, complete and randomly masked."""
-    from pop.model.metrics import MetricAccumulator
+    from pop.model.metrics import MetricAccumulator, displacement_errors
 
     results = {}
     for view, masked in VAL_VIEWS.items():
-        loc, logits, future, valid = focal_outputs(net, scenes, config, masked)
+        loc, logits, future, valid, point = focal_outputs(net, scenes, config, masked)
         acc = MetricAccumulator()
         acc.add(loc, _softmax(logits), future, valid)
         summary = acc.means()
         results[view] = {k: round(float(summary[k]), 4) for k in VAL_METRICS}
+        # the first answer trajectory: the point estimate (the top mode without a point head)
+        keep = valid.any(-1)
+        ade, fde = displacement_errors(point[keep][:, None], future[keep], valid[keep])
+        results[view]["pointADE1"] = round(float(ade.mean()), 4) if keep.any() else 0.0
+        results[view]["pointFDE1"] = round(float(fde.mean()), 4) if keep.any() else 0.0
     return results
 
 
@@ -316,7 +322,7 @@ def fit_temperature(net: TrajectoryNetwork, scenes: list[Scene], config: TrainCo
 
     raw, best = [], []
     for masked in VAL_VIEWS.values():
-        loc, logits, future, valid = focal_outputs(net, scenes, config, masked)
+        loc, logits, future, valid, _ = focal_outputs(net, scenes, config, masked)
         keep = valid.any(-1)
         _, fde = displacement_errors(loc[keep], future[keep], valid[keep])
         raw.append(logits[keep] * net.config.temperature)

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from pop.model.features import build_features, collate
-from pop.model.predictor import NeuralPredictor, example_batch, point_of
+from pop.model.network import point_of
+from pop.model.predictor import NeuralPredictor, example_batch
 from pop.model.scene import CURRENT_STEP
 from tests.helpers.paths import REPO
 
