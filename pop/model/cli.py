@@ -135,7 +135,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         help="recorded scenes as JSON files for an evaluation client of the running service "
         "(../shared/tools/service_eval.py's format)",
     )
-    export.add_argument("scenes", nargs="*", type=Path, help="AV2 folders or CommonRoad XMLs")
+    export.add_argument(
+        "scenes", nargs="*", type=Path,
+        help="AV2 folders, CommonRoad XMLs or ETH/UCY recordings (.txt)",
+    )  # fmt: skip
     export.add_argument(
         "--ngsim-split",
         choices=["train", "val"],
@@ -634,13 +637,18 @@ def _data_compare(args: argparse.Namespace) -> int:
 def _data_export_scenes(args: argparse.Namespace) -> int:
     from pop.model.data.av2 import load_av2_scenario
     from pop.model.data.commonroad import load_commonroad
+    from pop.model.data.ethucy import recording_clip
     from pop.model.data.export import write_scene_json
     from pop.model.data.ngsim import clean_clip, default_ngsim_dir, ngsim_plan
 
-    scenes = [
-        load_commonroad(path) if path.suffix == ".xml" else load_av2_scenario(path)
-        for path in args.scenes
-    ]
+    def load(path: Path) -> Scene:
+        if path.suffix == ".xml":
+            return load_commonroad(path)
+        if path.suffix == ".txt":  # an ETH/UCY recording, whole, on the 10 Hz grid
+            return recording_clip(path)
+        return load_av2_scenario(path)
+
+    scenes = [load(path) for path in args.scenes]
     if args.ngsim_split is not None:
         source = args.ngsim_dir or default_ngsim_dir()
         if source is None or not Path(source).exists():
