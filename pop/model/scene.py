@@ -310,13 +310,17 @@ class LaneGraph:
             right_neighbor=neighbor(self.right_neighbor),
         )
 
+    def segment_start_points(self) -> np.ndarray:
+        """(S,) index into ``points`` of each centreline segment's first point, in the order
+        of :meth:`segment_arrays` (its end is the next point)."""
+        lane_of_point = np.repeat(np.arange(len(self)), np.diff(self.offsets))
+        return np.flatnonzero(lane_of_point[:-1] == lane_of_point[1:])
+
     def segment_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All centreline segments: starts (S,2), ends (S,2) and the lane of each (S,)."""
+        first = self.segment_start_points()
         lane_of_point = np.repeat(np.arange(len(self)), np.diff(self.offsets))
-        same_lane = lane_of_point[:-1] == lane_of_point[1:]
-        starts = self.points[:-1][same_lane]
-        ends = self.points[1:][same_lane]
-        return starts, ends, lane_of_point[:-1][same_lane]
+        return self.points[first], self.points[first + 1], lane_of_point[first]
 
     def lanes_within(self, center: np.ndarray, radius: float) -> np.ndarray:
         """Indices of lanes whose centreline passes within ``radius`` of ``center``."""
