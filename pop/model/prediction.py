@@ -20,6 +20,9 @@ class Prediction:
     # (N, K, NUM_FUTURE, 3) float32, m²: each point's covariance in the world frame as xx, xy,
     # yy, in the modes' order; None unless asked for (the predictor's ``uncertainty``)
     covariances: np.ndarray | None = None
+    # (N, NUM_FUTURE, 2) float32, metres, world frame: the network's dedicated single-trajectory
+    # estimate where it has one, beside the modes; None otherwise
+    point: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.agent_indices)
@@ -32,6 +35,9 @@ class Prediction:
         wanted = (*self.trajectories.shape[:3], 3)
         if self.covariances is not None and self.covariances.shape != wanted:
             raise ValueError(f"covariances {self.covariances.shape} != {wanted}")
+        wanted_point = (n, self.trajectories.shape[2], 2)
+        if self.point is not None and self.point.shape != wanted_point:
+            raise ValueError(f"point {self.point.shape} != {wanted_point}")
 
 
 class Predictor(Protocol):
