@@ -370,14 +370,23 @@ def _export(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     """Three sections: the SUMO split on its focal agents, then every scored agent of the
     real recordings, AV2 (complete futures) and the NGSIM windows of the val split (whose
-    clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none."""
+    clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none;
+    both baselines beside the models. Then the diagnosis of the models' most likely
+    trajectory on the same sources (``pop.model.diagnosis``), a second, shorter pass: two
+    lengths instead of nine."""
     import datetime
 
     import torch
 
-    from pop.model.baselines import ConstantVelocityPredictor
+    from pop.model.baselines import ConstantVelocityPredictor, LaneFollowingPredictor
     from pop.model.data.av2 import load_av2_scenario
     from pop.model.data.store import SplitReader
+    from pop.model.diagnosis import (
+        DiagnosisResults,
+        diagnose,
+        diagnosis_to_dict,
+        format_diagnosis_markdown,
+    )
     from pop.model.evaluate import (
         NGSIM_MIN_FUTURE_STEPS,
         NGSIM_SPLIT,
@@ -397,8 +406,9 @@ def _eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(os.cpu_count() or 1)
     data_dir = args.data_dir or default_data_dir()
     neural = [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
-    predictors: list[Predictor] = [ConstantVelocityPredictor(), *neural]
-    subset, count = split_scenes(SplitReader(data_dir, args.split), args.every)
+    predictors: list[Predictor] = [ConstantVelocityPredictor(), LaneFollowingPredictor(), *neural]
+    split = SplitReader(data_dir, args.split)
+    subset, count = split_scenes(split, args.every)
     sections = {
         "sumo": evaluate(
             predictors,
@@ -408,14 +418,21 @@ def _eval(args: argparse.Namespace) -> int:
             dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
         )
     }
+    diagnoses: dict[str, DiagnosisResults] = {
+        "sumo": diagnose(
+            neural, split_scenes(split, args.every)[0], f"SUMO {args.split}", seed=args.seed
+        )
+    }
     folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
+    av2_scenes = [load_av2_scenario(p) for p in folders]
     sections["av2"] = evaluate(
         predictors,
-        [load_av2_scenario(p) for p in folders],
+        av2_scenes,
         seed=args.seed,
         agents=SCORED,
         dataset=f"Argoverse 2 (real, {len(folders)} scenes in {args.av2})",
     )
+    diagnoses["av2"] = diagnose(neural, av2_scenes, "AV2", agents=SCORED, seed=args.seed)
     header = [
         "command: `" + " ".join(["pop", "eval", *_argv_tail()]) + "`",
         f"date: {datetime.date.today().isoformat()}",
@@ -438,6 +455,13 @@ def _eval(args: argparse.Namespace) -> int:
             min_future_steps=NGSIM_MIN_FUTURE_STEPS,
             dataset=f"NGSIM {NGSIM_SPLIT} windows (real, {len(shards)} recordings)",
         )
+        diagnoses["ngsim"] = diagnose(
+            neural,
+            split_scenes(val, args.ngsim_every, shards)[0],
+            f"NGSIM {NGSIM_SPLIT}",
+            agents=SCORED,
+            seed=args.seed,
+        )
         header.append(
             f"NGSIM: `{data_dir}/{NGSIM_SPLIT}` manifest sha256 "
             f"`{dataset_fingerprint(data_dir, NGSIM_SPLIT)[:16]}`, {num_windows} windows of "
@@ -451,12 +475,15 @@ def _eval(args: argparse.Namespace) -> int:
             f", {p.loaded.manifest.get('parameters', '?')} parameters"
         )
     results = list(sections.values())
-    write_results_markdown(results, args.output, header)
+    appendix = format_diagnosis_markdown(list(diagnoses.values())) if neural else ""
+    write_results_markdown(results, args.output, header, appendix=appendix)
     plot_min_ade(results, args.plot)
     plot_reliability(results, args.reliability_plot)
-    args.output.with_suffix(".json").write_text(
-        json.dumps({name: results_to_dict(r) for name, r in sections.items()}, indent=1)
-    )
+    summary = {
+        name: {**results_to_dict(r), "diagnosis": diagnosis_to_dict(diagnoses[name])}
+        for name, r in sections.items()
+    }
+    args.output.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     print(args.output.read_text())
     print(f"plots: {args.plot}, {args.reliability_plot}")
     return 0

@@ -7,8 +7,8 @@ Public API
 ``RANDOM_MASK = MaskConfig(complete_share=0.0)``.
 
 ``FOCAL = "focal"``, ``SCORED = "scored"``; ``MIN_SCORED_DISPLACEMENT_M = 1.0``;
-``CALIBRATION_LENGTH = 50``; ``BASELINE = "constant-velocity"``; ``NGSIM_SPLIT = "val"``,
-``NGSIM_MIN_FUTURE_STEPS = 30``.
+``CALIBRATION_LENGTH = 50``; ``BASELINE = "constant-velocity"``; ``LANE_BASELINE = "cv-lane"``;
+``NGSIM_SPLIT = "val"``, ``NGSIM_MIN_FUTURE_STEPS = 30``.
 
 ``evaluate(predictors: Sequence[Predictor],
            scenes: Iterable[Scene] | Callable[[], Iterable[Scene]],
@@ -26,7 +26,8 @@ Public API
     at K=6), overall and per agent group (``pop.model.scene.AGENT_GROUPS``). One pass over
     ``scenes``.
 
-``mask_scene(scene, length: Length, seed: int) -> Scene``: the masking ``evaluate`` uses.
+``mask_scene(scene, length: Length, seed: int) -> Scene``: the masking ``evaluate`` uses;
+``chosen_agents(scene, agents, min_future_steps) -> (rows, skip reason or None)``: whom.
 ``skip_reason(scene) -> str | None``, ``scored_agents(scene, min_future_steps=NUM_FUTURE)
     -> np.ndarray``, ``agent_futures(scene, rows) -> (positions (N, 60, 2), validity
     (N, 60))`` and ``focal_future(scene) -> (positions (60, 2), validity (60,))``: which
@@ -46,13 +47,15 @@ Public API
 ``calibration_length(lengths: Sequence[Length]) -> Length``: where calibration is reported.
 ``results_to_dict(results: EvaluationResults) -> dict[str, Any]``
     JSON-serialisable (NaN → None, lengths as strings), for checkpoint manifests.
-``format_results_markdown(results, header_lines=(), title=...) -> str`` and
-``write_results_markdown(results, path, header_lines=(), title=...) -> None``
+``format_results_markdown(results, header_lines=(), title=..., appendix="") -> str`` and
+``write_results_markdown(results, path, header_lines=(), title=..., appendix="") -> None``
     ``results`` is one ``EvaluationResults`` or a sequence of them (one section each):
     a "minADE6/minFDE6" table (rows: predictors, columns: lengths) as in the POP paper's
-    ablation, the minFDE1/minFDE6 ratio to constant velocity (when it was evaluated),
+    ablation, the minFDE1/minFDE6 ratio to constant velocity and to ``cv-lane`` (each
+    when it was evaluated),
     minFDE1/minFDE6 per agent group, calibration at ``calibration_length``, then every
-    metric per predictor and length.
+    metric per predictor and length; ``appendix`` (markdown, e.g. the diagnosis of
+    ``pop.model.diagnosis``) after the sections.
 ``plot_min_ade(results, path, metric="minADE6") -> None``
     PNG, one subplot per dataset, one line per predictor against the observation length
     (log axis); "random" is a separate marker right of the axis break.
@@ -79,7 +82,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
 from tqdm import tqdm
 
-from pop.model.baselines import ConstantVelocityPredictor
+from pop.model.baselines import ConstantVelocityPredictor, LaneFollowingPredictor
 from pop.model.data.store import SplitReader
 from pop.model.metrics import (
     DEFAULT_KS,
@@ -110,6 +113,8 @@ CALIBRATION_METRICS: tuple[str, ...] = (
 CALIBRATION_LENGTH = NUM_HISTORY
 # the targets are stated as ratios to this predictor's minFDE
 BASELINE = ConstantVelocityPredictor.name
+# the map-aware baseline: a model that beats CV but not this has learned little of the map
+LANE_BASELINE = LaneFollowingPredictor.name
 # The built dataset's val split holds the windows of the real NGSIM recordings beside SUMO
 # ones (one shard per recording, see ngsim_shards).
 NGSIM_SPLIT = "val"
@@ -236,10 +241,10 @@ def focal_future(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return positions[0], valid[0]
 
 
-def _chosen_agents(
+def chosen_agents(
     scene: Scene, agents: AgentSelection, min_future_steps: int
 ) -> tuple[np.ndarray, str | None]:
-    """The rows to score, or why there are none."""
+    """The rows ``evaluate(..., agents, min_future_steps)`` scores, or why there are none."""
     if agents == FOCAL:
         reason = skip_reason(scene)
         rows = np.array([scene.focal_index] if reason is None else [], np.int64)
@@ -399,7 +404,7 @@ def _eligible_batches(
     """Lists of up to ``batch_size`` (scene, rows to score); the others counted by reason."""
     batch: list[tuple[Scene, np.ndarray]] = []
     for scene in scenes:
-        rows, reason = _chosen_agents(scene, agents, min_future_steps)
+        rows, reason = chosen_agents(scene, agents, min_future_steps)
         if reason is not None:
             skipped[reason] = skipped.get(reason, 0) + 1
             continue
@@ -546,21 +551,21 @@ def _ratio(value: float, baseline: float) -> str:
     return f"{value / baseline:.2f}"
 
 
-def _baseline_table(results: EvaluationResults) -> list[str]:
-    """minFDE1/minFDE6 of each model over constant velocity's (the targets' unit)."""
-    others = [n for n in results.predictors if n != BASELINE]
-    if BASELINE not in results.predictors or not others:
+def _baseline_table(results: EvaluationResults, baseline: str, title: str, label: str) -> list[str]:
+    """minFDE1/minFDE6 of each other predictor over ``baseline``'s (the targets' unit)."""
+    others = [n for n in results.predictors if n != baseline]
+    if baseline not in results.predictors or not others:
         return []
     lines = [
-        f"### Ratio to constant velocity: minFDE1 / minFDE6 over `{BASELINE}`'s",
+        f"### Ratio to {title}: minFDE1 / minFDE6 over `{baseline}`'s",
         "",
-        _row(["Model / CV", *(str(k) for k in results.lengths)]),
+        _row([f"Model / {label}", *(str(k) for k in results.lengths)]),
         _row(["---", *("---:" for _ in results.lengths)]),
     ]
     for name in others:
         cells = [
             "/".join(
-                _ratio(results.metric(name, k, m), results.metric(BASELINE, k, m))
+                _ratio(results.metric(name, k, m), results.metric(baseline, k, m))
                 for m in ("minFDE1", "minFDE6")
             )
             for k in results.lengths
@@ -635,7 +640,13 @@ def _section(results: EvaluationResults) -> list[str]:
             for k in results.lengths
         ]
         lines.append(_row([name, *cells]))
-    lines += ["", *_baseline_table(results), *_group_table(results), *_calibration_table(results)]
+    lines += [
+        "",
+        *_baseline_table(results, BASELINE, "constant velocity", "CV"),
+        *_baseline_table(results, LANE_BASELINE, "lane-following CV", "cv-lane"),
+        *_group_table(results),
+        *_calibration_table(results),
+    ]
     lines += [
         "### All metrics",
         "",
@@ -656,8 +667,10 @@ def format_results_markdown(
     results: EvaluationResults | Sequence[EvaluationResults],
     header_lines: Sequence[str] = (),
     title: str = "Prediction accuracy against observation length",
+    appendix: str = "",
 ) -> str:
-    """The results document: ``header_lines`` as bullets, then one section per dataset."""
+    """The results document: ``header_lines`` as bullets, one section per dataset, then
+    ``appendix``."""
     lines = [f"# {title}", ""]
     if header_lines:
         lines += [f"- {line}" for line in header_lines] + [""]
@@ -672,11 +685,16 @@ def format_results_markdown(
         "mode-entropy, of the six probabilities (nats; log 6 = 1.79 is uniform); ECE6, "
         "expected calibration error of the (agent, mode) probabilities binned by tenths "
         "against how often such a mode was the best one (0: calibrated). Agent groups: "
-        "vehicle (cars, buses), pedestrian, cyclist (and motorcyclists), other.",
+        "vehicle (cars, buses), pedestrian, cyclist (and motorcyclists), other. "
+        "`cv-lane`: constant velocity's speed along the matched vehicle lane centreline "
+        "(through the straightest successors; constant velocity where no lane within 3 m "
+        "and 45 degrees matches, and for pedestrians).",
         "",
     ]
     for section in _as_list(results):
         lines += _section(section)
+    if appendix:
+        lines += [appendix.rstrip("\n"), ""]
     return "\n".join(lines)
 
 
@@ -685,12 +703,13 @@ def write_results_markdown(
     path: str | Path,
     header_lines: Sequence[str] = (),
     title: str = "Prediction accuracy against observation length",
+    appendix: str = "",
 ) -> None:
     """Writes the evaluation; what follows :data:`KEPT_SECTIONS_MARKER` in an existing file
     (sections other commands write, e.g. the closed-loop experiment) is kept as it is."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = format_results_markdown(results, header_lines, title)
+    text = format_results_markdown(results, header_lines, title, appendix)
     if path.is_file():
         _, marker, kept = path.read_text(encoding="utf-8").partition(KEPT_SECTIONS_MARKER)
         if marker:

@@ -505,7 +505,12 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
         "## SUMO test split (unseen cities: Braunschweig, Ingolstadt)",
         f"## Argoverse 2 (real, 4 scenes in {AV2})",
         "## NGSIM val windows (real, 2 recordings)",
+        "## Diagnosis of the most likely trajectory",
     ]
+    # both baselines in every section, and the models' ratios to each
+    assert text.count("| cv-lane | ") >= 3 * 3
+    assert text.count("### Ratio to constant velocity") == 3
+    assert text.count("### Ratio to lane-following CV") == 3
     assert "- checkpoint `pop.pt`: sha256 `abababababababab`, 7 parameters" in text
     assert "windows of 2 recordings (every 1)" in text
     summary = json.loads((docs / "results.json").read_text())
@@ -513,6 +518,14 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert summary["sumo"]["agents"] == "focal" and summary["sumo"]["scenes"] == 4
     assert summary["av2"]["agents"] == "scored"
     assert summary["av2"]["metrics"]["pop"]["50"]["count"] == 9
+    assert list(summary["av2"]["metrics"]) == ["constant-velocity", "cv-lane", "pop"]
+    # the diagnosis: the vehicles with a complete future among the scored agents, raw modes
+    diagnosis = summary["av2"]["diagnosis"]
+    assert list(diagnosis["values"]) == ["pop"] and diagnosis["lengths"] == ["50", "5"]
+    assert 0 < diagnosis["agents"] <= 9
+    assert diagnosis["values"]["pop"]["50"]["FDE-top"] == pytest.approx(3.0, abs=1e-3)
+    assert diagnosis["values"]["pop"]["50"]["top1-is-best"] == 0.0
+    assert summary["sumo"]["diagnosis"]["agents"] > 0
     ngsim = summary["ngsim"]
     assert ngsim["agents"] == "scored" and ngsim["min_future_steps"] == 30
     assert ngsim["scenes"] == 2 and ngsim["metrics"]["pop"]["50"]["count"] == 12
