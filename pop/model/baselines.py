@@ -194,16 +194,27 @@ class _VehicleLanes:
         projection = position.copy()
         if len(self.starts) == 0:
             return segment, projection
+        # only the segments near the agents' bounding box: a scene's map reaches far
+        # beyond its few agents (one focal in the SUMO splits)
+        low = position.min(axis=0) - LANE_MATCH_RADIUS_M
+        high = position.max(axis=0) + LANE_MATCH_RADIUS_M
+        near = np.flatnonzero(
+            np.all(np.maximum(self.starts, self.ends) >= low, axis=1)
+            & np.all(np.minimum(self.starts, self.ends) <= high, axis=1)
+        )
+        if len(near) == 0:
+            return segment, projection
+        starts, ends, unit = self.starts[near], self.ends[near], self.unit[near]
         cos_max = math.cos(math.radians(LANE_MATCH_ANGLE_DEG))
-        chunk = max(1, _PAIRS_PER_CHUNK // len(self.starts))
+        chunk = max(1, _PAIRS_PER_CHUNK // len(near))
         for lo in range(0, n, chunk):
             p, u = position[lo : lo + chunk], direction[lo : lo + chunk]
-            distance = point_segment_distance(p[:, None, :], self.starts, self.ends)  # (n, S)
-            usable = (distance <= LANE_MATCH_RADIUS_M) & (u @ self.unit.T >= cos_max)
+            distance = point_segment_distance(p[:, None, :], starts, ends)  # (n, S)
+            usable = (distance <= LANE_MATCH_RADIUS_M) & (u @ unit.T >= cos_max)
             distance = np.where(usable, distance, np.inf)
             nearest = np.argmin(distance, axis=1)
             found = np.isfinite(distance[np.arange(len(p)), nearest])
-            segment[lo : lo + chunk] = np.where(found, nearest, -1)
+            segment[lo : lo + chunk] = np.where(found, near[nearest], -1)
         hit = segment >= 0
         a, ab = self.starts[segment[hit]], self.ends[segment[hit]] - self.starts[segment[hit]]
         t = np.clip(((position[hit] - a) * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
