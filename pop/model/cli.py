@@ -462,14 +462,23 @@ def _eval(args: argparse.Namespace) -> int:
     """Three sections: the SUMO split on its focal agents, then every scored agent of the
     real recordings, AV2 (complete futures) and the NGSIM windows of the val split (whose
     clips may end sooner: ``NGSIM_MIN_FUTURE_STEPS``), skipped with a note if it has none;
-    then the held-out ETH/UCY recording in the field's own protocol, where it is found."""
+    then the held-out ETH/UCY recording in the field's own protocol, where it is found. Both
+    baselines beside the models. Then the diagnosis of the models' most likely trajectory on
+    the same sources (``pop.model.diagnosis``), a second, shorter pass: two lengths instead of
+    nine."""
     import datetime
 
     import torch
 
-    from pop.model.baselines import ConstantVelocityPredictor
+    from pop.model.baselines import ConstantVelocityPredictor, LaneFollowingPredictor
     from pop.model.data.av2 import load_av2_scenario
     from pop.model.data.store import SplitReader
+    from pop.model.diagnosis import (
+        DiagnosisResults,
+        diagnose,
+        diagnosis_to_dict,
+        format_diagnosis_markdown,
+    )
     from pop.model.evaluate import (
         NGSIM_MIN_FUTURE_STEPS,
         NGSIM_SPLIT,
@@ -492,7 +501,7 @@ def _eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(os.cpu_count() or 1)
     data_dir = args.data_dir or default_data_dir()
     neural = [NeuralPredictor.from_checkpoint(c) for c in args.checkpoints]
-    predictors: list[Predictor] = [ConstantVelocityPredictor(), *neural]
+    predictors: list[Predictor] = [ConstantVelocityPredictor(), LaneFollowingPredictor(), *neural]
     # the held-out ETH/UCY recording is in the test split too; it has its own section
     reader = SplitReader(data_dir, args.split)
     subset, count = split_scenes(reader, args.every, without_ethucy_shards(reader))
@@ -505,14 +514,24 @@ def _eval(args: argparse.Namespace) -> int:
             dataset=f"SUMO {args.split} split (unseen cities: Braunschweig, Ingolstadt)",
         )
     }
+    diagnoses: dict[str, DiagnosisResults] = {
+        "sumo": diagnose(
+            neural,
+            split_scenes(reader, args.every, without_ethucy_shards(reader))[0],
+            f"SUMO {args.split}",
+            seed=args.seed,
+        )
+    }
     folders = sorted(p for p in args.av2.iterdir() if p.is_dir())
+    av2_scenes = [load_av2_scenario(p) for p in folders]
     sections["av2"] = evaluate(
         predictors,
-        [load_av2_scenario(p) for p in folders],
+        av2_scenes,
         seed=args.seed,
         agents=SCORED,
         dataset=f"Argoverse 2 (real, {len(folders)} scenes in {args.av2})",
     )
+    diagnoses["av2"] = diagnose(neural, av2_scenes, "AV2", agents=SCORED, seed=args.seed)
     header = [
         "command: `" + " ".join(["pop", "eval", *_argv_tail()]) + "`",
         f"date: {datetime.date.today().isoformat()}",
@@ -535,6 +554,13 @@ def _eval(args: argparse.Namespace) -> int:
             min_future_steps=NGSIM_MIN_FUTURE_STEPS,
             dataset=f"NGSIM {NGSIM_SPLIT} windows (real, {len(shards)} recordings)",
         )
+        diagnoses["ngsim"] = diagnose(
+            neural,
+            split_scenes(val, args.ngsim_every, shards)[0],
+            f"NGSIM {NGSIM_SPLIT}",
+            agents=SCORED,
+            seed=args.seed,
+        )
         header.append(
             f"NGSIM: `{data_dir}/{NGSIM_SPLIT}` manifest sha256 "
             f"`{dataset_fingerprint(data_dir, NGSIM_SPLIT)[:16]}`, {num_windows} windows of "
@@ -548,10 +574,14 @@ def _eval(args: argparse.Namespace) -> int:
             f", {p.loaded.manifest.get('parameters', '?')} parameters"
         )
     results = list(sections.values())
-    write_results_markdown(results, args.output, header)
+    appendix = format_diagnosis_markdown(list(diagnoses.values())) if neural else ""
+    write_results_markdown(results, args.output, header, appendix=appendix)
     plot_min_ade(results, args.plot)
     plot_reliability(results, args.reliability_plot)
-    numbers: dict[str, object] = {name: results_to_dict(r) for name, r in sections.items()}
+    numbers: dict[str, object] = {
+        name: {**results_to_dict(r), "diagnosis": diagnosis_to_dict(diagnoses[name])}
+        for name, r in sections.items()
+    }
     recording = _ethucy_recording(args.ethucy_dir, args.ethucy_test)
     if recording is not None:
         lines, numbers["ethucy"] = ethucy_section(predictors, recording)
