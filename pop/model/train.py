@@ -115,10 +115,11 @@ def preset(stage: str, name: str) -> TrainConfig:
         )
     if name == "shipped":
         # passes over the simulated train windows of `pop data build --plan lean` (with
-        # 30 % real windows in every batch, 879 steps of 32 an epoch): about 35 minutes for
-        # stages 1 and 2 side by side with one thread each on this 2-core machine, and for
-        # stage 3 (which runs the teacher too) beside the tracker-history baseline
-        epochs = {"hivt": 6, "pop-ssl": 6, "pop": 5}[stage]
+        # 30 % real windows in every batch, 879 steps of 32 an epoch) on this 2-core
+        # machine, one thread each: stages 1 and 2 side by side in about 42 minutes; stage
+        # 3 (which runs the teacher too, half as fast) beside the tracker-history baseline,
+        # three epochs in about 40
+        epochs = {"hivt": 6, "pop-ssl": 6, "pop": 3}[stage]
         return TrainConfig(stage=stage, epochs=epochs, lr=7e-4, warmup_steps=150)
     raise ValueError(f"unknown preset {name!r}; choose tiny or shipped")
 

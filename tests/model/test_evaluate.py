@@ -520,6 +520,7 @@ def test_pop_eval_three_sections(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     # the fixture's one protocol window scores walkers 1 and 2
     assert [(e["predictor"], e["agents"]) for e in summary["ethucy"]] == [
         ("constant-velocity", 2),
+        ("cv-lane", 2),  # no lanes: constant velocity
         ("pop", 2),
     ]
     assert summary["sumo"]["agents"] == "focal" and summary["sumo"]["scenes"] == 4
