@@ -408,14 +408,21 @@ def collect(
 
 
 def sample_split(reader: SplitReader, max_scenes: int) -> tuple[int, Iterator[Scene]]:
-    """(count, scenes): at most ``max_scenes`` of the split, evenly spaced over all of its
-    scenes (so every shard, i.e. every run, contributes), each shard loaded once."""
-    total = len(reader)
-    if total <= max_scenes:
-        picked = np.arange(total)
-    else:
-        picked = np.unique(np.linspace(0, total - 1, max(max_scenes, 1)).round().astype(np.int64))
+    """(count, scenes): at most ``max_scenes`` of the split's simulated windows (the real
+    recordings a split also holds are what the simulation is compared with, not part of it),
+    evenly spaced over all of them (so every run contributes), each shard loaded once."""
+    from pop.model.data.sumo.build import simulated_shards
+
     starts = np.concatenate([[0], np.cumsum(reader.counts)])
+    own = np.concatenate(
+        [np.arange(starts[k], starts[k + 1]) for k in simulated_shards(reader.shard_names)]
+        or [np.zeros(0, np.int64)]
+    ).astype(np.int64)
+    if len(own) <= max_scenes:
+        picked = own
+    else:
+        at = np.unique(np.linspace(0, len(own) - 1, max(max_scenes, 1)).round().astype(np.int64))
+        picked = own[at]
     shard_of = np.searchsorted(starts, picked, side="right") - 1
 
     def scenes() -> Iterator[Scene]:

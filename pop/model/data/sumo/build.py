@@ -43,6 +43,15 @@ SENSOR_RANGE_M = (50.0, 120.0)  # drawn per run
 NGSIM_SHARD_PREFIX = "ngsim_"
 
 
+def simulated_shards(shard_names: list[str]) -> list[int]:
+    """The indices of the SUMO runs' shards among a split's (the real recordings' shards
+    carry their source's prefix)."""
+    from pop.model.data.ethucy import SHARD_PREFIX as ETHUCY_SHARD_PREFIX
+
+    real = (NGSIM_SHARD_PREFIX, ETHUCY_SHARD_PREFIX)
+    return [k for k, name in enumerate(shard_names) if not name.startswith(real)]
+
+
 @dataclass(frozen=True)
 class Job:
     split: str
