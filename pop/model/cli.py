@@ -637,7 +637,9 @@ def _data_compare(args: argparse.Namespace) -> int:
     sources = []
     for split in args.splits:
         if args.before:
-            sources += likeness.split_sources(args.before, [split], args.max_scenes, " before")
+            sources += likeness.split_sources(
+                args.before, [split], args.max_scenes, " before", missing_ok=True
+            )
         sources += likeness.split_sources(
             args.data_dir or default_data_dir(),
             [split],
