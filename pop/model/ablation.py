@@ -29,6 +29,7 @@ from pop.model.baselines import ConstantVelocityPredictor
 from pop.model.checkpoint import load_checkpoint
 from pop.model.data.av2 import load_av2_scenario
 from pop.model.data.store import SplitReader
+from pop.model.data.sumo.build import simulated_shards
 from pop.model.evaluate import (
     BASELINE,
     NGSIM_MIN_FUTURE_STEPS,
@@ -89,9 +90,7 @@ def run_ablation(
         *variants(before, shipped, finetuned, sim_only),
     ]
     val = SplitReader(data_dir, "val")
-    real = set(ngsim_shards(val))
-    simulated = [k for k in range(len(val.shard_names)) if k not in real]
-    scenes, count = split_scenes(val, every, simulated)
+    scenes, count = split_scenes(val, every, simulated_shards(val.shard_names))
     sections = {
         "sumo": evaluate(
             predictors,
@@ -107,7 +106,7 @@ def run_ablation(
         predictors, [load_av2_scenario(p) for p in folders], ABLATION_LENGTHS, seed=seed,
         agents=SCORED, dataset=f"Argoverse 2 fixtures ({len(folders)} scenes, scored agents)",
     )  # fmt: skip
-    windows, num_windows = split_scenes(val, 1, sorted(real))
+    windows, num_windows = split_scenes(val, 1, ngsim_shards(val))
     sections["ngsim"] = evaluate(
         predictors, windows, ABLATION_LENGTHS, seed=seed, total=num_windows, agents=SCORED,
         min_future_steps=NGSIM_MIN_FUTURE_STEPS,

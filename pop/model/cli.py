@@ -473,6 +473,7 @@ def _eval(args: argparse.Namespace) -> int:
     from pop.model.baselines import ConstantVelocityPredictor, LaneFollowingPredictor
     from pop.model.data.av2 import load_av2_scenario
     from pop.model.data.store import SplitReader
+    from pop.model.data.sumo.build import simulated_shards
     from pop.model.diagnosis import (
         DiagnosisResults,
         diagnose,
@@ -491,7 +492,6 @@ def _eval(args: argparse.Namespace) -> int:
         plot_reliability,
         results_to_dict,
         split_scenes,
-        without_ethucy_shards,
         write_results_markdown,
     )
     from pop.model.prediction import Predictor
@@ -504,7 +504,7 @@ def _eval(args: argparse.Namespace) -> int:
     predictors: list[Predictor] = [ConstantVelocityPredictor(), LaneFollowingPredictor(), *neural]
     # the held-out ETH/UCY recording is in the test split too; it has its own section
     reader = SplitReader(data_dir, args.split)
-    subset, count = split_scenes(reader, args.every, without_ethucy_shards(reader))
+    subset, count = split_scenes(reader, args.every, simulated_shards(reader.shard_names))
     sections = {
         "sumo": evaluate(
             predictors,
@@ -517,7 +517,7 @@ def _eval(args: argparse.Namespace) -> int:
     diagnoses: dict[str, DiagnosisResults] = {
         "sumo": diagnose(
             neural,
-            split_scenes(reader, args.every, without_ethucy_shards(reader))[0],
+            split_scenes(reader, args.every, simulated_shards(reader.shard_names))[0],
             f"SUMO {args.split}",
             seed=args.seed,
         )

@@ -823,14 +823,6 @@ def plot_reliability(
 # --- ETH/UCY: the field's pedestrian protocol (kept apart: pop.model.data.ethucy scores) ---
 
 
-def without_ethucy_shards(reader: SplitReader) -> list[int]:
-    """The shards of ``reader`` that are not ETH/UCY walkers (by the build's file names),
-    so a section about one source does not mix the held-out recording into it."""
-    from pop.model.data.ethucy import SHARD_PREFIX
-
-    return [k for k, name in enumerate(reader.shard_names) if not name.startswith(SHARD_PREFIX)]
-
-
 def ethucy_section(
     predictors: Sequence[Predictor], recording: Path, stride_frames: int = 1
 ) -> tuple[list[str], list[dict[str, Any]]]:

@@ -221,16 +221,13 @@ def test_the_build_writes_shards_that_split_reader_reads(tmp_path: Path) -> None
 def test_pop_eval_keeps_ethucy_apart_and_its_section_before_the_kept_ones(
     tmp_path: Path,
 ) -> None:
-    from pop.model.evaluate import (
-        KEPT_SECTIONS_MARKER,
-        insert_markdown_section,
-        without_ethucy_shards,
-    )
+    from pop.model.data.sumo.build import simulated_shards
+    from pop.model.evaluate import KEPT_SECTIONS_MARKER, insert_markdown_section
 
     data = tmp_path / "data"
     jobs = (EthucyJob("test", ZARA),)
     build_dataset(data, BuildPlan("test", jobs), workers=1, progress=False)
-    assert without_ethucy_shards(SplitReader(data, "test")) == []
+    assert simulated_shards(SplitReader(data, "test").shard_names) == []
     doc = tmp_path / "results.md"
     doc.write_text(f"# results\n\n## SUMO\n\n{KEPT_SECTIONS_MARKER}\n## closed loop\n")
     insert_markdown_section(doc, ["## ETH/UCY", "", "| table |"])
