@@ -251,7 +251,7 @@ def lean_plan(ngsim_dir: Path | None = None, ethucy_dir: Path | None = None) -> 
     horizon differ), and 11 of its 52 SUMO runs (7 train, 2 val, 2 test, the same networks
     and cities) of at most 3,000 windows each: about 20,000 simulated train windows, so that
     a stage sees its training set several times in an hour on two cores."""
-    jobs: list[Job | NgsimJob] = []
+    jobs: list[AnyJob] = []
     for job in full_plan(ngsim_dir, ethucy_dir).jobs:
         if isinstance(job, Job):
             if (job.split, job.run.network, job.run.seed) in LEAN_RUNS:
@@ -345,8 +345,9 @@ def tiny_classic_plan(duration_s: float = 80.0) -> BuildPlan:
 def tiny_plan(duration_s: float = 80.0) -> BuildPlan:
     """Seconds-long build of the full plan for tests: one short run per split, each with
     walkers, cyclists, parked cars and the sublane model, seen by observers."""
-    traffic = dict(pedestrian_density=60.0, bicycle_density=15.0, lateral_resolution_m=0.8,
-                   stop_share=0.1, parked_per_km=20.0)  # fmt: skip
+    traffic: dict[str, Any] = dict(pedestrian_density=60.0, bicycle_density=15.0,
+                                   lateral_resolution_m=0.8, stop_share=0.1,
+                                   parked_per_km=20.0)  # fmt: skip
     observer = ObserverConfig(warmup_s=30.0, stride_frames=10, lead_in_frames=50,
                               max_windows=40, max_windows_per_ego=5)  # fmt: skip
     return BuildPlan(
