@@ -40,6 +40,7 @@ from pop.model.features import (
 from pop.model.observation import complete_view
 from pop.model.scene import NUM_FUTURE, NUM_HISTORY, Scene
 
+# the cache key holds no code: bump this when build_features, complete_view or the layout change
 CACHE_VERSION = 1
 VIEWS = ("observed", "complete")
 
