@@ -28,8 +28,7 @@ from pathlib import Path
 from pop.model.baselines import ConstantVelocityPredictor
 from pop.model.checkpoint import load_checkpoint
 from pop.model.data.av2 import load_av2_scenario
-from pop.model.data.store import SplitReader
-from pop.model.data.sumo.build import simulated_shards
+from pop.model.data.store import SplitReader, simulated_shards
 from pop.model.evaluate import (
     BASELINE,
     NGSIM_MIN_FUTURE_STEPS,

@@ -472,8 +472,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     from pop.model.baselines import ConstantVelocityPredictor, LaneFollowingPredictor
     from pop.model.data.av2 import load_av2_scenario
-    from pop.model.data.store import SplitReader
-    from pop.model.data.sumo.build import simulated_shards
+    from pop.model.data.store import SplitReader, simulated_shards
     from pop.model.diagnosis import (
         DiagnosisResults,
         diagnose,

@@ -83,7 +83,7 @@ from matplotlib.ticker import NullLocator
 from tqdm import tqdm
 
 from pop.model.baselines import ConstantVelocityPredictor, LaneFollowingPredictor
-from pop.model.data.store import SplitReader
+from pop.model.data.store import NGSIM_SHARD_PREFIX, SplitReader
 from pop.model.metrics import (
     DEFAULT_KS,
     ECE_NAME,
@@ -281,8 +281,6 @@ def ngsim_shards(reader: SplitReader) -> list[int]:
     """The shards of ``reader`` cut from real NGSIM recordings, beside the SUMO runs' shards
     of the same split: told apart by the file name the build gives them, read from the
     manifest, so no shard is opened to find out."""
-    from pop.model.data.sumo.build import NGSIM_SHARD_PREFIX  # lazy: the SUMO build's imports
-
     return [k for k, name in enumerate(reader.shard_names) if name.startswith(NGSIM_SHARD_PREFIX)]
 
 

@@ -37,7 +37,7 @@ def test_the_manifest_names_the_source_the_file_and_every_tensor(exported) -> No
     served = NeuralPredictor.from_checkpoint("pop")
     assert manifest["source_checkpoint"]["sha256"] == served.loaded.manifest["sha256"]
     assert [i["name"] for i in manifest["inputs"]] == list(BATCH_FIELDS)
-    assert [o["name"] for o in manifest["outputs"]] == ["loc", "logits", "scale"]
+    assert [o["name"] for o in manifest["outputs"]] == ["loc", "logits", "scale", "point"]
     assert manifest["format_version"] == FORMAT_VERSION == 3
     assert "/" not in manifest["file"] and "/" not in manifest["source_checkpoint"]["file"]
 

@@ -150,7 +150,8 @@ def test_modes_keep_their_identity_through_decoder_and_sort(scenes) -> None:
     from pop.model.checkpoint import LoadedModel
 
     loaded = LoadedModel("m", net, FeatureConfig(), {"sha256": "0" * 64}, Path("m.pt"))
-    [prediction] = NeuralPredictor(loaded, jit=False).predict([scene], [targets])
+    # the network's modes as they are (the point estimate first is the ablation test's)
+    [prediction] = NeuralPredictor(loaded, jit=False).predict([scene], [targets], point_first=False)
     now = scene.agents.position[targets, scene.current_step]
     # distances from "now" survive the frame change: compare mode by mode in sorted order
     reach = np.linalg.norm(prediction.trajectories[:, :, -1] - now[:, None], axis=-1)

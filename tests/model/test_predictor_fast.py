@@ -69,7 +69,7 @@ def test_covariances_are_the_networks_scales_in_the_world_frame(pair, av2_scene)
     fast, plain = pair
     for scene in (av2_scene, synthetic_scene(150, 20, 100, seed=3)):
         targets = np.flatnonzero(scene.agents.valid[:, CURRENT_STEP])
-        [got] = fast.predict([scene], [targets], uncertainty=True)
+        [got] = fast.predict([scene], [targets], uncertainty=True, point_first=False)
         f = build_features(scene, targets, plain.loaded.features, with_future=False)
         with torch.inference_mode():
             out = plain.network(collate([f]))

@@ -141,15 +141,23 @@ def test_a_blind_ego_has_near_misses_and_collisions_that_say_who_and_how_long_se
     from pop.sim.episode import run_episode
     from pop.sim.planner import PREDICTIONS_ONLY
 
-    # an ego that ignores everyone (and has no help from SUMO) runs into traffic in 8 s
-    scenario = make_scenario(2, 0, duration_s=8.0, family_name="merge")
-    result = run_episode(scenario, BlindPredictor(), 1, data_dir, planner=PREDICTIONS_ONLY)
-    events = result.collisions + result.near_misses
-    assert result.ct > 0 and result.near_misses
-    collided = {c["other"] for c in result.collisions}
-    assert not collided & {n["other"] for n in result.near_misses}
-    for n in result.near_misses:
-        assert n["kind"] == "near_miss" and n["ego_speed"] >= 1.0
-    for e in events:  # the sensor saw them, or says it never did
-        assert e["seen_for_s"] is None or 0.0 <= e["seen_for_s"] <= 8.0
-        assert e["appeared"] in (True, False)
+    # an ego that ignores everyone (and has no help from SUMO) runs into traffic in 8 s: with
+    # the drivers fitted to NGSIM (gentler braking) it collides before it nearly misses, so
+    # one merge scenario gives the collision and another the near miss
+    results = [
+        run_episode(
+            make_scenario(index, 0, duration_s=8.0, family_name="merge"), BlindPredictor(), 1,
+            data_dir, planner=PREDICTIONS_ONLY,
+        )
+        for index in (2, 0)
+    ]  # fmt: skip
+    assert results[0].ct > 0 and results[1].near_misses
+    for result in results:
+        events = result.collisions + result.near_misses
+        collided = {c["other"] for c in result.collisions}
+        assert not collided & {n["other"] for n in result.near_misses}
+        for n in result.near_misses:
+            assert n["kind"] == "near_miss" and n["ego_speed"] >= 1.0
+        for e in events:  # the sensor saw them, or says it never did
+            assert e["seen_for_s"] is None or 0.0 <= e["seen_for_s"] <= 8.0
+            assert e["appeared"] in (True, False)

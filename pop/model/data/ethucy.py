@@ -41,7 +41,7 @@ import numpy as np
 
 from pop.model.data.commonroad import assign_categories, clip_window
 from pop.model.data.ngsim import _focal_allowed, _now_statistics
-from pop.model.data.store import ShardScene, save_lane_graph, write_shard
+from pop.model.data.store import ETHUCY_SHARD_PREFIX, ShardScene, save_lane_graph, write_shard
 from pop.model.scene import (
     CURRENT_STEP,
     TIME_STEP,
@@ -57,7 +57,7 @@ if TYPE_CHECKING:  # the data room does not need the model's predictors to run
     from pop.model.prediction import Prediction, Predictor
 
 SOURCE = "eth-ucy"
-SHARD_PREFIX = "ethucy_"  # shards of these recordings start with it
+SHARD_PREFIX = ETHUCY_SHARD_PREFIX  # shards and scene ids of these recordings start with it
 FRAME_STEP = 10  # frame ids between consecutive annotated frames
 SAMPLE_PERIOD_S = 0.4  # what one FRAME_STEP is, by the field's convention
 STEPS_PER_SAMPLE = round(SAMPLE_PERIOD_S / TIME_STEP)  # 10 Hz slots per annotated frame

@@ -84,7 +84,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from pop.model.data.store import SplitReader
+from pop.model.data.store import SplitReader, simulated_shards
 from pop.model.scene import (
     AGENT_GROUPS,
     NUM_FUTURE,
@@ -411,8 +411,6 @@ def sample_split(reader: SplitReader, max_scenes: int) -> tuple[int, Iterator[Sc
     """(count, scenes): at most ``max_scenes`` of the split's simulated windows (the real
     recordings a split also holds are what the simulation is compared with, not part of it),
     evenly spaced over all of them (so every run contributes), each shard loaded once."""
-    from pop.model.data.sumo.build import simulated_shards
-
     starts = np.concatenate([[0], np.cumsum(reader.counts)])
     own = np.concatenate(
         [np.arange(starts[k], starts[k + 1]) for k in simulated_shards(reader.shard_names)]

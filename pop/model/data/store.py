@@ -21,6 +21,10 @@ import numpy as np
 from pop.model.scene import NUM_HISTORY, NUM_STEPS, Agents, LaneGraph, Scene
 
 SHARD_VERSION = 1
+# shards of real recordings start with their source's prefix: what tells them from the
+# simulated runs' shards of the same split, read from the manifest without opening a shard
+NGSIM_SHARD_PREFIX = "ngsim_"
+ETHUCY_SHARD_PREFIX = "ethucy_"
 _LANE_FIELDS = (
     "points", "offsets", "left_points", "left_offsets", "right_points", "right_offsets",
     "is_intersection", "lane_type", "successors", "successor_offsets", "predecessors",
@@ -219,6 +223,12 @@ class SplitReader:
     def __iter__(self) -> Iterator[Scene]:
         for k in range(len(self.shard_names)):
             yield from self.shard(k)
+
+
+def simulated_shards(shard_names: list[str]) -> list[int]:
+    """The indices of the simulated runs' shards among a split's."""
+    real = (NGSIM_SHARD_PREFIX, ETHUCY_SHARD_PREFIX)
+    return [k for k, name in enumerate(shard_names) if not name.startswith(real)]
 
 
 def _offsets(counts: np.ndarray) -> np.ndarray:

@@ -221,7 +221,7 @@ def test_the_build_writes_shards_that_split_reader_reads(tmp_path: Path) -> None
 def test_pop_eval_keeps_ethucy_apart_and_its_section_before_the_kept_ones(
     tmp_path: Path,
 ) -> None:
-    from pop.model.data.sumo.build import simulated_shards
+    from pop.model.data.store import simulated_shards
     from pop.model.evaluate import KEPT_SECTIONS_MARKER, insert_markdown_section
 
     data = tmp_path / "data"

@@ -24,7 +24,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from pop.model.data.store import ShardScene, save_lane_graph, write_shard
+from pop.model.data.store import (
+    ETHUCY_SHARD_PREFIX,
+    NGSIM_SHARD_PREFIX,
+    ShardScene,
+    save_lane_graph,
+    write_shard,
+)
 from pop.model.data.sumo.networks import (
     load_lane_graph,
     network_buildings,
@@ -37,19 +43,6 @@ from pop.model.data.sumo.windows import WindowConfig, cut_windows
 
 SPLITS = ("train", "val", "test")
 SENSOR_RANGE_M = (50.0, 120.0)  # drawn per run
-
-
-# shards of real recordings start with it: what tells them from the simulated ones
-NGSIM_SHARD_PREFIX = "ngsim_"
-
-
-def simulated_shards(shard_names: list[str]) -> list[int]:
-    """The indices of the SUMO runs' shards among a split's (the real recordings' shards
-    carry their source's prefix)."""
-    from pop.model.data.ethucy import SHARD_PREFIX as ETHUCY_SHARD_PREFIX
-
-    real = (NGSIM_SHARD_PREFIX, ETHUCY_SHARD_PREFIX)
-    return [k for k, name in enumerate(shard_names) if not name.startswith(real)]
 
 
 @dataclass(frozen=True)
@@ -94,9 +87,7 @@ class EthucyJob:
 
     @property
     def shard_name(self) -> str:
-        from pop.model.data.ethucy import SHARD_PREFIX
-
-        return f"{SHARD_PREFIX}{self.path.stem}.npz"
+        return f"{ETHUCY_SHARD_PREFIX}{self.path.stem}.npz"
 
     @property
     def network(self) -> str:
