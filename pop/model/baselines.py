@@ -37,6 +37,7 @@ continue from where it is. No match: exactly the CV trajectory.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -72,9 +73,17 @@ class ConstantVelocityPredictor:
     name = "constant-velocity"
 
     def predict(self, scenes: list[Scene], agents: list[np.ndarray]) -> list[Prediction]:
-        if len(scenes) != len(agents):
-            raise ValueError(f"{len(scenes)} scenes but {len(agents)} agent lists")
-        return [_predict_scene(scene, rows) for scene, rows in zip(scenes, agents, strict=True)]
+        return _per_scene(_predict_scene, scenes, agents)
+
+
+def _per_scene(
+    predict: Callable[[Scene, np.ndarray], Prediction],
+    scenes: list[Scene],
+    agents: list[np.ndarray],
+) -> list[Prediction]:
+    if len(scenes) != len(agents):
+        raise ValueError(f"{len(scenes)} scenes but {len(agents)} agent lists")
+    return [predict(scene, rows) for scene, rows in zip(scenes, agents, strict=True)]
 
 
 def _predict_scene(scene: Scene, rows: np.ndarray) -> Prediction:
@@ -123,9 +132,7 @@ class LaneFollowingPredictor:
     name = "cv-lane"
 
     def predict(self, scenes: list[Scene], agents: list[np.ndarray]) -> list[Prediction]:
-        if len(scenes) != len(agents):
-            raise ValueError(f"{len(scenes)} scenes but {len(agents)} agent lists")
-        return [_follow_lanes(scene, rows) for scene, rows in zip(scenes, agents, strict=True)]
+        return _per_scene(_follow_lanes, scenes, agents)
 
 
 def _follow_lanes(scene: Scene, rows: np.ndarray) -> Prediction:
