@@ -50,6 +50,7 @@ from pop.model.evaluate import (
     AgentSelection,
     agent_futures,
     chosen_agents,
+    in_batches,
     mask_scene,
 )
 from pop.model.metrics import calibration_metrics, displacement_errors, top_k_order
@@ -197,22 +198,20 @@ def _batches(
     """Lists of (scene, its vehicles with a complete future among those ``evaluate``
     scores); the scenes without one are counted in ``results.skipped``, the agents in
     ``results.agents``."""
-    batch: list[tuple[Scene, np.ndarray]] = []
-    for scene in scenes:
-        rows, _ = chosen_agents(scene, agents, NUM_FUTURE)
-        vehicle = agent_groups(scene.agents.object_type[rows]) == _VEHICLE
-        complete = agent_futures(scene, rows)[1].all(axis=1)
-        rows = rows[vehicle & complete]
-        if len(rows) == 0:
-            results.skipped += 1
-            continue
-        results.agents += len(rows)
-        batch.append((scene, rows))
-        if len(batch) == batch_size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
+
+    def eligible() -> Iterator[tuple[Scene, np.ndarray]]:
+        for scene in scenes:
+            rows, _ = chosen_agents(scene, agents, NUM_FUTURE)
+            vehicle = agent_groups(scene.agents.object_type[rows]) == _VEHICLE
+            complete = agent_futures(scene, rows)[1].all(axis=1)
+            rows = rows[vehicle & complete]
+            if len(rows) == 0:
+                results.skipped += 1
+                continue
+            results.agents += len(rows)
+            yield scene, rows
+
+    return in_batches(eligible(), batch_size)
 
 
 def _raw_modes(

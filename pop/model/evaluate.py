@@ -74,7 +74,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final, Literal, TypeVar
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -94,6 +94,8 @@ from pop.model.metrics import (
 from pop.model.observation import MaskConfig, observe, random_observation
 from pop.model.prediction import Prediction, Predictor
 from pop.model.scene import AGENT_GROUPS, NUM_FUTURE, NUM_HISTORY, Scene, agent_groups
+
+T = TypeVar("T")
 
 Length = int | str
 RANDOM = "random"
@@ -400,14 +402,24 @@ def _eligible_batches(
     min_future_steps: int,
 ) -> Iterator[list[tuple[Scene, np.ndarray]]]:
     """Lists of up to ``batch_size`` (scene, rows to score); the others counted by reason."""
-    batch: list[tuple[Scene, np.ndarray]] = []
-    for scene in scenes:
-        rows, reason = chosen_agents(scene, agents, min_future_steps)
-        if reason is not None:
-            skipped[reason] = skipped.get(reason, 0) + 1
-            continue
-        batch.append((scene, rows))
-        if len(batch) == batch_size:
+
+    def eligible() -> Iterator[tuple[Scene, np.ndarray]]:
+        for scene in scenes:
+            rows, reason = chosen_agents(scene, agents, min_future_steps)
+            if reason is not None:
+                skipped[reason] = skipped.get(reason, 0) + 1
+                continue
+            yield scene, rows
+
+    return in_batches(eligible(), batch_size)
+
+
+def in_batches(items: Iterable[T], size: int) -> Iterator[list[T]]:
+    """``items`` in lists of ``size`` (the last one shorter), read lazily."""
+    batch: list[T] = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
             yield batch
             batch = []
     if batch:
