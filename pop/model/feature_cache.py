@@ -126,7 +126,12 @@ def scene_arrays(scene: Scene, config: FeatureConfig) -> dict[str, np.ndarray]:
     arrays of :func:`build_features` for both views, by the names of the cache's fields."""
     targets = select_agents(scene, np.array([scene.focal_index]), config)
     seen = build_features(scene, targets, config)
-    full = build_features(complete_view(scene), targets, config)
+    # a real recording is its own complete view: its features are built once
+    full = (
+        seen
+        if scene.true_history is None
+        else build_features(complete_view(scene), targets, config)
+    )
     # the complete view only replaces histories: same agents, lanes and frames
     assert np.array_equal(seen.agent_rows, full.agent_rows)
     assert seen.future is not None and seen.future_valid is not None
