@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -19,6 +20,7 @@ from pop.data.paths import default_data_dir
 from pop.data.scene import TIME_STEP
 from pop.data.sumo.networks import Buildings, network_buildings
 from pop.data.sumo.vtypes import MAX_SPEED
+from pop.sim.families import family
 from pop.sim.geometry import BodyTracker, Polyline, boxes_overlap, front_to_centre
 from pop.sim.lanes import network_lanes
 from pop.sim.metrics import (
@@ -53,11 +55,13 @@ from pop.sim.scenario import (
     EGO_WIDTH,
     EgoRoute,
     Scenario,
+    ScenarioError,
     insert_ego,
     prepare_files,
     start_sumo,
 )
 from pop.sim.sensing import NEAR_APPEARANCE_M, Body, Tracker, sensed
+from pop.sim.staging import StagedBody, Staging, plan_staging
 
 # Vehicles are tracked a little further out, so that the front-bumper path behind each
 # centre is known by the time it comes into sensor range.
@@ -65,6 +69,10 @@ TRACK_RADIUS_M = 70.0
 # The ego's path ahead covers the fastest rollout (29 m/s for 6 s) plus a margin.
 PATH_AHEAD_M = MAX_SPEED * 6.0 + 20.0
 APPEARANCE_SCORE_STEPS = 10  # the first second after an agent appears is scored online
+# SUMO's speed modes: everything (the lead-in: SUMO drives the ego), and everything but the
+# right of way at junctions (a driver who does not yield)
+SPEED_MODE_SUMO = 31
+SPEED_MODE_IGNORES_PRIORITY = 23
 LANE_CHANGE_RAMP_M = 15.0  # a lane change the route needs is drawn as a ramp this long
 
 # SUMO vehicle classes as the service's agent types (ObjectType names); cars, vans and
@@ -111,6 +119,11 @@ class EpisodeResult:
     # per appeared agent the model predicted, the mean error (m) of its most likely mode over
     # the first second after it appeared
     appearance_ade_1s: list[float] = field(default_factory=list)
+    # issue 30: the sensed lead-in before the scored part (steps; SUMO drove), the vehicles
+    # near the ego that ignored right of way, and the staged appearance (pop.sim.staging)
+    lead_in_steps: int = 0
+    ignoring_priority: int = 0
+    staging: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -204,11 +217,20 @@ class _Loop:
         self.steps = 0
         self.arrived = False
         self.loop_s = 0.0
+        spec = family(scenario.family)
+        self.lead_in = scenario.lead_in_steps
+        # per vehicle near the ego, whether it ignores right of way (decided once, seeded)
+        self.ignore_share = spec.ignore_priority_share
+        self.priority_decided: set[str] = set()
+        self.ignoring_priority: set[str] = set()
+        self.stage_name = spec.stage
+        self.staging: Staging | None = None
+        self.staged: list[StagedBody] = []
 
         tc = sumo.constants
-        # see simulators.md: keep accel/decel limits and red-light braking; bit 8 (SUMO's
-        # right of way at junctions) only when the planner asks for it
-        sumo.vehicle.setSpeedMode(EGO_ID, 30 if self.planner.right_of_way else 22)
+        # the lead-in: SUMO drives the ego (the same lead-in for every model); the planner
+        # takes over when the scored part begins
+        sumo.vehicle.setSpeedMode(EGO_ID, SPEED_MODE_SUMO)
         sumo.vehicle.setLaneChangeMode(EGO_ID, 513)  # strategic changes only
         sumo.vehicle.subscribeContext(
             EGO_ID, tc.CMD_GET_VEHICLE_VARIABLE, TRACK_RADIUS_M,
@@ -225,25 +247,71 @@ class _Loop:
         self.odometer = self.odometer_start
 
     def run(self) -> None:
+        """The lead-in (``lead_in`` steps: sensed, streamed, SUMO driving, nothing scored),
+        then the scored part (``scenario.steps``, the planner driving)."""
         sumo = self.sumo
         t0 = time.perf_counter()
-        self.speeds.append(sumo.vehicle.getSpeed(EGO_ID))
-        for step in range(self.scenario.steps):
-            self._step(step)
-            self.steps = step + 1
+        for step in range(self.lead_in + self.scenario.steps):
+            scoring = step >= self.lead_in
+            if step == self.lead_in:
+                self._begin_scoring(step)
+            self._step(step, scoring)
+            self.steps += scoring
             sumo.simulationStep()
             if EGO_ID not in sumo.vehicle.getIDList():
                 self.arrived = True  # it left the network at the end of its route
                 break
-            self.speeds.append(sumo.vehicle.getSpeed(EGO_ID))
-            self.odometer = sumo.vehicle.getDistance(EGO_ID)
-            self._collisions(step)
+            if scoring:
+                self.speeds.append(sumo.vehicle.getSpeed(EGO_ID))
+                self.odometer = sumo.vehicle.getDistance(EGO_ID)
+                self._collisions(step)
         self.loop_s = time.perf_counter() - t0
 
-    def _step(self, step: int) -> None:
+    def _begin_scoring(self, step: int) -> None:
+        """The planner takes the ego over; the odometer and the speeds start; a staged
+        family's appearance is placed on the road ahead (from the ego's state now, the
+        lead-in's end, which is the same for every model)."""
+        sumo = self.sumo
+        # see simulators.md: keep accel/decel limits and red-light braking; bit 8 (SUMO's
+        # right of way at junctions) only when the planner asks for it
+        sumo.vehicle.setSpeedMode(EGO_ID, 30 if self.planner.right_of_way else 22)
+        self.odometer_start = self.odometer = sumo.vehicle.getDistance(EGO_ID)
+        self.speeds = [sumo.vehicle.getSpeed(EGO_ID)]
+        if self.stage_name is None:
+            return
+        lane = sumo.vehicle.getLaneID(EGO_ID)
+        path = self.geometry.path(
+            list(self.ego_fronts), sumo.vehicle.getAngle(EGO_ID), lane,
+            sumo.vehicle.getLanePosition(EGO_ID), sumo.vehicle.getRouteIndex(EGO_ID),
+        )  # fmt: skip
+        right = sumo.lane.getWidth(lane) / 2  # the ego's lane's right edge
+        rng = np.random.default_rng([self.scenario.seed, self.scenario.index, 4])
+        self.staging = plan_staging(self.stage_name, path.front, right, rng)
+        if self.staging is None:
+            raise ScenarioError(
+                f"scenario {self.scenario.id}: the road turns before the staged "
+                f"{self.stage_name}'s point (the same for every model)"
+            )
+        self.sizes.update(self.staging.sizes())
+
+    def _ignore_priority(self, context: dict) -> None:
+        """Decide once per vehicle near the ego whether it ignores right of way: a seeded
+        share of them (the same vehicles for every model), by SUMO's speed mode."""
+        if self.ignore_share <= 0.0:
+            return
+        for vid, var in context.items():
+            if vid == EGO_ID or vid in self.priority_decided or self.tc.VAR_VEHICLECLASS not in var:
+                continue
+            self.priority_decided.add(vid)
+            if ignores_priority(self.scenario, vid, self.ignore_share):
+                self.sumo.vehicle.setSpeedMode(vid, SPEED_MODE_IGNORES_PRIORITY)
+                self.ignoring_priority.add(vid)
+
+    def _step(self, step: int, scoring: bool = True) -> None:
         sumo, tc = self.sumo, self.tc
         context = sumo.vehicle.getContextSubscriptionResults(EGO_ID)
         now = sumo.simulation.getTime()
+        self._ignore_priority(context)
         poses: dict[str, tuple[float, float, float]] = {}
         for vid, var in context.items():
             x, y = var[tc.VAR_POSITION]
@@ -252,14 +320,22 @@ class _Loop:
         self.bodies.forget_except(set(context))
         ex, ey, eh = poses[EGO_ID]
         ego_xy = np.array([ex, ey])
-        self._near_misses(step, poses, context)
+        if self.staging is not None:
+            self.staging.trigger(step, self.odometer - self.odometer_start,
+                                 context[EGO_ID][tc.VAR_SPEED])  # fmt: skip
+            self.staged = self.staging.bodies(step)
+            for body in self.staged:
+                poses[body.id] = (body.x, body.y, body.heading)
+        staged_ids = [b.id for b in self.staged]
+        if scoring:
+            self._near_misses(step, poses, context)
 
         self.new_this_step = []
-        bodies = [Body(vid, *poses[vid], *self.sizes[vid][:2]) for vid in context]
+        bodies = [Body(vid, *poses[vid], *self.sizes[vid][:2]) for vid in [*context, *staged_ids]]
         visible = sensed((ex, ey), bodies, self.occlusion, buildings=self.buildings)
         self.tracker.forget_except(visible)
         seen: list[SeenAgent] = []
-        for vid in context:
+        for vid in [*context, *staged_ids]:
             if vid == EGO_ID or vid not in visible:
                 continue
             kind = self.sizes[vid][2]
@@ -268,11 +344,13 @@ class _Loop:
             if vid not in self.first_seen_m:
                 self.first_seen_step[vid] = step
                 self.first_seen_m[vid] = distance = math.hypot(x - ex, y - ey)
-                if step > 0:  # present from the start is no appearance
+                # seen before the scored part (the lead-in included) is no appearance
+                if step > self.lead_in:
                     self.appearances += 1
                     self.near_appearances += distance < NEAR_APPEARANCE_M
                     self.new_this_step.append(vid)
-        self.agent_counts.append(len(seen))
+        if scoring:
+            self.agent_counts.append(len(seen))
 
         predictions: dict[str, list[PredictedMode]] = {}
         if seen:  # a frame without vehicles in range is not sent
@@ -286,6 +364,10 @@ class _Loop:
             self.predict_s.append(time.perf_counter() - clock)
         self._score_appearances(step, poses, predictions)
 
+        ego_var = context[EGO_ID]
+        self._remember_front(ego_var[tc.VAR_POSITION])
+        if not scoring:  # the lead-in: SUMO drives, nothing is scored
+            return
         obstacles = []
         for agent in seen:
             modes = predictions.get(agent.id)
@@ -297,9 +379,6 @@ class _Loop:
             obstacles.append(Obstacle(agent.id, agent.x, agent.y, agent.heading, length, width,
                                       np.stack([m.trajectory for m in kept])))  # fmt: skip
 
-        ego_var = context[EGO_ID]
-        front = ego_var[tc.VAR_POSITION]
-        self._remember_front(front)
         path = self.geometry.path(
             list(self.ego_fronts),
             ego_var[tc.VAR_ANGLE],
@@ -353,9 +432,10 @@ class _Loop:
         end."""
         tc = self.tc
         speed = context[EGO_ID][tc.VAR_SPEED]
-        others = [v for v in context if v != EGO_ID]
+        others = [v for v in context if v != EGO_ID] + [b.id for b in self.staged]
         if speed < NEAR_MISS_MIN_SPEED or not others:
             return
+        staged_speed = {b.id: b.speed for b in self.staged}
         ex, ey, eh = poses[EGO_ID]
         centre = np.array([poses[v][:2] for v in others])
         heading = np.array([poses[v][2] for v in others])
@@ -370,8 +450,9 @@ class _Loop:
             kind = classify_collision((ex, ey), eh, speed, centre[k], heading[k])
             if kind != "front_side":
                 continue
+            other_speed = staged_speed[vid] if vid in staged_speed else context[vid][tc.VAR_SPEED]
             event = Collision(step, self.sumo.simulation.getTime(), vid, "near_miss", "gap",
-                              speed, context[vid][tc.VAR_SPEED], self.sizes[vid][2])  # fmt: skip
+                              speed, other_speed, self.sizes[vid][2])  # fmt: skip
             self.near_misses.report(self._seen(event))
 
     def _seen(self, event: Collision) -> Collision:
@@ -380,7 +461,7 @@ class _Loop:
         if first is None:
             return event
         return replace(event, seen_for_s=round((event.step - first) * TIME_STEP, 1),
-                       appeared=first > 0)  # fmt: skip
+                       appeared=first > self.lead_in)  # fmt: skip
 
     def _score_appearances(
         self,
@@ -435,8 +516,29 @@ class _Loop:
         return Leader(float(found[1]), self.sumo.vehicle.getSpeed(found[0]))
 
     def _collisions(self, step: int) -> None:
-        for event in ego_collisions(self.sumo, step):
+        for event in ego_collisions(self.sumo, step) + self._staged_collisions(step):
             self.collisions.report(self._seen(event))
+
+    def _staged_collisions(self, step: int) -> list[Collision]:
+        """Collisions with the staged road users (SUMO does not know them): the ego's box
+        after this step against theirs."""
+        if self.staging is None:
+            return []
+        sumo = self.sumo
+        ex, ey, eh = _centre_of(sumo.vehicle, EGO_ID)
+        speed = sumo.vehicle.getSpeed(EGO_ID)
+        events = []
+        for body in self.staging.bodies(step + 1):
+            touching = boxes_overlap(
+                np.array([ex, ey]), eh, EGO_LENGTH / 2, EGO_WIDTH / 2,
+                np.array([[body.x, body.y]]), np.array([body.heading]),
+                np.array([body.length / 2]), np.array([body.width / 2]),
+            )  # fmt: skip
+            if touching[0]:
+                kind = classify_collision((ex, ey), eh, speed, (body.x, body.y), body.heading)
+                events.append(Collision(step, sumo.simulation.getTime(), body.id, kind, "staged",
+                                        speed, body.speed, body.kind))  # fmt: skip
+        return events
 
     def result(self, model: str, setup_s: float, wall_s: float) -> EpisodeResult:
         rc = np.concatenate(self.rc_accels) if self.rc_accels else np.zeros(0)
@@ -478,8 +580,37 @@ class _Loop:
             appearances=self.appearances,
             near_appearances=self.near_appearances,
             appearance_ade_1s=[round(e, 3) for e in self.appearance_errors],
+            lead_in_steps=self.lead_in,
+            ignoring_priority=len(self.ignoring_priority),
+            staging=self._staging_record(),
             extra={"trace": self.trace} if self.trace is not None else {},
         )
+
+    def _staging_record(self) -> dict:
+        """What was staged and when its crosser was first seen (relative to its start)."""
+        st = self.staging
+        if st is None:
+            return {}
+        first = self.first_seen_step.get(st.crosser_id)
+        started = st.started_step
+        seen_after = None if first is None or started is None else (first - started) * TIME_STEP
+        return {
+            "stage": st.stage_name, "crosser": st.crosser_id,
+            "conflict_arc_m": round(st.conflict_arc, 2), "speed": round(st.speed, 2),
+            "lead_s": round(st.lead_s, 2),
+            "seen_before_path_s": round(st.seen_before_path_s(), 2),
+            "start_to_path_s": round(st.start_to_path_s(), 2),
+            "started_step": started,
+            "first_seen_after_start_s": None if seen_after is None else round(seen_after, 1),
+        }  # fmt: skip
+
+
+def ignores_priority(scenario: Scenario, vehicle: str, share: float) -> bool:
+    """Whether ``vehicle`` of ``scenario`` is one of the ``share`` of drivers who ignore right
+    of way: a hash of the scenario's seed, index and the vehicle's id, so the same vehicles for
+    every model and every run."""
+    key = f"{scenario.seed}/{scenario.index}/{vehicle}".encode()
+    return zlib.crc32(key) / 2**32 < share
 
 
 def ego_collisions(sumo: ModuleType, step: int) -> list[Collision]:

@@ -17,7 +17,10 @@ from types import ModuleType
 
 # the OpenStreetMap test cities (never seen in training) with sidewalks and crossings guessed
 TEST_NETWORKS: tuple[str, ...] = ("braunschweig-walk", "ingolstadt-walk")
-CONFLICT_WINDOW_M = 80.0  # the conflict lies within this arc of the start edge's beginning
+# the conflict lies this far along the route from the start edge's beginning: beyond where the
+# lead-in (SUMO driving, 5 s at 5-14 m/s) takes the ego, within what the 8 s scored part reaches
+CONFLICT_FROM_M = 30.0
+CONFLICT_WINDOW_M = 130.0
 DEMANDS_PER_NETWORK = 10  # a family's demand files per network (see scenario.make_scenario)
 DEFAULT_FAMILY = "traffic"
 
@@ -40,7 +43,14 @@ class Family:
     bicycle_density: float = 0.0  # ... of cyclists
     stop_share: float = 0.0  # cars that pull over at the kerb for 10-90 s on their way
     min_conflicts: int = 1  # junctions with the conflict the route must cross...
-    conflict_window_m: float = CONFLICT_WINDOW_M  # ... within this arc of its start edge
+    conflict_from_m: float = CONFLICT_FROM_M  # ... between these arcs of its start edge
+    conflict_window_m: float = CONFLICT_WINDOW_M
+    # the share of the drivers (and riders) near the ego who ignore right of way at junctions
+    # (SUMO speed mode without its right-of-way bit): foes who do not yield to the ego. Drawn
+    # per road user from the scenario's seed, so the same ones for every model.
+    ignore_priority_share: float = 0.0
+    # a staged appearance (pop.sim.staging.STAGES) placed ahead of the scored part's start
+    stage: str | None = None
     # demand files per network the scenarios share (randomTrips takes seconds); None: each
     # scenario draws its own, as the loop before issue 17 did
     demand_pool: int | None = DEMANDS_PER_NETWORK
@@ -56,6 +66,7 @@ FAMILIES: dict[str, Family] = {
             "foes",
             networks=("braunschweig", "ingolstadt", "berlin"),
             min_conflicts=2,
+            conflict_from_m=0.0,
             conflict_window_m=200.0,
             demand_pool=None,
         ),
@@ -67,6 +78,7 @@ FAMILIES: dict[str, Family] = {
             pedestrian_density=10.0,
             bicycle_density=5.0,
             stop_share=0.15,
+            ignore_priority_share=0.3,
         ),
         Family(
             "merge",
@@ -75,6 +87,7 @@ FAMILIES: dict[str, Family] = {
             pedestrian_density=10.0,
             bicycle_density=5.0,
             stop_share=0.15,
+            ignore_priority_share=0.3,
         ),
         Family(
             "turn",
@@ -84,6 +97,7 @@ FAMILIES: dict[str, Family] = {
             pedestrian_density=10.0,
             bicycle_density=5.0,
             stop_share=0.15,
+            ignore_priority_share=0.3,
         ),
         Family(
             "pedestrian",
@@ -93,6 +107,7 @@ FAMILIES: dict[str, Family] = {
             pedestrian_density=120.0,
             bicycle_density=5.0,
             stop_share=0.25,
+            ignore_priority_share=0.2,
         ),
         Family(
             "cyclist",
@@ -102,11 +117,52 @@ FAMILIES: dict[str, Family] = {
             pedestrian_density=10.0,
             bicycle_density=60.0,
             stop_share=0.15,
+            ignore_priority_share=0.3,
         ),
+        *(
+            Family(
+                name,
+                description,
+                "any",
+                pedestrian_density=10.0,
+                bicycle_density=5.0,
+                stop_share=0.15,
+                min_conflicts=0,
+                ignore_priority_share=0.2,
+                stage=stage,
+            )
+            for name, stage, description in (
+                (
+                    "jaywalker",
+                    "walker",
+                    "a walker stepping out from behind a van parked at the kerb, outside any "
+                    "crossing (Euro NCAP's obstructed nearside pedestrian)",
+                ),
+                (
+                    "cyclist-out",
+                    "cyclist",
+                    "a cyclist leaving the bike path behind parked vans, across the ego's road",
+                ),
+                (
+                    "driveway",
+                    "driveway",
+                    "a car pulling out of a driveway between parked cars, across the ego's road",
+                ),
+                (
+                    "behind-bus",
+                    "bus",
+                    "a car crossing from a side road behind a bus at its stop, not yielding",
+                ),
+            )
+        ),  # fmt: skip
     )
 }
-# the families of the reported results (``traffic`` is the old loop, kept for comparison)
-REPORTED_FAMILIES: tuple[str, ...] = ("crossing", "merge", "turn", "pedestrian", "cyclist")
+# the families of the reported results (``traffic`` is the old loop, kept for comparison);
+# the staged ones make the appearance itself the conflict (issue 30)
+STAGED_FAMILIES: tuple[str, ...] = ("jaywalker", "cyclist-out", "driveway", "behind-bus")
+REPORTED_FAMILIES: tuple[str, ...] = (
+    "crossing", "merge", "turn", "pedestrian", "cyclist", *STAGED_FAMILIES,
+)  # fmt: skip
 
 
 def family(name: str) -> Family:

@@ -38,6 +38,10 @@ NETWORKS: tuple[str, ...] = ("braunschweig", "ingolstadt", "berlin")
 DENSITY: dict[str, float] = {"berlin": 90.0, "braunschweig": 120.0, "ingolstadt": 300.0}
 WARMUP_S = 120.0  # the networks fill from empty; by then traffic is in a steady state
 EPISODE_S = 20.0  # 200 planner steps
+# Before the scored part, SUMO drives the ego this long while it senses and streams (issue 30):
+# road users present from the start then arrive at the scored part with the teacher's full
+# 5 s history, and only those that appear later are partially observed.
+LEAD_IN_S = 5.0
 
 EGO_ID = "ego"
 EGO_TYPE = "ego"
@@ -79,6 +83,7 @@ class Scenario:
     warmup_s: float = WARMUP_S
     duration_s: float = EPISODE_S
     family: str = DEFAULT_FAMILY  # pop.sim.families: the demand mix, the route's conflict
+    lead_in_s: float = LEAD_IN_S  # sensed but not scored, SUMO driving
 
     @property
     def id(self) -> str:
@@ -88,6 +93,10 @@ class Scenario:
     @property
     def steps(self) -> int:
         return round(self.duration_s / TIME_STEP)
+
+    @property
+    def lead_in_steps(self) -> int:
+        return round(self.lead_in_s / TIME_STEP)
 
     def to_dict(self) -> dict:
         return {"id": self.id, **asdict(self)}
@@ -99,6 +108,7 @@ def make_scenario(
     networks: tuple[str, ...] | None = None,
     duration_s: float = EPISODE_S,
     family_name: str = DEFAULT_FAMILY,
+    lead_in_s: float = LEAD_IN_S,
 ) -> Scenario:
     """Scenario ``index`` of the list drawn with ``seed`` in a family: the family's networks
     (or ``networks``) in turn, seeds drawn. Families draw from their own streams, so
@@ -111,7 +121,7 @@ def make_scenario(
         rng = np.random.default_rng([seed, index])
         demand_seed, sumo_seed = (int(x) for x in rng.integers(0, 2**31 - 1, size=2))
         return Scenario(index, seed, network, density, demand_seed, sumo_seed,
-                        duration_s=duration_s)  # fmt: skip
+                        duration_s=duration_s, lead_in_s=lead_in_s)  # fmt: skip
     # A family draws each scenario's SUMO seed (and so its ego start) but its demand from
     # a pool per network: randomTrips takes seconds, and hundreds of scenarios need not as
     # many demand files. Streams of their own per family, so that scenario i of one family
@@ -123,7 +133,7 @@ def make_scenario(
     )
     sumo_seed = int(np.random.default_rng([seed, index, *tag]).integers(2**31 - 1))
     return Scenario(index, seed, network, density, demand_seed, sumo_seed,
-                    duration_s=duration_s, family=family_name)  # fmt: skip
+                    duration_s=duration_s, family=family_name, lead_in_s=lead_in_s)  # fmt: skip
 
 
 def simulation_run(scenario: Scenario) -> SimulationRun:
@@ -302,8 +312,10 @@ def _route_from(
     family_name: str = DEFAULT_FAMILY,
 ) -> tuple[tuple[str, ...], float, tuple[str, ...]] | None:
     """A route from ``start`` whose first junctions have the family's conflict, at least
-    ``min_conflicts`` of them within ``conflict_window_m`` (the old loop: two junctions with
-    foes in 200 m; the families: one in 80 m, where an 8 s episode gets to)."""
+    ``min_conflicts`` of them between ``conflict_from_m`` and ``conflict_window_m`` of the
+    start edge's beginning (the old loop: two junctions with foes in 200 m; the families:
+    one 30-130 m on, beyond where the 5 s lead-in takes the ego and within what an 8 s scored
+    part reaches; the staged families: none needed)."""
     spec = family(family_name)
     dist = np.linalg.norm(topology.midpoints - topology.drivable[start], axis=1)
     candidates = [topology.names[i] for i in np.flatnonzero((dist > 150.0) & (dist < 800.0))]
@@ -321,7 +333,7 @@ def _route_from(
             arc += sumo.lane.getLength(f"{a}_0")
             if arc > spec.conflict_window_m:
                 break
-            if spec.conflict in topology.links.conflicts_of(a, b):
+            if arc >= spec.conflict_from_m and spec.conflict in topology.links.conflicts_of(a, b):
                 junctions.append(sumo.edge.getToJunction(a))
         if len(junctions) >= spec.min_conflicts:
             return edges, float(stage.length), tuple(junctions)
