@@ -5,6 +5,7 @@ statistics, one plot per metric) written to OUT/report.md and into docs/results.
 plots and each run's summary into docs/closed_loop/.
 
     python bench/closed_loop.py --scenarios 600 --workers 2 --out runs/closed-loop
+    python bench/closed_loop.py --scenarios 200 --family staged --top-k 1 --out runs/cl30
     python bench/closed_loop.py --out runs/closed-loop --report-only   # tables from the runs
 
 Interrupted? The same command with ``--resume`` keeps the finished episodes.
@@ -29,7 +30,7 @@ from pop.sim.report import render_report, update_docs  # noqa: E402
 from pop.sim.runner import collect_summaries, run_experiment, write_results  # noqa: E402
 
 RUNS: tuple[tuple[str, int], ...] = (("cv", 1), ("hivt", 1), ("pop", 1), ("hivt", 3), ("pop", 3))
-DURATION_S = 8.0  # the paper's episode length; the families' conflicts lie in the first 80 m
+DURATION_S = 8.0  # the paper's scored length, after the 5 s lead-in; the conflicts lie in reach
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--duration", type=float, default=DURATION_S)
-    parser.add_argument("--family", default="all", help="one family, or all reported ones")
+    parser.add_argument(
+        "--family", default="all", help="one family, all reported ones, or staged (issue 30)"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/closed-loop"))
     parser.add_argument("--data-dir", type=Path, default=None)
     parser.add_argument("--docs", type=Path, default=REPO / "docs" / "results.md")

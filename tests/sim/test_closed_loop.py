@@ -112,11 +112,18 @@ def test_sensor_sees_only_the_vehicles_within_50_m_and_the_ego_is_context(
     result = run_episode(scenario, predictor, 1, data_dir, trace=True)
     assert predictor.opened == [(scenario.id, predictor.opened[0][1])]
     assert predictor.opened[0][1] > 100 and predictor.closed == 1
-    # one frame per step (frames without any vehicle in range are not sent)
+    # one frame per step (frames without any vehicle in range are not sent), the lead-in's
+    # too (sensed and streamed, not scored, not traced)
     ego_at = {round(step["t"], 1): step for step in result.extra["trace"]}
-    assert len(ego_at) == result.steps >= len(predictor.frames) > 0.9 * result.steps
+    start = result.extra["trace"][0]["t"]
+    scored = [t for t, _ in predictor.frames if t >= start - 1e-6]
+    assert len(ego_at) == result.steps >= len(scored) > 0.9 * result.steps
+    assert 0.9 * scenario.lead_in_steps < len(predictor.frames) - len(scored)
+    assert len(predictor.frames) - len(scored) <= scenario.lead_in_steps
     first_seen: dict[str, int] = {}
     for k, (t, frame) in enumerate(predictor.frames):
+        if t < start - 1e-6:
+            continue
         step = ego_at[round(t, 1)]
         # the ego goes first in every frame, as context at its own pose, and is never predicted
         ego, agents = frame[0], frame[1:]
@@ -134,7 +141,6 @@ def test_sensor_sees_only_the_vehicles_within_50_m_and_the_ego_is_context(
     # traffic flows through the sensor range: some vehicles appear after the first frame,
     # and the episode counts them (those first seen at a later step than the first)
     assert any(k > 0 for k in first_seen.values())
-    start = result.extra["trace"][0]["t"]
     later = {a.id for t, frame in predictor.frames if t > start + 1e-6 for a in frame[1:]}
     early = {a.id for t, frame in predictor.frames if t <= start + 1e-6 for a in frame[1:]}
     assert result.appearances == len(later - early) > 0

@@ -143,13 +143,13 @@ def test_a_blind_ego_has_near_misses_and_collisions_that_say_who_and_how_long_se
 
     # an ego that ignores everyone (and has no help from SUMO) runs into traffic in 8 s: with
     # the drivers fitted to NGSIM (gentler braking) it collides before it nearly misses, so
-    # one merge scenario gives the collision and another the near miss
+    # a merge scenario gives the collision and a jaywalker one (near its walker) the near miss
     results = [
         run_episode(
-            make_scenario(index, 0, duration_s=8.0, family_name="merge"), BlindPredictor(), 1,
+            make_scenario(index, 0, duration_s=8.0, family_name=name), BlindPredictor(), 1,
             data_dir, planner=PREDICTIONS_ONLY,
         )
-        for index in (2, 0)
+        for name, index in (("merge", 2), ("jaywalker", 2))
     ]  # fmt: skip
     assert results[0].ct > 0 and results[1].near_misses
     for result in results:
