@@ -4,16 +4,27 @@
 #   docker build -f deploy/Dockerfile -t pop-prediction-service .     (from the repository root)
 # Checked offline by tests/deploy/test_deploy.py (a rule check, not hadolint); dockerfilelint 1.8.0
 # flags only HEALTHCHECK --start-period, a false positive of its option regex (--\w+).
+# Build arguments (defaults for the real world; bench/image_check.py sets all of them to build
+# and run the image where no registry and no PyTorch index can be reached):
+#   BASE_IMAGE       both stages' base: Python 3.11 with venv, groupadd and useradd
+#   TORCH_INDEX_URL  where torch==2.13.0 (CPU) and its dependencies come from
+#   PIP_INDEX_URL    where everything else comes from; PIP_CERT, a CA bundle for it (a path in
+#                    the build, e.g. a mounted file). pip reads both from the environment, and
+#                    build arguments stay in the image's history: no credentials in them
+ARG BASE_IMAGE=python:3.11-slim-bookworm
 
 # -- build: a virtual environment with CPU torch and the package --------------------------
-FROM python:3.11-slim-bookworm AS build
+FROM ${BASE_IMAGE} AS build
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_CERT=
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 # the CPU build first, from PyTorch's CPU index: PyPI's torch==2.13.0 would pull CUDA
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+RUN pip install --index-url "${TORCH_INDEX_URL}" torch==2.13.0
 WORKDIR /src
 # every runtime dependency at its locked version (make lock), torch already satisfied above
 COPY requirements.lock ./
@@ -29,7 +40,7 @@ RUN pip install --no-deps ./clients . \
 assert all(c(n).is_file() for n in ('hivt', 'pop')), 'shipped checkpoints missing'"
 
 # -- runtime: the environment only, as a non-root user ------------------------------------
-FROM python:3.11-slim-bookworm AS runtime
+FROM ${BASE_IMAGE} AS runtime
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -293,10 +293,10 @@ def test_dockerfile_rules() -> None:
     runs = [rest for w, rest in ins if w == "RUN"]
     torch_runs = [i for i, r in enumerate(runs) if "torch==" in r]
     assert torch_runs, "torch installed explicitly"
-    torch_run = runs[torch_runs[0]]
+    torch_run = expanded(runs[torch_runs[0]], build_args())
     pin = re.search(r'"torch==([^"]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
     assert f"torch=={pin}" in torch_run
-    assert "--index-url https://download.pytorch.org/whl/cpu" in torch_run
+    assert '--index-url "https://download.pytorch.org/whl/cpu"' in torch_run
     # then the lock, then the two distributions without resolving anything again
     lock_run = next(i for i, r in enumerate(runs) if "pip install -r requirements.lock" in r)
     package_run = next(i for i, r in enumerate(runs) if "pip install --no-deps ./clients ." in r)
@@ -306,9 +306,51 @@ def test_dockerfile_rules() -> None:
     assert env["POP_HOST"] == "0.0.0.0" and env["POP_TORCH_THREADS"] == "1"
     # hadolint's DL3000/DL3006/DL4006-style basics: absolute WORKDIR, tagged base images
     assert all(rest.startswith("/") for w, rest in ins if w == "WORKDIR")
-    base = dict(re.findall(r"(\w+)=(\S+)", " ".join(r for w, r in ins if w == "ARG")))
-    images = [s.split()[0].replace("${PYTHON_IMAGE}", base.get("PYTHON_IMAGE", "")) for s in stages]
+    images = [expanded(s.split()[0], build_args()) for s in stages]
     assert all(":" in img and not img.endswith(":latest") for img in images), images
+
+
+def build_args() -> dict[str, str]:
+    """Every ARG of the Dockerfile with its default ("" for none)."""
+    return {
+        name: value
+        for w, rest in instructions()
+        if w == "ARG"
+        for name, _, value in [rest.partition("=")]
+    }
+
+
+def expanded(text: str, args: dict[str, str]) -> str:
+    """``text`` with ``${NAME}`` replaced by ``args[NAME]``, as the builder does."""
+    return re.sub(r"\$\{(\w+)\}", lambda m: args[m.group(1)], text)
+
+
+def test_dockerfile_build_args_default_to_the_real_world() -> None:
+    """The build arguments bench/image_check.py sets (a local base, a local torch index,
+    this machine's PyPI route) default to what the image is built from anywhere else, both
+    stages share the base (the runtime runs the venv's interpreter from it), and each
+    argument is declared where it is used (an ARG before FROM is seen by FROM only)."""
+    ins = instructions()
+    args = build_args()
+    assert args == {
+        "BASE_IMAGE": "python:3.11-slim-bookworm",
+        "TORCH_INDEX_URL": "https://download.pytorch.org/whl/cpu",
+        "PIP_INDEX_URL": "https://pypi.org/simple",
+        "PIP_CERT": "",
+    }
+    froms = [i for i, (w, _) in enumerate(ins) if w == "FROM"]
+    assert ins[: froms[0]] == [("ARG", "BASE_IMAGE=python:3.11-slim-bookworm")]
+    assert [ins[i][1] for i in froms] == ["${BASE_IMAGE} AS build", "${BASE_IMAGE} AS runtime"]
+    build_stage = ins[froms[0] : froms[1]]
+    declared = {rest.partition("=")[0] for w, rest in build_stage if w == "ARG"}
+    assert declared == {"TORCH_INDEX_URL", "PIP_INDEX_URL", "PIP_CERT"}
+    torch_run = next(rest for w, rest in build_stage if w == "RUN" and "torch==" in rest)
+    assert '--index-url "${TORCH_INDEX_URL}"' in torch_run
+    # pip reads PIP_INDEX_URL and PIP_CERT from the environment, which ARG sets for RUN; an
+    # empty PIP_CERT is ignored (pip drops empty settings), so the default changes nothing
+    assert not any(
+        "PIP_INDEX_URL" in rest or "PIP_CERT" in rest for w, rest in build_stage if w == "RUN"
+    )
 
 
 def test_dockerignore_keeps_the_context_small_and_sufficient() -> None:
