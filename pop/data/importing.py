@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from tqdm import tqdm
 
 from pop.data.scene import LaneGraph, Scene
 from pop.data.store import (
@@ -159,6 +158,10 @@ def import_dataset(
     jobs = plan_shards(importer, units, skip_malformed)
     todo = [job for job in jobs if not _written(data_dir, job)]
     started = time.time()
+    # here, not at the top: `pop` builds its parser from this registry, and the server's
+    # image has no tqdm (the train extra); issue 31, item 1
+    from tqdm import tqdm
+
     bar = tqdm(total=len(units), unit="unit", disable=not progress,
                desc=f"pop data import {format_name}")  # fmt: skip
     bar.update(sum(len(j.units) for j in jobs) - sum(len(j.units) for j in todo))

@@ -375,15 +375,21 @@ def test_dockerignore_keeps_the_context_small_and_sufficient() -> None:
     assert not any("checkpoints" in p or p.endswith(".pt") for p in patterns)
 
 
+def normalised(name: str) -> str:
+    """A distribution's name as PEP 503 compares it."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def pins(name: str) -> dict[str, str]:
+    """A lock file's ``name==version`` lines, names normalised (PEP 503)."""
+    lines = (ROOT / name).read_text().splitlines()
+    rows = [ln.split("==") for ln in lines if ln.strip() and not ln.startswith("#")]
+    assert all(len(r) == 2 for r in rows), f"{name}: only name==version lines"
+    return {normalised(n): v for n, v in rows}
+
+
 def test_the_lock_pins_every_runtime_dependency_of_both_distributions() -> None:
     """requirements.lock (the image's) pins exact versions, and the dev lock holds it."""
-
-    def pins(name: str) -> dict[str, str]:
-        lines = (ROOT / name).read_text().splitlines()
-        rows = [ln.split("==") for ln in lines if ln.strip() and not ln.startswith("#")]
-        assert all(len(r) == 2 for r in rows), f"{name}: only name==version lines"
-        return {n.lower().replace("_", "-"): v for n, v in rows}
-
     runtime, dev = pins("requirements.lock"), pins("requirements-dev.lock")
     assert runtime.items() <= dev.items(), "the runtime lock is a part of the dev lock"
     for required in ("torch", "numpy", "fastapi", "grpcio", "protobuf", "httpx", "redis"):
@@ -396,11 +402,77 @@ def test_the_lock_pins_every_runtime_dependency_of_both_distributions() -> None:
 # -- what the image carries: the build stage's `pip install .`, served from outside the repo --
 
 
+def dev_only_modules() -> set[str]:
+    """The top-level modules that only distributions of the dev lock install (the extras and
+    the test tools): what the image, built from requirements.lock, does not have."""
+    from importlib.metadata import packages_distributions
+
+    dev_only = set(pins("requirements-dev.lock")) - set(pins("requirements.lock"))
+    return {
+        module
+        for module, dists in packages_distributions().items()
+        if {normalised(d) for d in dists} <= dev_only
+    }
+
+
+# the sitecustomize of runtime_only_site: {missing} is the sorted list of modules
+MISSING_MODULES = """\
+import sys
+
+
+class Missing:
+    MODULES = frozenset({missing!r})
+
+    @classmethod
+    def find_spec(cls, name, path=None, target=None):
+        if name.partition(".")[0] in cls.MODULES:
+            raise ModuleNotFoundError(f"No module named {{name!r}} (not in the image)", name=name)
+
+
+sys.meta_path.insert(0, Missing)
+"""
+
+
+def runtime_only_site(path: Path) -> Path:
+    """A folder for the front of PYTHONPATH whose ``sitecustomize`` makes every dev-only module
+    missing (ModuleNotFoundError, as in the image), so that this interpreter, which has every
+    extra, imports what the image's would."""
+    path.mkdir()
+    text = MISSING_MODULES.format(missing=sorted(dev_only_modules()))
+    (path / "sitecustomize.py").write_text(text)
+    return path
+
+
+def test_the_runtime_only_site_hides_the_extras(tmp_path) -> None:
+    """Guards the payload test below: the extras are missing, serving's packages are not."""
+    import os
+    import sys
+
+    assert {"tqdm", "matplotlib", "sumolib", "pytest"} <= dev_only_modules()
+    site = runtime_only_site(tmp_path / "runtime-only")
+    code = (
+        "import torch, fastapi, grpc, redis\n"
+        "for m in ('tqdm', 'matplotlib', 'sumolib'):\n"
+        "    try:\n"
+        "        __import__(m)\n"
+        "    except ModuleNotFoundError as e:\n"
+        "        print(e.name)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["tqdm", "matplotlib", "sumolib"]
+
+
 def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) -> None:
     """The Dockerfile's COPY sources (filtered as .dockerignore does for caches) build a
-    wheel that carries the checkpoints; installed apart from the repository, it serves,
-    the image's HEALTHCHECK command passes once ready, and SIGTERM ends it within the
-    drain. (No Docker daemon here: the stages' pip steps are reproduced, not run.)"""
+    wheel that carries the checkpoints; installed apart from the repository, it serves with
+    only the runtime lock's packages (the extras hidden: ``pop serve`` in the image once
+    died importing tqdm, a ``train`` extra, for the ``pop`` parser; issue 31, item 1), the
+    image's HEALTHCHECK command passes once ready, and SIGTERM ends it within the drain.
+    (The stages' pip steps are reproduced here; bench/image_check.py builds and runs the
+    real image.)"""
     import json as _json
     import os
     import signal
@@ -448,7 +520,8 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     )
 
     image_env = {k: v for k, v in dockerfile_env().items() if k != "PATH"}
-    env = {**os.environ, **image_env, "PYTHONPATH": str(site)}
+    runtime_only = runtime_only_site(tmp_path / "runtime-only")
+    env = {**os.environ, **image_env, "PYTHONPATH": f"{runtime_only}{os.pathsep}{site}"}
     env.update(POP_HOST="127.0.0.1", POP_PORT=str(free_port()), POP_GRPC_PORT=str(free_port()))
     env.pop("REDIS_URL", None)
     probe = subprocess.run(
@@ -479,7 +552,9 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     try:
         deadline = time.monotonic() + 90
         while subprocess.run(check, env=env, capture_output=True).returncode != 0:
-            assert server.poll() is None, "pop serve exited"
+            assert server.poll() is None, (
+                "pop serve exited: " + (tmp_path / "serve.log").read_text()[-2000:]
+            )
             assert time.monotonic() < deadline, "the HEALTHCHECK never passed"
             time.sleep(0.5)
         server.send_signal(signal.SIGTERM)
