@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install test lint serve data stats bench proto clean lock
+.PHONY: install test lint serve data stats bench proto clean lock image image-check
 
 install: $(VENV)/.installed
 
@@ -64,6 +64,20 @@ stats: install
 
 bench: install
 	$(BIN)/python bench/data_read.py
+
+# the container image of `pop serve` (deploy/Dockerfile), tagged with the package's version:
+# IMAGE_BUILD is any Dockerfile builder, IMAGE_BUILD_ARGS its options, e.g. --build-arg
+# BASE_IMAGE=... TORCH_INDEX_URL=... (deploy/README.md); `make image-check` builds it from a
+# local Debian base and a local torch with buildah, runs it and predicts (bench/image_check.py)
+VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml)
+IMAGE ?= pop-prediction-service:$(VERSION)
+IMAGE_BUILD ?= docker build
+IMAGE_BUILD_ARGS ?=
+image:
+	$(IMAGE_BUILD) -f deploy/Dockerfile -t $(IMAGE) $(IMAGE_BUILD_ARGS) .
+
+image-check: install
+	$(BIN)/python bench/image_check.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
