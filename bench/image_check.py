@@ -35,7 +35,6 @@ import argparse
 import hashlib
 import html
 import json
-import math
 import os
 import re
 import shlex
@@ -49,6 +48,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -91,12 +91,8 @@ def run(command: list[str]) -> str:
 
 
 def image_exists(tag: str) -> bool:
-    return (
-        subprocess.run(
-            ["buildah", "inspect", "--type", "image", tag], capture_output=True
-        ).returncode
-        == 0
-    )
+    inspect = subprocess.run(["buildah", "inspect", "--type", "image", tag], capture_output=True)
+    return inspect.returncode == 0
 
 
 def image_size(tag: str) -> str:
@@ -107,15 +103,8 @@ def make_base(work: Path) -> float:
     """The Debian base image (``BASE_TAG``) from Debian's packages; seconds taken."""
     started = time.perf_counter()
     tarball = work / "base.tar"
-    run(
-        [
-            "mmdebstrap",
-            "--variant=minbase",
-            f"--include={','.join(BASE_PACKAGES)}",
-            "bookworm",
-            str(tarball),
-        ]
-    )
+    include = f"--include={','.join(BASE_PACKAGES)}"
+    run(["mmdebstrap", "--variant=minbase", include, "bookworm", str(tarball)])
     container = run(["buildah", "from", "scratch"]).strip()
     try:
         run(["buildah", "add", container, str(tarball), "/"])
@@ -226,20 +215,19 @@ def uid_of(pid: int) -> int:
 def predict_both(http_url: str, grpc_target: str, report: Report) -> None:
     """``pop`` and ``hivt`` over HTTP and over gRPC with the SDK: every agent answered with
     finite 6 s trajectories."""
-    from pop.client import Agent, GrpcPredictionClient, Point, PredictionClient
+    from pop.client import Agent, GrpcPredictionClient, Point, PredictionClient, PredictResult
 
     agents = [
         Agent(f"car{a}", history=[Point(0.1 * k, 8.0 * 0.1 * k, 3.5 * a) for k in range(10)])
         for a in range(3)
     ]
 
-    def check(result, model: str) -> None:  # type: ignore[no-untyped-def]
+    def check(result: PredictResult, model: str) -> None:
         assert result.model == model, (result.model, model)
         assert {p.agent_id for p in result.predictions} == {a.id for a in agents}
         for p in result.predictions:
-            assert p.trajectories.shape[1:] == (60, 2) and math.isfinite(
-                float(p.trajectories.sum())
-            )
+            assert p.trajectories.shape[1:] == (60, 2), p.trajectories.shape
+            assert np.isfinite(p.trajectories).all(), p.agent_id
 
     with PredictionClient(http_url, timeout=30) as http:
         for model in ("pop", "hivt"):
