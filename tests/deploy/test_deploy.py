@@ -293,10 +293,10 @@ def test_dockerfile_rules() -> None:
     runs = [rest for w, rest in ins if w == "RUN"]
     torch_runs = [i for i, r in enumerate(runs) if "torch==" in r]
     assert torch_runs, "torch installed explicitly"
-    torch_run = runs[torch_runs[0]]
+    torch_run = expanded(runs[torch_runs[0]], build_args())
     pin = re.search(r'"torch==([^"]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
     assert f"torch=={pin}" in torch_run
-    assert "--index-url https://download.pytorch.org/whl/cpu" in torch_run
+    assert '--index-url "https://download.pytorch.org/whl/cpu"' in torch_run
     # then the lock, then the two distributions without resolving anything again
     lock_run = next(i for i, r in enumerate(runs) if "pip install -r requirements.lock" in r)
     package_run = next(i for i, r in enumerate(runs) if "pip install --no-deps ./clients ." in r)
@@ -306,9 +306,51 @@ def test_dockerfile_rules() -> None:
     assert env["POP_HOST"] == "0.0.0.0" and env["POP_TORCH_THREADS"] == "1"
     # hadolint's DL3000/DL3006/DL4006-style basics: absolute WORKDIR, tagged base images
     assert all(rest.startswith("/") for w, rest in ins if w == "WORKDIR")
-    base = dict(re.findall(r"(\w+)=(\S+)", " ".join(r for w, r in ins if w == "ARG")))
-    images = [s.split()[0].replace("${PYTHON_IMAGE}", base.get("PYTHON_IMAGE", "")) for s in stages]
+    images = [expanded(s.split()[0], build_args()) for s in stages]
     assert all(":" in img and not img.endswith(":latest") for img in images), images
+
+
+def build_args() -> dict[str, str]:
+    """Every ARG of the Dockerfile with its default ("" for none)."""
+    return {
+        name: value
+        for w, rest in instructions()
+        if w == "ARG"
+        for name, _, value in [rest.partition("=")]
+    }
+
+
+def expanded(text: str, args: dict[str, str]) -> str:
+    """``text`` with ``${NAME}`` replaced by ``args[NAME]``, as the builder does."""
+    return re.sub(r"\$\{(\w+)\}", lambda m: args[m.group(1)], text)
+
+
+def test_dockerfile_build_args_default_to_the_real_world() -> None:
+    """The build arguments bench/image_check.py sets (a local base, a local torch index,
+    this machine's PyPI route) default to what the image is built from anywhere else, both
+    stages share the base (the runtime runs the venv's interpreter from it), and each
+    argument is declared where it is used (an ARG before FROM is seen by FROM only)."""
+    ins = instructions()
+    args = build_args()
+    assert args == {
+        "BASE_IMAGE": "python:3.11-slim-bookworm",
+        "TORCH_INDEX_URL": "https://download.pytorch.org/whl/cpu",
+        "PIP_INDEX_URL": "https://pypi.org/simple",
+        "PIP_CERT": "",
+    }
+    froms = [i for i, (w, _) in enumerate(ins) if w == "FROM"]
+    assert ins[: froms[0]] == [("ARG", "BASE_IMAGE=python:3.11-slim-bookworm")]
+    assert [ins[i][1] for i in froms] == ["${BASE_IMAGE} AS build", "${BASE_IMAGE} AS runtime"]
+    build_stage = ins[froms[0] : froms[1]]
+    declared = {rest.partition("=")[0] for w, rest in build_stage if w == "ARG"}
+    assert declared == {"TORCH_INDEX_URL", "PIP_INDEX_URL", "PIP_CERT"}
+    torch_run = next(rest for w, rest in build_stage if w == "RUN" and "torch==" in rest)
+    assert '--index-url "${TORCH_INDEX_URL}"' in torch_run
+    # pip reads PIP_INDEX_URL and PIP_CERT from the environment, which ARG sets for RUN; an
+    # empty PIP_CERT is ignored (pip drops empty settings), so the default changes nothing
+    assert not any(
+        "PIP_INDEX_URL" in rest or "PIP_CERT" in rest for w, rest in build_stage if w == "RUN"
+    )
 
 
 def test_dockerignore_keeps_the_context_small_and_sufficient() -> None:
@@ -333,15 +375,21 @@ def test_dockerignore_keeps_the_context_small_and_sufficient() -> None:
     assert not any("checkpoints" in p or p.endswith(".pt") for p in patterns)
 
 
+def normalised(name: str) -> str:
+    """A distribution's name as PEP 503 compares it."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def pins(name: str) -> dict[str, str]:
+    """A lock file's ``name==version`` lines, names normalised (PEP 503)."""
+    lines = (ROOT / name).read_text().splitlines()
+    rows = [ln.split("==") for ln in lines if ln.strip() and not ln.startswith("#")]
+    assert all(len(r) == 2 for r in rows), f"{name}: only name==version lines"
+    return {normalised(n): v for n, v in rows}
+
+
 def test_the_lock_pins_every_runtime_dependency_of_both_distributions() -> None:
     """requirements.lock (the image's) pins exact versions, and the dev lock holds it."""
-
-    def pins(name: str) -> dict[str, str]:
-        lines = (ROOT / name).read_text().splitlines()
-        rows = [ln.split("==") for ln in lines if ln.strip() and not ln.startswith("#")]
-        assert all(len(r) == 2 for r in rows), f"{name}: only name==version lines"
-        return {n.lower().replace("_", "-"): v for n, v in rows}
-
     runtime, dev = pins("requirements.lock"), pins("requirements-dev.lock")
     assert runtime.items() <= dev.items(), "the runtime lock is a part of the dev lock"
     for required in ("torch", "numpy", "fastapi", "grpcio", "protobuf", "httpx", "redis"):
@@ -354,11 +402,77 @@ def test_the_lock_pins_every_runtime_dependency_of_both_distributions() -> None:
 # -- what the image carries: the build stage's `pip install .`, served from outside the repo --
 
 
+def dev_only_modules() -> set[str]:
+    """The top-level modules that only distributions of the dev lock install (the extras and
+    the test tools): what the image, built from requirements.lock, does not have."""
+    from importlib.metadata import packages_distributions
+
+    dev_only = set(pins("requirements-dev.lock")) - set(pins("requirements.lock"))
+    return {
+        module
+        for module, dists in packages_distributions().items()
+        if {normalised(d) for d in dists} <= dev_only
+    }
+
+
+# the sitecustomize of runtime_only_site: {missing} is the sorted list of modules
+MISSING_MODULES = """\
+import sys
+
+
+class Missing:
+    MODULES = frozenset({missing!r})
+
+    @classmethod
+    def find_spec(cls, name, path=None, target=None):
+        if name.partition(".")[0] in cls.MODULES:
+            raise ModuleNotFoundError(f"No module named {{name!r}} (not in the image)", name=name)
+
+
+sys.meta_path.insert(0, Missing)
+"""
+
+
+def runtime_only_site(path: Path) -> Path:
+    """A folder for the front of PYTHONPATH whose ``sitecustomize`` makes every dev-only module
+    missing (ModuleNotFoundError, as in the image), so that this interpreter, which has every
+    extra, imports what the image's would."""
+    path.mkdir()
+    text = MISSING_MODULES.format(missing=sorted(dev_only_modules()))
+    (path / "sitecustomize.py").write_text(text)
+    return path
+
+
+def test_the_runtime_only_site_hides_the_extras(tmp_path) -> None:
+    """Guards the payload test below: the extras are missing, serving's packages are not."""
+    import os
+    import sys
+
+    assert {"tqdm", "matplotlib", "sumolib", "pytest"} <= dev_only_modules()
+    site = runtime_only_site(tmp_path / "runtime-only")
+    code = (
+        "import torch, fastapi, grpc, redis\n"
+        "for m in ('tqdm', 'matplotlib', 'sumolib'):\n"
+        "    try:\n"
+        "        __import__(m)\n"
+        "    except ModuleNotFoundError as e:\n"
+        "        print(e.name)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["tqdm", "matplotlib", "sumolib"]
+
+
 def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) -> None:
     """The Dockerfile's COPY sources (filtered as .dockerignore does for caches) build a
-    wheel that carries the checkpoints; installed apart from the repository, it serves,
-    the image's HEALTHCHECK command passes once ready, and SIGTERM ends it within the
-    drain. (No Docker daemon here: the stages' pip steps are reproduced, not run.)"""
+    wheel that carries the checkpoints; installed apart from the repository, it serves with
+    only the runtime lock's packages (the extras hidden: ``pop serve`` in the image once
+    died importing tqdm, a ``train`` extra, for the ``pop`` parser; issue 31, item 1), the
+    image's HEALTHCHECK command passes once ready, and SIGTERM ends it within the drain.
+    (The stages' pip steps are reproduced here; bench/image_check.py builds and runs the
+    real image.)"""
     import json as _json
     import os
     import signal
@@ -406,7 +520,8 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     )
 
     image_env = {k: v for k, v in dockerfile_env().items() if k != "PATH"}
-    env = {**os.environ, **image_env, "PYTHONPATH": str(site)}
+    runtime_only = runtime_only_site(tmp_path / "runtime-only")
+    env = {**os.environ, **image_env, "PYTHONPATH": f"{runtime_only}{os.pathsep}{site}"}
     env.update(POP_HOST="127.0.0.1", POP_PORT=str(free_port()), POP_GRPC_PORT=str(free_port()))
     env.pop("REDIS_URL", None)
     probe = subprocess.run(
@@ -437,7 +552,9 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     try:
         deadline = time.monotonic() + 90
         while subprocess.run(check, env=env, capture_output=True).returncode != 0:
-            assert server.poll() is None, "pop serve exited"
+            assert server.poll() is None, (
+                "pop serve exited: " + (tmp_path / "serve.log").read_text()[-2000:]
+            )
             assert time.monotonic() < deadline, "the HEALTHCHECK never passed"
             time.sleep(0.5)
         server.send_signal(signal.SIGTERM)
