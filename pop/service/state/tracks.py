@@ -31,8 +31,12 @@ carries (``"cache": "unavailable"``, reason ``budget``), its tenant's alone. The
 tenant's own slot, not its sessions', which one script may use on one Redis but not on a
 cluster: with ``POP_REDIS_CLUSTER`` there is no per-tenant budget, only Redis's ``maxmemory``.
 
-One request = one ``EVALSHA`` of :data:`MERGE_LUA` (append, dedupe, trim, expire and read
-every agent, atomically). A track comes back as one string, its members joined by spaces:
+A request is one ``EVALSHA`` of :data:`MERGE_LUA` (append, dedupe, trim, expire and read
+every agent, atomically), or, past ``CALL_POINTS`` new points or ``CALL_AGENTS`` agents, one
+per group of whole agents, so that no script holds Redis for long whatever one tenant sends:
+every other tenant's call waits behind one group at most (issue 31, finding 2: one script of
+1,024 agents x 50 points held Redis 0.7-1.5 s). Each call reads a track once and writes its
+new points with one ``ZADD``. A track comes back as one string, its members joined by spaces:
 decoding it is one base64 call, where text members and one bulk reply per point made reading
 32 tracks of 55 points ~15 ms of a session request (docs/performance.md). Members of the
 earlier text form ``"t,x,y,heading,vx,vy"`` (empty = absent) are still read, so replicas of
@@ -230,13 +234,36 @@ class MemoryTrackStore:
             self.nbytes -= oldest.nbytes
 
 
+# What one merge call may carry: a request past either is split into several calls, each of
+# whole agents, so that one script holds Redis for a bounded time whatever the request's size,
+# and every other client of that Redis (another tenant's next frame) waits behind it at most
+# that long. A call also stops after the agent at which it has written and read CALL_MEMBERS
+# members (tracks already long), and the next call goes on from the agent after it. A call
+# takes ~5-20 ms inside Redis on a shared 2-core machine (bench/cache_script.py), far inside
+# POP_REDIS_TIMEOUT_S's default 0.25 s; a request of 1,024 agents x 50 new points takes 13.
+CALL_POINTS = 4096
+CALL_AGENTS = 256
+CALL_MEMBERS = 16384  # 16 tracks of 1,000 points: ~30 ms to read back
+ZADD_PAIRS = 500  # (score, member) pairs per ZADD: Lua's unpack stops near 8,000 values
+MEMBER_CHARS = 64  # base64 of 6 float64: 48 bytes, a multiple of 3, so never padded
+
 MERGE_LUA = """
 -- KEYS[1]: the session's agent index; with a tenant budget, KEYS[2] and KEYS[3]: the tenant's
 -- usage (hash: session -> bytes, and "*" -> their sum) and its sessions' last writes (zset);
--- then the tracks of the agents the request names.
+-- then the tracks of the agents this call names.
 -- ARGV: ttl_ms, keep_s, max_points, tol_s, track key prefix, context_since, the tenant's
--- budget in bytes (0: none), the session's field in the usage, then per named agent: its
--- index field, object type, point count n, and n pairs (t, member).
+-- budget in bytes (0: none), the session's field in the usage, the bytes of the whole
+-- request's new points to check against the budget (0: no check), 1 when this call ends
+-- the request (0 when more of its calls follow), m, the m index fields the request's
+-- earlier calls named, then per agent of this call: its index field, object type, point
+-- count n, its n times (increasing, separated by spaces) and its n members (MEMBER_CHARS
+-- characters each, one after the other): two strings an agent, not two a point, which
+-- made packing the call in the client cost more than running it.
+-- A request is one call, or several (CALL_POINTS): its first checks the budget for all of
+-- it, its last reads the context and recounts the session's bytes. A call that has written
+-- and read CALL_MEMBERS members stops after the agent at hand (the rest come again in the
+-- next call), as if it were not the last. Reply: {held, tracks of the agents it handled,
+-- context, how many agents it handled}.
 -- Context agents are read through the index: their keys carry the session's hash tag, so
 -- they live in this slot although they cannot be listed in KEYS before the index is read.
 -- A track's bytes are its members' (64 a point). A request whose new points could take its
@@ -249,6 +276,11 @@ local prefix = ARGV[5]
 local since = tonumber(ARGV[6])
 local budget = tonumber(ARGV[7])
 local me = ARGV[8]
+local incoming = tonumber(ARGV[9])
+local last = ARGV[10] == '1'
+local named = {}
+local a = 12 + tonumber(ARGV[11])
+for i = 12, a - 1 do named[ARGV[i]] = true end
 local clock = redis.call('TIME')
 local now_ms = tonumber(clock[1]) * 1000 + math.floor(tonumber(clock[2]) / 1000)
 local index = KEYS[1]
@@ -263,45 +295,97 @@ if budget > 0 then
     redis.call('HDEL', usage, gone)
     redis.call('ZREM', writes, gone)
   end
-  local incoming = 0
-  local a = 9
-  for k = first, #KEYS do
-    local n = tonumber(ARGV[a + 2])
-    incoming = incoming + 64 * n
-    a = a + 3 + 2 * n
-  end
   if incoming > 0 and total + incoming > budget then
     redis.call('HSET', usage, '*', total)
     return {-1, total, budget}
   end
 end
 local held = 0
-local named = {}
 local out = {}
-local a = 9
+local added = 0
+local work = 0
+local handled = 0
 for k = first, #KEYS do
   local key = KEYS[k]
   local field = ARGV[a]
   local kind = ARGV[a + 1]
   local n = tonumber(ARGV[a + 2])
-  a = a + 3
+  local sent, packed = ARGV[a + 3], ARGV[a + 4]
+  a = a + 5
   named[field] = true
-  if redis.call('EXISTS', key) == 1 then held = 1 end
-  for i = 1, n do
-    local t = tonumber(ARGV[a])
-    if #redis.call('ZRANGEBYSCORE', key, t - tol, t + tol, 'LIMIT', 0, 1) == 0 then
-      redis.call('ZADD', key, ARGV[a], ARGV[a + 1])
+  -- the held track, oldest first, read once: the replays are found and the trim is taken
+  -- from it, and the track that comes back is it with the new points merged in (a call per
+  -- point, and nine per agent, made a 1,024-agent request take 0.7 s of Redis)
+  local stored = redis.call('ZRANGE', key, 0, -1, 'WITHSCORES')
+  if #stored > 0 then held = 1 end
+  local times, members = {}, {}  -- the merged track
+  local scores, fresh = {}, {}  -- the new points kept: their times as sent, their members
+  local j, prev, i = 1, nil, 0
+  for word in string.gmatch(sent, '%S+') do
+    local t = tonumber(word)
+    i = i + 1
+    while j < #stored and tonumber(stored[j + 1]) < t - tol do
+      times[#times + 1] = tonumber(stored[j + 1])
+      members[#members + 1] = stored[j]
+      j = j + 2
     end
-    a = a + 2
+    -- within tol of a held point, or of the previous new one kept: a replay
+    if (j > #stored or tonumber(stored[j + 1]) > t + tol) and (prev == nil or t - prev > tol) then
+      local member = string.sub(packed, (i - 1) * MEMBER_CHARS + 1, i * MEMBER_CHARS)
+      times[#times + 1] = t
+      members[#members + 1] = member
+      scores[#scores + 1] = word
+      fresh[#fresh + 1] = member
+      prev = t
+    end
   end
-  local newest = redis.call('ZRANGE', key, -1, -1, 'WITHSCORES')
-  if #newest > 0 then
-    redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. (tonumber(newest[2]) - keep))
-    redis.call('ZREMRANGEBYRANK', key, 0, -(max_points + 1))
+  for i = j, #stored, 2 do
+    times[#times + 1] = tonumber(stored[i + 1])
+    members[#members + 1] = stored[i]
+  end
+  -- newest first: a small sorted set (a listpack) finds each one's place at its head,
+  -- where oldest first would scan the whole set for each (half the cost of a new track)
+  local zadd = {}
+  for i = #fresh, 1, -1 do
+    zadd[#zadd + 1] = scores[i]
+    zadd[#zadd + 1] = fresh[i]
+  end
+  for i = 1, #zadd, 2 * ZADD_PAIRS do
+    local upto = math.min(i + 2 * ZADD_PAIRS - 1, #zadd)
+    added = added + redis.call('ZADD', key, unpack(zadd, i, upto))
+  end
+  local drop = 0
+  if #times > 0 then
+    local oldest = times[#times] - keep
+    while times[drop + 1] < oldest do drop = drop + 1 end
+    drop = math.max(drop, #times - max_points)
+    if drop > 0 then redis.call('ZREMRANGEBYRANK', key, 0, drop - 1) end
     redis.call('PEXPIRE', key, ttl)
     redis.call('HSET', index, field, now_ms .. ' ' .. kind)
   end
-  out[#out + 1] = table.concat(redis.call('ZRANGE', key, 0, -1), ' ')
+  out[#out + 1] = table.concat(members, ' ', drop + 1, #members)
+  work = work + n + #members
+  handled = handled + 1
+  if work >= CALL_MEMBERS and k < #KEYS then
+    last = false
+    break
+  end
+end
+if not last then
+  -- the request's next call follows; should it never come, nothing is left without a TTL
+  if redis.call('EXISTS', index) == 1 then redis.call('PEXPIRE', index, ttl) end
+  if budget > 0 then
+    -- what this call added counts at once (trims not taken off): the tenant's other
+    -- requests check against it; the request's last call recounts the session exactly
+    if added > 0 then
+      redis.call('HINCRBY', usage, me, 64 * added)
+      redis.call('ZADD', writes, now_ms, me)
+    end
+    redis.call('HSET', usage, '*', total + 64 * added)
+    redis.call('PEXPIRE', usage, ttl)
+    redis.call('PEXPIRE', writes, ttl)
+  end
+  return {held, out, {}, handled}
 end
 local context = {}
 local points = 0
@@ -340,8 +424,11 @@ if budget > 0 then
   redis.call('PEXPIRE', usage, ttl)
   redis.call('PEXPIRE', writes, ttl)
 end
-return {held, out, context}
+return {held, out, context, handled}
 """
+for _name, _value in (("ZADD_PAIRS", ZADD_PAIRS), ("CALL_MEMBERS", CALL_MEMBERS),
+                      ("MEMBER_CHARS", MEMBER_CHARS)):  # fmt: skip
+    MERGE_LUA = MERGE_LUA.replace(_name, str(_value))
 
 SESSION_LUA = """
 -- KEYS[1]: the session's agent index; ARGV[1]: the track key prefix. Read only.
@@ -363,9 +450,12 @@ class RedisScripts:
     """A Redis client for Lua scripts that fails fast: per-call timeout, no client retries,
     and a short back-off. Shared by the track store and the A/B scoreboard.
 
-    After a failure every call raises ``unavailable`` at once for ``retry_s`` instead of
-    making each caller wait for a dead or stalled server; then it tries again, and redis-py
-    reconnects by itself. With ``cluster`` the client is redis-py's cluster client: it
+    After a failure every call of the same ``scope`` (the track store's: the tenant) raises
+    ``unavailable`` at once for ``retry_s`` instead of making each caller wait for a dead or
+    stalled server; then it tries again, and redis-py reconnects by itself. The back-off is
+    per scope so that one tenant's calls that time out (its own huge requests, say) never
+    turn another tenant's away: a Redis that is really down costs each tenant one failed
+    call per ``retry_s``. With ``cluster`` the client is redis-py's cluster client: it
     discovers the nodes from the URL's node and sends each call to the node that owns its
     keys' slot (every call here keeps its keys in one slot).
     """
@@ -403,12 +493,15 @@ class RedisScripts:
             from redis.asyncio import Redis
 
             self.client = Redis.from_url(url, **options)
-        self._retry_at = 0.0
+        # scope -> when its back-off ends; only scopes that failed within retry_s are kept
+        self._retry_at: dict[str, float] = {}
 
     def script(self, lua: str) -> Callable[..., Awaitable[Any]]:
         return self.client.register_script(lua)
 
-    async def call(self, script: Callable[..., Awaitable[Any]], keys: list[str], args: list) -> Any:
+    async def call(
+        self, script: Callable[..., Awaitable[Any]], keys: list[str], args: list, scope: str = ""
+    ) -> Any:
         from redis.exceptions import ConnectionError as RedisConnectionError
         from redis.exceptions import (
             RedisClusterException,
@@ -417,7 +510,7 @@ class RedisScripts:
         )
         from redis.exceptions import TimeoutError as RedisTimeoutError
 
-        if time.monotonic() < self._retry_at:
+        if time.monotonic() < self._retry_at.get(scope, 0.0):
             raise self.unavailable("backoff", "waiting before reconnecting")
         error: Exception
         try:
@@ -430,7 +523,9 @@ class RedisScripts:
         # RedisErrors: without them here a cluster outage would be a 500, not a miss
         except (RedisError, RedisClusterException) as e:
             reason, error = "error", e
-        self._retry_at = time.monotonic() + self.retry_s
+        now = time.monotonic()
+        self._retry_at = {s: at for s, at in self._retry_at.items() if at > now}
+        self._retry_at[scope] = now + self.retry_s
         log.warning("%s %s: %s", self.unavailable.what, reason, error)
         raise self.unavailable(reason, str(error)) from error
 
@@ -445,8 +540,9 @@ class RedisScripts:
 
 
 class RedisTrackStore:
-    """Redis backend: one round trip per request, per-call timeout, and a short back-off
-    (:class:`RedisScripts`); ``cluster`` for a Redis Cluster (``POP_REDIS_CLUSTER``)."""
+    """Redis backend: one round trip per request (a few for a large one), per-call timeout,
+    and a short back-off per tenant (:class:`RedisScripts`); ``cluster`` for a Redis Cluster
+    (``POP_REDIS_CLUSTER``)."""
 
     kind = "redis"
 
@@ -488,9 +584,15 @@ class RedisTrackStore:
     async def merge(
         self, tenant: str, session: str, updates: Sequence[TrackUpdate], context_since: float
     ) -> MergeResult:
+        """One script call, or several for a large request (:func:`call_size`; a call may
+        also stop early, past ``CALL_MEMBERS``): the first checks the tenant's budget for the
+        whole request, the last reads the context. Each call's agents are merged atomically,
+        the request as a whole is not (a concurrent request of the session may land between
+        two calls: every rule holds per agent, and an agent is never split)."""
         index, track_prefix = self.keys(tenant, session)
         keys = [index] + (self.usage_keys(tenant) if self.tenant_max_bytes else [])
-        args: list[str | int] = [
+        incoming = MEMBER_CHARS * sum(len(u.points) for u in updates)
+        common: list[str | int] = [
             max(1, round(self.ttl_s * 1000)),
             repr(HISTORY_S + self.max_gap_s),
             self.max_points,
@@ -500,24 +602,39 @@ class RedisTrackStore:
             self.tenant_max_bytes,
             quote(session, safe=""),
         ]
-        for update in updates:
-            field = quote(update.agent_id, safe="")
-            keys.append(track_prefix + field)
-            args += [field, int(update.object_type), len(update.points)]
-            times = update.points[:, T].tolist()
-            for t, member in zip(times, encode_points(update.points), strict=True):
-                args += [repr(t), member]
-        held, named, context = await self._redis.call(self._merge, keys, args)
-        if held == -1:  # this tenant's budget: its request goes on without the cache
-            raise TrackStoreUnavailable(
-                "budget",
-                f"tenant {tenant!r} holds {named} bytes of tracks; its new points would pass "
-                f"POP_REDIS_TENANT_MAX_BYTES ({context})",
-            )
-        tracks = {
-            u.agent_id: StoredTrack(u.object_type, decode_points(p))
-            for u, p in zip(updates, named, strict=True)
-        }
+        tracks: dict[str, StoredTrack] = {}
+        held = 0
+        earlier: list[str] = []  # the index fields of the agents the earlier calls handled
+        pending = updates
+        while True:
+            group = pending[: call_size(pending)]
+            last = len(group) == len(pending)
+            fields = [quote(u.agent_id, safe="") for u in group]
+            args = common + [
+                incoming if not earlier and self.tenant_max_bytes else 0,
+                int(last),
+                *([len(earlier), *earlier] if last else [0]),
+            ]
+            for field, update in zip(fields, group, strict=True):
+                times = " ".join(map(repr, update.points[:, T].tolist()))
+                args += [field, int(update.object_type), len(update.points), times,
+                         pack_points(update.points)]  # fmt: skip
+            call_keys = keys + [track_prefix + f for f in fields]
+            reply = await self._redis.call(self._merge, call_keys, args, tenant)
+            if reply[0] == -1:  # this tenant's budget: its request goes on without the cache
+                raise TrackStoreUnavailable(
+                    "budget",
+                    f"tenant {tenant!r} holds {reply[1]} bytes of tracks; its new points would "
+                    f"pass POP_REDIS_TENANT_MAX_BYTES ({reply[2]})",
+                )
+            flag, named, context, handled = reply
+            held |= flag
+            earlier += fields[:handled]
+            for u, p in zip(group[:handled], named, strict=True):
+                tracks[u.agent_id] = StoredTrack(u.object_type, decode_points(p))
+            pending = pending[handled:]
+            if last and not pending:
+                break
         for i in range(0, len(context), 3):
             tracks[unquote(context[i])] = StoredTrack(
                 int(context[i + 1]), decode_points(context[i + 2])
@@ -526,7 +643,7 @@ class RedisTrackStore:
 
     async def session(self, tenant: str, session: str) -> dict[str, StoredTrack]:
         index, track_prefix = self.keys(tenant, session)
-        flat = await self._redis.call(self._read, [index], [track_prefix])
+        flat = await self._redis.call(self._read, [index], [track_prefix], tenant)
         return {
             unquote(flat[i]): StoredTrack(int(flat[i + 1]), decode_points(flat[i + 2]))
             for i in range(0, len(flat), 3)
@@ -539,14 +656,21 @@ class RedisTrackStore:
         await self._redis.close()
 
 
-MEMBER_CHARS = 64  # base64 of 6 float64: 48 bytes, a multiple of 3, so never padded
+def call_size(updates: Sequence[TrackUpdate]) -> int:
+    """How many of ``updates``' first agents one merge call carries: at most ``CALL_POINTS``
+    new points (one agent at least, whatever its points) and ``CALL_AGENTS`` agents."""
+    points = 0
+    for i, update in enumerate(updates):
+        points += len(update.points)
+        if i > 0 and (points > CALL_POINTS or i == CALL_AGENTS):
+            return i
+    return len(updates)
 
 
-def encode_points(points: np.ndarray) -> list[str]:
-    """One ZSET member per point; exact (the float64 bytes), so a cached track equals the
-    one a client sent."""
-    text = base64.b64encode(np.ascontiguousarray(points, "<f8").tobytes()).decode("ascii")
-    return [text[i : i + MEMBER_CHARS] for i in range(0, len(text), MEMBER_CHARS)]
+def pack_points(points: np.ndarray) -> str:
+    """The track's ZSET members, one per point, one after the other (``MEMBER_CHARS`` each);
+    exact (the float64 bytes), so a cached track equals the one a client sent."""
+    return base64.b64encode(np.ascontiguousarray(points, "<f8").tobytes()).decode("ascii")
 
 
 def decode_points(packed: str) -> np.ndarray:
