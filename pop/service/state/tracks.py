@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import logging
 import math
 import time
@@ -446,6 +447,28 @@ return out
 """
 
 
+# turns of the event loop a call that timed out still gets: when other requests' work kept
+# the loop (or the GIL) from reading an answer that had arrived in time, it is read in these
+# turns, and the late read is no Redis failure (so no tenant backs off for it)
+LATE_TURNS = 10
+
+
+async def _within(call: Awaitable[Any], timeout_s: float) -> Any:
+    """``call``'s result if Redis answered within ``timeout_s``, else TimeoutError."""
+    task = asyncio.ensure_future(call)
+    await asyncio.wait([task], timeout=timeout_s)
+    for _ in range(LATE_TURNS):
+        if task.done():
+            break
+        await asyncio.sleep(0)
+    if not task.done():
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        raise TimeoutError(f"no answer within {timeout_s:g} s")
+    return task.result()
+
+
 class RedisScripts:
     """A Redis client for Lua scripts that fails fast: per-call timeout, no client retries,
     and a short back-off. Shared by the track store and the A/B scoreboard.
@@ -474,9 +497,11 @@ class RedisScripts:
         self.timeout_s = timeout_s
         self.retry_s = retry_s
         self.unavailable = unavailable
-        # no client-side retries: the caller answers without Redis instead
+        # no client-side retries: the caller answers without Redis instead. The call's own
+        # timeout is :meth:`call`'s; the socket's is a backstop past it, so that it never
+        # fires first on an answer that has arrived but was not read yet (see LATE_TURNS)
         options: dict[str, Any] = {
-            "socket_timeout": timeout_s,
+            "socket_timeout": 2 * timeout_s,
             "socket_connect_timeout": timeout_s,
             "retry": Retry(NoBackoff(), 0),
             "decode_responses": True,
@@ -514,7 +539,7 @@ class RedisScripts:
             raise self.unavailable("backoff", "waiting before reconnecting")
         error: Exception
         try:
-            return await asyncio.wait_for(script(keys=keys, args=args), self.timeout_s)
+            return await _within(script(keys=keys, args=args), self.timeout_s)
         except (TimeoutError, RedisTimeoutError) as e:
             reason, error = "timeout", e
         except (RedisConnectionError, RedisClusterUnreachableError, OSError) as e:
