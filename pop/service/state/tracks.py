@@ -314,57 +314,52 @@ for k = first, #KEYS do
   local sent, packed = ARGV[a + 3], ARGV[a + 4]
   a = a + 5
   named[field] = true
-  -- the held track, oldest first, read once: the replays are found and the trim is taken
-  -- from it, and the track that comes back is it with the new points merged in (a call per
-  -- point, and nine per agent, made a 1,024-agent request take 0.7 s of Redis)
-  local stored = redis.call('ZRANGE', key, 0, -1, 'WITHSCORES')
-  if #stored > 0 then held = 1 end
-  local times, members = {}, {}  -- the merged track
-  local scores, fresh = {}, {}  -- the new points kept: their times as sent, their members
-  local j, prev, i = 1, nil, 0
-  for word in string.gmatch(sent, '%S+') do
-    local t = tonumber(word)
-    i = i + 1
-    while j < #stored and tonumber(stored[j + 1]) < t - tol do
-      times[#times + 1] = tonumber(stored[j + 1])
-      members[#members + 1] = stored[j]
-      j = j + 2
+  local exists = redis.call('EXISTS', key) == 1
+  if exists then held = 1 end
+  if n > 0 then
+    -- a point within tol of a held one, or of the previous new one kept, is a replay: one
+    -- read of the held times the new points span, then one ZADD for all (a call or two per
+    -- point made a 1,024 x 50-point request hold Redis 0.7-1.5 s)
+    local near = {}
+    if exists then
+      local first_t = tonumber(string.match(sent, '^%S+'))
+      local last_t = tonumber(string.match(sent, '(%S+)%s*$'))
+      local found = redis.call('ZRANGEBYSCORE', key, first_t - tol, last_t + tol, 'WITHSCORES')
+      for i = 2, #found, 2 do near[#near + 1] = tonumber(found[i]) end
     end
-    -- within tol of a held point, or of the previous new one kept: a replay
-    if (j > #stored or tonumber(stored[j + 1]) > t + tol) and (prev == nil or t - prev > tol) then
-      local member = string.sub(packed, (i - 1) * MEMBER_CHARS + 1, i * MEMBER_CHARS)
-      times[#times + 1] = t
-      members[#members + 1] = member
-      scores[#scores + 1] = word
-      fresh[#fresh + 1] = member
-      prev = t
+    local scores, fresh = {}, {}  -- the new points kept: their times as sent, their members
+    local j, prev, i = 1, nil, 0
+    for word in string.gmatch(sent, '%S+') do
+      local t = tonumber(word)
+      i = i + 1
+      while j <= #near and near[j] < t - tol do j = j + 1 end
+      if (j > #near or near[j] > t + tol) and (prev == nil or t - prev > tol) then
+        scores[#scores + 1] = word
+        fresh[#fresh + 1] = string.sub(packed, (i - 1) * MEMBER_CHARS + 1, i * MEMBER_CHARS)
+        prev = t
+      end
+    end
+    -- newest first: a small sorted set (a listpack) finds each one's place at its head,
+    -- where oldest first would scan the whole set for each (half the cost of a new track)
+    local zadd = {}
+    for k2 = #fresh, 1, -1 do
+      zadd[#zadd + 1] = scores[k2]
+      zadd[#zadd + 1] = fresh[k2]
+    end
+    for k2 = 1, #zadd, 2 * ZADD_PAIRS do
+      local upto = math.min(k2 + 2 * ZADD_PAIRS - 1, #zadd)
+      added = added + redis.call('ZADD', key, unpack(zadd, k2, upto))
     end
   end
-  for i = j, #stored, 2 do
-    times[#times + 1] = tonumber(stored[i + 1])
-    members[#members + 1] = stored[i]
-  end
-  -- newest first: a small sorted set (a listpack) finds each one's place at its head,
-  -- where oldest first would scan the whole set for each (half the cost of a new track)
-  local zadd = {}
-  for i = #fresh, 1, -1 do
-    zadd[#zadd + 1] = scores[i]
-    zadd[#zadd + 1] = fresh[i]
-  end
-  for i = 1, #zadd, 2 * ZADD_PAIRS do
-    local upto = math.min(i + 2 * ZADD_PAIRS - 1, #zadd)
-    added = added + redis.call('ZADD', key, unpack(zadd, i, upto))
-  end
-  local drop = 0
-  if #times > 0 then
-    local oldest = times[#times] - keep
-    while times[drop + 1] < oldest do drop = drop + 1 end
-    drop = math.max(drop, #times - max_points)
-    if drop > 0 then redis.call('ZREMRANGEBYRANK', key, 0, drop - 1) end
+  local newest = redis.call('ZRANGE', key, -1, -1, 'WITHSCORES')
+  if #newest > 0 then
+    redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. (tonumber(newest[2]) - keep))
+    redis.call('ZREMRANGEBYRANK', key, 0, -(max_points + 1))
     redis.call('PEXPIRE', key, ttl)
     redis.call('HSET', index, field, now_ms .. ' ' .. kind)
   end
-  out[#out + 1] = table.concat(members, ' ', drop + 1, #members)
+  local members = redis.call('ZRANGE', key, 0, -1)
+  out[#out + 1] = table.concat(members, ' ')
   work = work + n + #members
   handled = handled + 1
   if work >= CALL_MEMBERS and k < #KEYS then
