@@ -272,7 +272,7 @@ class RedisScoreBoard:
             *floats,
             *lists,
         ]
-        await self._redis.call(self._publish, keys, args)
+        await self._redis.call(self._publish, keys, args, tenant)
 
     async def read(
         self, tenant: str, models: Sequence[str]
@@ -281,7 +281,7 @@ class RedisScoreBoard:
         models = list(models)
         keys = [tot, rep] + [lat + quote(m, safe="") for m in models]
         flat, lists, entries = await self._redis.call(
-            self._read, keys, [_ms(self.pending_ttl_s), _ms(self.ttl_s)]
+            self._read, keys, [_ms(self.pending_ttl_s), _ms(self.ttl_s)], tenant
         )
         totals: dict[str, Tally] = {}
         for i in range(0, len(flat), 2):
