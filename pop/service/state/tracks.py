@@ -35,8 +35,8 @@ A request is one ``EVALSHA`` of :data:`MERGE_LUA` (append, dedupe, trim, expire 
 every agent, atomically), or, past ``CALL_POINTS`` new points or ``CALL_AGENTS`` agents, one
 per group of whole agents, so that no script holds Redis for long whatever one tenant sends:
 every other tenant's call waits behind one group at most (issue 31, finding 2: one script of
-1,024 agents x 50 points held Redis 0.7-1.5 s). Each call reads a track once and writes its
-new points with one ``ZADD``. A track comes back as one string, its members joined by spaces:
+1,024 agents x 50 points held Redis 0.6-1.5 s). Per agent, a call reads the held times its
+new points span once and writes them with one ``ZADD``. A track comes back as one string, its members joined by spaces:
 decoding it is one base64 call, where text members and one bulk reply per point made reading
 32 tracks of 55 points ~15 ms of a session request (docs/performance.md). Members of the
 earlier text form ``"t,x,y,heading,vx,vy"`` (empty = absent) are still read, so replicas of
@@ -240,8 +240,9 @@ class MemoryTrackStore:
 # and every other client of that Redis (another tenant's next frame) waits behind it at most
 # that long. A call also stops after the agent at which it has written and read CALL_MEMBERS
 # members (tracks already long), and the next call goes on from the agent after it. A call
-# takes ~5-20 ms inside Redis on a shared 2-core machine (bench/cache_script.py), far inside
-# POP_REDIS_TIMEOUT_S's default 0.25 s; a request of 1,024 agents x 50 new points takes 13.
+# takes ~10-35 ms inside Redis on a shared 2-core machine (up to ~60 ms at a load of 10;
+# bench/cache_script.py), inside POP_REDIS_TIMEOUT_S's default 0.25 s; a request of 1,024
+# agents x 50 new points takes 13.
 CALL_POINTS = 4096
 CALL_AGENTS = 256
 CALL_MEMBERS = 16384  # 16 tracks of 1,000 points: ~30 ms to read back
