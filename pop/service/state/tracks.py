@@ -36,11 +36,12 @@ every agent, atomically), or, past ``CALL_POINTS`` new points or ``CALL_AGENTS``
 per group of whole agents, so that no script holds Redis for long whatever one tenant sends:
 every other tenant's call waits behind one group at most (issue 31, finding 2: one script of
 1,024 agents x 50 points held Redis 0.6-1.5 s). Per agent, a call reads the held times its
-new points span once and writes them with one ``ZADD``. A track comes back as one string, its members joined by spaces:
-decoding it is one base64 call, where text members and one bulk reply per point made reading
-32 tracks of 55 points ~15 ms of a session request (docs/performance.md). Members of the
-earlier text form ``"t,x,y,heading,vx,vy"`` (empty = absent) are still read, so replicas of
-both versions can share a Redis during a rolling upgrade.
+new points span once and writes them with one ``ZADD``. A track comes back as one string,
+its members joined by spaces: decoding it is one base64 call, where text members and one
+bulk reply per point made reading 32 tracks of 55 points ~15 ms of a session request
+(docs/performance.md). Members of the earlier text form ``"t,x,y,heading,vx,vy"`` (empty =
+absent) are still read, so replicas of both versions can share a Redis during a rolling
+upgrade (the key layout is unchanged; each version runs its own script).
 
 With ``POP_REDIS_CLUSTER`` the client is redis-py's asyncio ``RedisCluster``
 (:class:`RedisScripts`): every call's keys carry one hash tag, so each call runs on the node
@@ -240,12 +241,13 @@ class MemoryTrackStore:
 # and every other client of that Redis (another tenant's next frame) waits behind it at most
 # that long. A call also stops after the agent at which it has written and read CALL_MEMBERS
 # members (tracks already long), and the next call goes on from the agent after it. A call
-# takes ~10-35 ms inside Redis on a shared 2-core machine (up to ~60 ms at a load of 10;
-# bench/cache_script.py), inside POP_REDIS_TIMEOUT_S's default 0.25 s; a request of 1,024
-# agents x 50 new points takes 13.
-CALL_POINTS = 4096
-CALL_AGENTS = 256
-CALL_MEMBERS = 16384  # 16 tracks of 1,000 points: ~30 ms to read back
+# takes at most ~20-40 ms inside Redis on a shared 2-core machine at a load of 9
+# (bench/cache_script.py), well inside POP_REDIS_TIMEOUT_S's default 0.25 s; a request of
+# 1,024 agents x 50 new points takes 26. (Twice these sizes: half the calls, a 1,024 x 50
+# request ~35 % faster, but up to twice as long a wait for everyone else.)
+CALL_POINTS = 2048
+CALL_AGENTS = 128
+CALL_MEMBERS = 8192  # 8 tracks of 1,000 points
 ZADD_PAIRS = 500  # (score, member) pairs per ZADD: Lua's unpack stops near 8,000 values
 MEMBER_CHARS = 64  # base64 of 6 float64: 48 bytes, a multiple of 3, so never padded
 
