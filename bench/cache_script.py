@@ -30,6 +30,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import orjson
+from redis.exceptions import ResponseError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_speed import table  # noqa: E402
@@ -180,7 +181,13 @@ def flood(base_url: str, redis: RedisProcess, seconds: float) -> Flood:
     for s in senders:
         s.join(180)
     client = redis.client()
-    out.small_points_held = sum(client.zcard(key) for key in client.keys("pop:trk:{small:*"))
+    for _ in range(600):  # a script still running (BUSY, past 5 s before the split) ends first
+        try:
+            keys = client.keys("pop:trk:{small:*")
+            break
+        except ResponseError:
+            time.sleep(0.1)
+    out.small_points_held = sum(client.zcard(key) for key in keys)
     return out
 
 
