@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 import subprocess
 import sys
 import threading
@@ -299,10 +300,17 @@ LOADING = {
 
 @dataclass
 class Reply:
-    status: int
+    status: int  # HANG_UP: read the request, then close the connection without an answer
     body: object = None
     headers: dict[str, str] = field(default_factory=dict)
     delay_s: float = 0.0
+
+
+HANG_UP = 0
+PREDICTED = {
+    "model": "pop", "model_version": "v", "session_id": None, "timestamp": 0.0,
+    "time_step": 0.1, "predictions": [], "cache": "off",
+}  # fmt: skip
 
 
 class ScriptedServer:
@@ -320,6 +328,10 @@ class ScriptedServer:
                 reply = owner.script[min(owner.attempts, len(owner.script) - 1)]
                 owner.attempts += 1
                 time.sleep(reply.delay_s)
+                if reply.status == HANG_UP:  # what a server that shuts down may do
+                    self.close_connection = True
+                    self.connection.shutdown(socket.SHUT_RDWR)
+                    return
                 body = b"" if reply.body is None else json.dumps(reply.body).encode()
                 if isinstance(reply.body, str):
                     body = reply.body.encode()
@@ -423,6 +435,41 @@ def test_other_errors_are_never_retried(reply: Reply, error: type[ServiceError])
             assert "Bad Gateway" in e.value.message
 
 
+def test_a_connection_lost_before_the_answer_is_retried_for_idempotent_calls_only() -> None:
+    """Issue 31, finding 3: a server that shut down closed connections on which a request
+    was under way (ReadError, RemoteProtocolError); the SDK gave up. Predict, compare, the
+    GETs and a map's PUT may run twice (replayed points are ignored): they are sent again.
+    A DELETE that ran would answer 404 the second time: it is not."""
+    agent = Agent("a", history=[Point(0.0, 0.0, 0.0)])
+    with (
+        ScriptedServer([Reply(HANG_UP), Reply(HANG_UP), Reply(200, PREDICTED)]) as stub,
+        PredictionClient(stub.url, retries=3, backoff=0.01) as client,
+    ):
+        assert client.predict([agent]).model == "pop"
+        assert stub.attempts == 3
+
+    async def predict_async(url: str) -> str:
+        async with AsyncPredictionClient(url, retries=3, backoff=0.01) as client:
+            return (await client.predict([agent])).model
+
+    with ScriptedServer([Reply(HANG_UP), Reply(200, PREDICTED)]) as stub:
+        assert asyncio.run(predict_async(stub.url)) == "pop" and stub.attempts == 2
+    with (
+        ScriptedServer([Reply(HANG_UP), Reply(204)]) as stub,
+        PredictionClient(stub.url, retries=3, backoff=0.01) as client,
+    ):
+        with pytest.raises(TransportError):
+            client.delete_map("m")
+        assert stub.attempts == 1
+    with (
+        ScriptedServer([Reply(HANG_UP)]) as stub,
+        PredictionClient(stub.url, retries=2, backoff=0.01) as client,
+    ):
+        with pytest.raises(TransportError):  # out of retries: the last attempt's error
+            client.models()
+        assert stub.attempts == 3
+
+
 def test_a_slow_answer_times_out_without_a_retry() -> None:
     with (
         ScriptedServer([Reply(200, MODELS, delay_s=2.0)]) as stub,
@@ -472,6 +519,9 @@ def test_retry_policy_backoff_and_retry_after_parsing() -> None:
     assert policy.delay(0, httpx.Response(500)) is None
     assert policy.delay(0, httpx.Response(429)) is None
     assert policy.delay(0, httpx.ReadTimeout("slow")) is None
+    assert policy.delay(0, httpx.ReadTimeout("slow"), idempotent=True) is None  # may still run
+    assert policy.delay(0, httpx.ReadError("reset")) is None
+    assert policy.delay(0, httpx.RemoteProtocolError("closed"), idempotent=True) is not None
     assert policy.delay(0, httpx.ConnectError("refused")) is not None
     assert retry_after_s("3") == 3.0
     assert retry_after_s("Wed, 21 Oct 2015 07:28:10 GMT", now=1445412485.0) == 5.0

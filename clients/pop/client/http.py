@@ -4,8 +4,11 @@
 Both build each call the same way (:class:`_Call`: method, path, body, how to read the
 answer) and decide retries the same way (:class:`RetryPolicy`); they differ only in how
 they send and sleep. Every call has a timeout; only a 503 (the service cannot answer now,
-e.g. models still loading) and a connection that failed before anything was sent are
-retried, with capped exponential backoff and jitter, honouring ``Retry-After``.
+e.g. models still loading), a connection that failed before anything was sent and, for an
+idempotent call (predict, compare, the GETs, a map's PUT), a connection reset or closed
+before the answer came (a server that shut down, an idle kept-alive connection it closed
+as the request went out) are retried, with capped exponential backoff and jitter,
+honouring ``Retry-After``.
 """
 
 from __future__ import annotations
@@ -49,6 +52,9 @@ USER_AGENT = "pop-client/0.1"
 
 T = TypeVar("T")
 Outcome = httpx.Response | httpx.TransportError
+# the connection was reset or closed with no answer: an idempotent call is sent again (its
+# first attempt may have run: the service ignores replayed points, a map's PUT is the same)
+CONNECTION_LOST = (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError)
 
 
 @dataclass(frozen=True)
@@ -63,8 +69,9 @@ class RetryPolicy:
     backoff: float = 0.2
     max_backoff: float = 5.0
 
-    def delay(self, attempt: int, outcome: Outcome) -> float | None:
-        """Seconds to wait before attempt ``attempt + 1``, or None: do not retry."""
+    def delay(self, attempt: int, outcome: Outcome, idempotent: bool = False) -> float | None:
+        """Seconds to wait before attempt ``attempt + 1``, or None: do not retry.
+        ``idempotent``: the call may be sent again after a lost connection."""
         if attempt >= self.retries:
             return None
         if isinstance(outcome, httpx.Response):
@@ -76,8 +83,11 @@ class RetryPolicy:
             asked = retry_after_s(outcome.headers.get("retry-after"))
             if asked is not None:
                 return asked if asked <= self.max_backoff else None
-        elif not isinstance(outcome, httpx.ConnectError | httpx.ConnectTimeout):
-            # a read timeout or a reset connection: the service may be running the request
+        elif not isinstance(outcome, httpx.ConnectError | httpx.ConnectTimeout) and not (
+            idempotent and isinstance(outcome, CONNECTION_LOST)
+        ):
+            # a read timeout, or a reset connection of a call that must not run twice: the
+            # service may be running the request
             return None
         return self.backoff_s(attempt)
 
@@ -110,6 +120,7 @@ class _Call(Generic[T]):
     body: Any = None
     expect: tuple[int, ...] = (200,)
     from_agents: bool = False  # the body's agents are Agent.to_json(): errors name history
+    idempotent: bool = True  # may be sent again after a lost connection (RetryPolicy.delay)
 
     def content(self) -> bytes | None:
         if self.body is None:
@@ -213,7 +224,8 @@ def _get_map(map_id: str) -> _Call[MapInfo]:
 
 
 def _delete_map(map_id: str) -> _Call[None]:
-    return _Call("DELETE", _map_path(map_id), lambda _: None, expect=(204,))
+    # not idempotent here: a retried DELETE that had run would answer 404
+    return _Call("DELETE", _map_path(map_id), lambda _: None, expect=(204,), idempotent=False)
 
 
 def _ab_report() -> _Call[ABReport]:
@@ -308,7 +320,7 @@ class PredictionClient:
                 )
             except httpx.TransportError as e:
                 outcome = e
-            delay = self.retry.delay(attempt, outcome)
+            delay = self.retry.delay(attempt, outcome, call.idempotent)
             if delay is None:
                 return call.finish(outcome, self.base_url, self.timeout)
             time.sleep(delay)
@@ -442,7 +454,7 @@ class AsyncPredictionClient:
                 )
             except httpx.TransportError as e:
                 outcome = e
-            delay = self.retry.delay(attempt, outcome)
+            delay = self.retry.delay(attempt, outcome, call.idempotent)
             if delay is None:
                 return call.finish(outcome, self.base_url, self.timeout)
             await asyncio.sleep(delay)
