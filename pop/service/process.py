@@ -12,14 +12,20 @@ On SIGTERM both transports drain together, within one grace period (``GRACE_S``)
    pushback: the SDK sends it again, to another replica); open streams end after their
    current frame;
 2. every call begun before, on either transport, finishes (its work in the shared
-   inference batcher included), and the transports go quiet;
+   inference batcher included; an HTTP request counts as begun once its first bytes were
+   read), and the transports go quiet: no call for ``QUIET_S``, and no HTTP connection
+   that received bytes in the last ``connections.IDLE_S`` (it may be sending a request);
 3. only then is the gRPC server closed (GOAWAY), then HTTP, then the parts, which the
    draining calls were still using.
 
 Why 2 before 3: closing the gRPC server first (as this module once did, while HTTP work
 filled the event loop) killed the calls that grpc.aio had not yet taken from gRPC's core;
 their clients got CANCELLED, which no retry policy retries (issue 20, finding 1; see
-:meth:`pop.service.ops.admission.Admission.settle`).
+:meth:`pop.service.ops.admission.Admission.settle`). Why the idle connections: closing HTTP
+as soon as no call ran cut off the requests that a busy client was still sending on
+connections it had opened, or was about to send on kept-alive ones, and reset refused
+uploads whose bodies were still arriving (ReadError; issue 31, finding 3,
+:mod:`pop.service.http.connections`).
 """
 
 from __future__ import annotations
@@ -34,7 +40,9 @@ import uvicorn
 from uvicorn.config import LOGGING_CONFIG
 
 from pop.service.assembly import Service
+from pop.service.http import connections
 from pop.service.http.app import create_app
+from pop.service.http.connections import HttpConnection
 from pop.service.ops.tls import TlsFiles
 from pop.service.rpc.server import GrpcServer
 
@@ -68,9 +76,10 @@ class Server(uvicorn.Server):
                 # None: uvicorn's own format; a dict: pop.service.ops.logs' (JSON lines)
                 log_config=log_config if log_config is not None else LOGGING_CONFIG,
                 timeout_graceful_shutdown=int(GRACE_S),  # shutdown() sets what is left
-                # the C parser, not h11 (docs/performance.md); the standard event loop, which
+                # the C parser, not h11 (docs/performance.md), noting what the drain needs
+                # (pop/service/http/connections.py); the standard event loop, which
                 # grpc.aio is tested on, whether or not uvloop happens to be installed
-                http="httptools",
+                http=HttpConnection,
                 loop="asyncio",
                 **(tls.uvicorn_options() if tls is not None else {}),
             )
@@ -108,7 +117,9 @@ class Server(uvicorn.Server):
         admission.drain()
         if self.grpc is not None:
             await self.grpc.drain()
-        settled = await admission.settle(deadline, QUIET_S)
+        settled = await admission.settle(
+            deadline, QUIET_S, lambda: connections.idle(self.server_state.connections)
+        )
         refused = admission.refused
         log.log(
             logging.INFO if settled else logging.WARNING,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import signal
 import socket
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -24,6 +25,7 @@ from pop.client.http import RetryPolicy
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 from tests.helpers.messages import request_message
+from tests.helpers.paths import REPO
 from tests.helpers.processes import ServeProcess, wait_until
 
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
@@ -228,3 +230,83 @@ def test_a_draining_server_is_unready_and_sends_new_calls_elsewhere(tmp_path) ->
         assert b'"predictions"' in rest
         assert b"connection: close" in rest.lower()  # its connection is not kept
         assert served.proc.wait(30) in (0, -signal.SIGTERM), served.log()
+
+
+def _read_answer(conn: socket.socket) -> bytes:
+    """Everything the server sends until it closes (every draining answer closes)."""
+    answer = b""
+    while chunk := conn.recv(65536):
+        answer += chunk
+    return answer
+
+
+def _post_head(length: int) -> bytes:
+    return (
+        f"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {length}\r\n\r\n"
+    ).encode()
+
+
+def test_a_draining_server_answers_every_connection_it_had_and_every_request_begun(
+    tmp_path,
+) -> None:
+    """Issue 31, finding 3: the server closed HTTP as soon as no call ran, and cut off
+    requests still on their way: a connection opened before SIGTERM whose request came
+    after, a request whose first bytes came before it and the rest after, and a refused
+    upload whose body was still arriving (closed unread: reset). Each got a ReadError.
+    Now the first is refused retryably (503), the second is served (it had begun), the
+    third gets its 503 after its body."""
+    small = json.dumps(burst_body(agents=1, points=20)).encode()
+    big = json.dumps(burst_body(agents=48)).encode()  # past uvicorn's 64 KiB read buffer
+    with ServeProcess(tmp_path / "serve.log") as served:
+        assert wait_until(lambda: ready(served), 120), served.log()
+        address = ("127.0.0.1", served.port)
+        with (
+            socket.create_connection(address, timeout=30) as silent,
+            socket.create_connection(address, timeout=30) as begun,
+        ):
+            begun.sendall(b"POST /v1/predict HTTP/1.1\r\n")  # its first bytes only
+            assert wait_until(lambda: metric(served.port, "pop_calls_in_flight") == 0)
+            served.proc.send_signal(signal.SIGTERM)
+            # a client slower than the 0.1 s of quiet after which the server used to close
+            threading.Event().wait(0.3)
+
+            silent.sendall(_post_head(len(small)) + small)
+            answer = _read_answer(silent)
+            assert answer.startswith(b"HTTP/1.1 503"), answer[:300]
+            assert b'"draining"' in answer and b"connection: close" in answer.lower()
+
+            rest = _post_head(len(small)).removeprefix(b"POST /v1/predict HTTP/1.1\r\n")
+            begun.sendall(rest + small[:10])  # admitted, and in flight until the body is in
+            with socket.create_connection(address, timeout=30) as upload:
+                upload.sendall(_post_head(len(big)))
+                for at in range(0, len(big), 32768):  # a refused upload still arriving
+                    upload.sendall(big[at : at + 32768])
+                    threading.Event().wait(0.01)
+                answer = _read_answer(upload)
+            assert answer.startswith(b"HTTP/1.1 503"), answer[:300]
+            assert b'"draining"' in answer
+
+            begun.sendall(small[10:])
+            answer = _read_answer(begun)
+        assert answer.startswith(b"HTTP/1.1 200"), answer[:300]
+        assert b'"predictions"' in answer
+        assert served.proc.wait(30) in (0, -signal.SIGTERM), served.log()
+        # the begun request counts among the calls in flight at the signal
+        assert "drain: 1 of the 1 calls in flight at the signal finished" in served.log()
+
+
+def test_sigterm_under_a_heavier_burst_fails_no_call_begun_before_it(tmp_path) -> None:
+    """Issue 31, finding 3, as it was found (``bench/drain_burst.py``, once): 4 gRPC streams
+    writing every 50 ms, 2 slow HTTP uploads, then 120 HTTP + 40 gRPC predicts of 48 agents,
+    all from one asyncio client, SIGTERM 0.5 s later. Every call finishes or is refused
+    retryably, the uploads finish, every stream ends UNAVAILABLE (or, in grpc.aio's own
+    words, INTERNAL for a write of its client as the status came: the bench's WRITE_RACE)."""
+    sys.path.insert(0, str(REPO / "bench"))
+    from drain_burst import Burst, run_once, table
+
+    outcome = run_once(Burst(), tmp_path / "serve.log")
+    print("\n" + table([outcome]))
+    assert outcome.failures() == {}, (outcome, (tmp_path / "serve.log").read_text()[-3000:])
+    assert outcome.uploads == {"ok": 2}
+    assert outcome.exit_code in (0, -signal.SIGTERM)

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from pop.service.errors import Draining, ServiceError
+from pop.service.http.connections import BEGAN
 from pop.service.http.errors import BodyTooLarge, send_error
 from pop.service.ops import request_ids
 from pop.service.ops.admission import Admission
@@ -42,15 +43,16 @@ CONNECTION_CLOSE = (b"connection", b"close")
 class DrainGate:
     """Every call but the open paths' counted while it runs (:class:`Admission`); while the
     server drains a new one is refused (503 ``draining`` with ``Retry-After``), and every
-    answer closes its connection, so that the client's next call opens a new one, which the
-    load balancer gives to a replica that is still ready."""
+    answer, the open paths' too, closes its connection, so that the client's next call opens
+    a new one, which the load balancer gives to a replica that is still ready (and no kept
+    connection holds the drain: :mod:`pop.service.http.connections`)."""
 
     def __init__(self, app: ASGIApp, admission: Admission) -> None:
         self.app = app
         self.admission = admission
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or is_open_path(scope["path"]):
+        if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
 
@@ -59,15 +61,29 @@ class DrainGate:
                 message = {**message, "headers": [*message.get("headers", []), CONNECTION_CLOSE]}
             await send(message)
 
+        if is_open_path(scope["path"]):
+            await self.app(scope, receive, closing)
+            return
         try:
-            self.admission.admit("http")
+            self.admission.admit("http", began=scope.get("state", {}).get(BEGAN))
         except Draining as e:
+            # read the body first: closing a connection with unread bytes resets it, and
+            # the client, still sending, would see a ReadError instead of the 503
+            await _read_to_end(receive)
             await send_error(closing, e)
             return
         try:
             await self.app(scope, receive, closing)
         finally:
             self.admission.release("http")
+
+
+async def _read_to_end(receive: Receive) -> None:
+    """Receive (and drop) the rest of the request's body."""
+    while True:
+        message = await receive()
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            return
 
 
 class TenantGate:
