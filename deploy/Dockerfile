@@ -37,6 +37,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     POP_HOST=0.0.0.0 \
     POP_PORT=8000 \
     POP_GRPC_PORT=50051 \
+    POP_PROBE_PORT=8081 \
     POP_TORCH_THREADS=1
 RUN groupadd --system --gid 10001 pop \
     && useradd --system --uid 10001 --gid pop --home-dir /home/pop --create-home pop
@@ -44,9 +45,11 @@ COPY --from=build /opt/venv /opt/venv
 USER 10001:10001
 WORKDIR /home/pop
 EXPOSE 8000 50051
-# ready = both models loaded (503 while loading); the start period covers the model load
+# ready = both models loaded (503 while loading); the start period covers the model load.
+# On the probe port (POP_PROBE_PORT): plain HTTP with /livez and /readyz only, whatever the
+# TLS settings, so the check needs no certificate (8081 is not exposed: probes only)
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('POP_PORT', '8000'), timeout=2)"]
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('POP_PROBE_PORT', '8081'), timeout=2)"]
 # SIGTERM drains gRPC then HTTP within 10 s (pop/service/process.py GRACE_S)
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["pop"]

@@ -78,6 +78,7 @@ def serve_main(args: argparse.Namespace) -> int:
         host=settings.host,
         port=settings.port,
         grpc_port=settings.grpc_port,
+        probe_port=settings.probe_port,
         log_level=args.log_level,
         log_config=log_config,
     )

@@ -41,7 +41,7 @@ from uvicorn.config import LOGGING_CONFIG
 
 from pop.service.assembly import Service
 from pop.service.http import connections
-from pop.service.http.app import create_app
+from pop.service.http.app import create_app, create_probe_app
 from pop.service.http.connections import HttpConnection
 from pop.service.ops.tls import TlsFiles
 from pop.service.rpc.server import GrpcServer
@@ -63,6 +63,7 @@ class Server(uvicorn.Server):
         grpc_port: int,
         log_level: str = "info",
         log_config: dict[str, Any] | None = None,
+        probe_port: int | None = None,
     ) -> None:
         self.service = service
         self.app = create_app(service)
@@ -86,6 +87,12 @@ class Server(uvicorn.Server):
         )
         self.grpc_port = grpc_port
         self.grpc: GrpcServer | None = None
+        # the probes alone, plain HTTP whatever the TLS settings (POP_PROBE_PORT)
+        self.probes = (
+            ProbeServer(create_probe_app(service), host, probe_port)
+            if probe_port is not None
+            else None
+        )
         self.failure: str | None = None  # why the server could not start
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
@@ -98,6 +105,12 @@ class Server(uvicorn.Server):
         if self.should_exit:  # HTTP could not start (uvicorn has logged why)
             self.failure = "HTTP server did not start"
             await self.service.stop()
+            return
+        if self.probes is not None and not await self.probes.start():
+            self.failure = f"probe server did not start on {self.config.host}:{self.probes.port}"
+            log.error(self.failure)
+            self.probes = None
+            self.should_exit = True  # uvicorn then shuts HTTP down again
             return
         try:
             self.grpc = GrpcServer(self.service, self.config.host, self.grpc_port)
@@ -137,4 +150,31 @@ class Server(uvicorn.Server):
         # uvicorn's own wait for connections, within what is left of the same grace
         self.config.timeout_graceful_shutdown = max(0, math.ceil(deadline - time.monotonic()))
         await super().shutdown(sockets)
+        if self.probes is not None:  # last: /readyz says "draining" all through the drain
+            await self.probes.stop()
         await self.service.stop()
+
+
+class ProbeServer:
+    """The probe port: a uvicorn server of its own on the same event loop, plain HTTP."""
+
+    def __init__(self, app: Any, host: str, port: int) -> None:
+        self.port = port
+        config = uvicorn.Config(
+            app, host=host, port=port, http="httptools", loop="asyncio", lifespan="off",
+            log_config=None, access_log=False, timeout_graceful_shutdown=1,
+        )  # fmt: skip
+        config.load()
+        self.server = uvicorn.Server(config)
+        self.server.lifespan = config.lifespan_class(config)
+
+    async def start(self) -> bool:
+        """Listening; False when the port cannot be bound (uvicorn has logged why)."""
+        try:
+            await self.server.startup()
+        except SystemExit:  # uvicorn's answer to a port it cannot bind
+            return False
+        return True
+
+    async def stop(self) -> None:
+        await self.server.shutdown()

@@ -29,6 +29,7 @@ K8S = DEPLOY / "k8s"
 K8S_VERSIONS = ("1.30.0", "1.37.0")
 K8S_VERSION = K8S_VERSIONS[0]
 HTTP_PORT, GRPC_PORT = Settings().port, Settings().grpc_port
+PROBE_PORT = 8081  # the image's POP_PROBE_PORT (no default: the server has none unless set)
 # environment variables the manifests set that are no setting yet, with the issue that adds them
 PENDING: dict[str, str] = {}
 KUSTOMIZATION = "kustomization.yaml"
@@ -168,10 +169,12 @@ def test_deployment_probes_ports_resources_and_shutdown() -> None:
     pod = d["spec"]["template"]["spec"]
     (c,) = pod["containers"]
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
-    assert ports == {"http": HTTP_PORT, "grpc": GRPC_PORT}
-    assert c["readinessProbe"]["httpGet"]["path"] == "/readyz"
-    assert c["livenessProbe"]["httpGet"]["path"] == "/livez"
-    assert c["startupProbe"]["grpc"]["port"] == GRPC_PORT
+    assert ports == {"http": HTTP_PORT, "grpc": GRPC_PORT, "probe": PROBE_PORT}
+    # every probe on the plain probe port, which answers whatever the TLS settings
+    # (issue 31, finding 5; tests/service/ops/test_tls.py runs them against TLS)
+    assert c["readinessProbe"]["httpGet"] == {"path": "/readyz", "port": "probe"}
+    assert c["livenessProbe"]["httpGet"] == {"path": "/livez", "port": "probe"}
+    assert c["startupProbe"]["httpGet"] == {"path": "/readyz", "port": "probe"}
     for kind in ("requests", "limits"):
         assert {"cpu", "memory"} <= set(c["resources"][kind])
     # SIGTERM: the pod gets longer than the preStop pause plus the server's drain
@@ -203,6 +206,7 @@ def test_manifest_and_compose_env_names_are_real_settings() -> None:
     configmap = docs(K8S / "base" / "configmap.yaml")[0]["data"]
     assert int(configmap["POP_PORT"]) == HTTP_PORT
     assert int(configmap["POP_GRPC_PORT"]) == GRPC_PORT
+    assert int(configmap["POP_PROBE_PORT"]) == PROBE_PORT == int(dockerfile_env()["POP_PROBE_PORT"])
     assert configmap["POP_HOST"] == "0.0.0.0"
     settings_env(configmap)
     (c,) = deployment()["spec"]["template"]["spec"]["containers"]
@@ -287,6 +291,7 @@ def test_dockerfile_rules() -> None:
     assert exposed == {str(HTTP_PORT), str(GRPC_PORT)}
     (health,) = [rest for w, rest in runtime if w == "HEALTHCHECK"]
     assert "/readyz" in health and "--start-period" in health
+    assert "POP_PROBE_PORT" in health and "http://" in health  # plain, whatever the TLS
     entry = " ".join(rest for w, rest in runtime if w in ("ENTRYPOINT", "CMD"))
     assert '"pop"' in entry and '"serve"' in entry
     # torch: pinned as in pyproject, from the CPU index, before the package's other deps

@@ -7,6 +7,8 @@ data:
   POP_HOST: "0.0.0.0"
   POP_PORT: "8000"
   POP_GRPC_PORT: "50051"
+  # the probes' port (deployment.yaml "probe"): plain HTTP, /livez and /readyz only
+  POP_PROBE_PORT: "8081"
   # one inference thread per replica: scale by replicas, and the CPU request below is 1
   POP_TORCH_THREADS: "1"
   POP_DEFAULT_MODEL: "pop"

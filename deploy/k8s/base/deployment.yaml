@@ -51,6 +51,12 @@ spec:
             - name: grpc
               containerPort: 50051
               protocol: TCP
+            # plain HTTP, /livez and /readyz only, whatever the TLS settings: the probes'
+            # port (a kubelet's gRPC probe speaks no TLS, its HTTP probe has no client
+            # certificate); not in the Service
+            - name: probe
+              containerPort: 8081
+              protocol: TCP
           envFrom:
             - configMapRef:
                 name: pop-config
@@ -77,23 +83,25 @@ spec:
             limits:
               cpu: "2"
               memory: 1Gi
-          # gRPC health (grpc.health.v1, service ""): SERVING once both models are loaded
+          # /readyz: 200 once both models are loaded (as gRPC health's SERVING), 503 while
+          # they load and while the server drains
           startupProbe:
-            grpc:
-              port: 50051
+            httpGet:
+              path: /readyz
+              port: probe
             periodSeconds: 2
             failureThreshold: 60
           readinessProbe:
             httpGet:
               path: /readyz
-              port: http
+              port: probe
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
             httpGet:
               path: /livez
-              port: http
+              port: probe
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3

@@ -57,6 +57,16 @@ def create_app(service: Service) -> FastAPI:
     return app
 
 
+def create_probe_app(service: Service) -> FastAPI:
+    """``/livez`` and ``/readyz`` alone, for the plain probe port (``POP_PROBE_PORT``): the
+    orchestrator's probes work whatever the TLS settings (a kubelet's gRPC probe speaks no
+    TLS, its HTTP probe shows no client certificate; issue 31, finding 5)."""
+    app = FastAPI(openapi_url=None, docs_url=None, redoc_url=None)
+    app.state.service = service
+    app.include_router(probes.health)
+    return app
+
+
 def _body_limit(settings: Settings) -> Callable[[Scope], int]:
     def limit_for(scope: Scope) -> int:
         if scope["method"] == "PUT" and scope["path"].startswith(maps.MAPS_PREFIX):

@@ -30,6 +30,9 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     grpc_port: int = 50051
+    # plain HTTP with /livez and /readyz only, whatever the TLS settings, for the probes of
+    # the orchestrator (pop/service/process.py); None: no such port (the image sets 8081)
+    probe_port: int | None = None
     grpc_max_concurrent_rpcs: int = 100
     # gRPC connections (pop/service/rpc/server.py): the server pings an idle client every
     # keepalive_time_s and drops it after keepalive_timeout_s without an answer; it ends every
@@ -118,15 +121,22 @@ class Settings:
             )
         if any(w < 0 for w in self.ab_weights.values()) or sum(self.ab_weights.values()) <= 0:
             raise SettingsError("POP_AB_WEIGHTS: weights must be >= 0 and not all zero")
-        for name in ("port", "grpc_port"):
-            if not 0 < getattr(self, name) < 65536:
-                raise SettingsError(f"{_ENV[name]}={getattr(self, name)}: not a TCP port")
+        for name in ("port", "grpc_port", "probe_port"):
+            port = getattr(self, name)
+            if port is not None and not 0 < port < 65536:
+                raise SettingsError(f"{_ENV[name]}={port}: not a TCP port")
+        if self.probe_port in (self.port, self.grpc_port):
+            raise SettingsError(
+                f"POP_PROBE_PORT={self.probe_port}: a port of its own, not POP_PORT's or "
+                "POP_GRPC_PORT's"
+            )
         for f in fields(self):
             value = getattr(self, f.name)
             numeric = isinstance(value, int | float) and not isinstance(value, bool)
             numeric = numeric and f.name not in (
                 "port",
                 "grpc_port",
+                "probe_port",
                 "max_staleness_s",
                 "max_queue_delay_ms",
             )

@@ -6,6 +6,7 @@ certificate about to expire starts it with a warning."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from datetime import UTC, datetime, timedelta
@@ -60,10 +61,11 @@ def pki(tmp_path_factory):
 _SOON = timedelta(days=3)  # within pop.service.ops.tls.EXPIRY_WARNING_DAYS
 
 
-def _serve(tmp_path, pki, mutual: bool) -> ServeProcess:
+def _serve(tmp_path, pki, mutual: bool, more: dict[str, str] | None = None) -> ServeProcess:
     env = {
         "POP_TLS_CERT_FILE": str(pki / "server.pem"),
         "POP_TLS_KEY_FILE": str(pki / "server.key"),
+        **(more or {}),
     }
     if mutual:
         env["POP_TLS_CLIENT_CA_FILE"] = str(pki / "ca.pem")
@@ -227,3 +229,65 @@ def test_with_json_logs_a_failed_handshake_still_writes_only_json(tmp_path, pki)
         except ValueError:
             not_json.append(line)
     assert not not_json, not_json[:3]
+
+
+def _kubelet_probe(probe: dict, ports: dict[str, int]) -> bool:
+    """One probe of a manifest, as the kubelet runs it: an HTTP GET (``scheme`` HTTP unless
+    it says HTTPS, then without checking the certificate and without a client certificate)
+    that passes on 200-399, or a plaintext gRPC health check that passes on SERVING."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    if "httpGet" in probe:
+        get = probe["httpGet"]
+        port = ports[get["port"]] if isinstance(get["port"], str) else get["port"]
+        scheme = get.get("scheme", "HTTP").lower()
+        try:
+            answer = httpx.get(f"{scheme}://127.0.0.1:{port}{get['path']}", verify=False, timeout=2)
+        except httpx.HTTPError:
+            return False
+        return 200 <= answer.status_code < 400
+    port = probe["grpc"]["port"]
+    with grpc.insecure_channel(f"127.0.0.1:{ports.get(port, port)}") as channel:
+        try:
+            check = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=probe["grpc"].get("service", "")), timeout=2
+            )
+        except grpc.RpcError:
+            return False
+        return check.status == health_pb2.HealthCheckResponse.SERVING
+
+
+@pytest.mark.parametrize("mutual", [False, True], ids=["tls", "mutual-tls"])
+def test_the_shipped_probes_pass_with_tls_on(tmp_path, pki, mutual: bool) -> None:
+    """Issue 31, finding 5: with TLS on, the image's HEALTHCHECK (plain HTTP to POP_PORT) got
+    a disconnect, the Deployment's gRPC startup probe (plaintext) UNAVAILABLE, and under
+    mutual TLS /livez wanted a client certificate. Now every shipped probe goes to the plain
+    probe port (POP_PROBE_PORT): the Dockerfile's HEALTHCHECK command as the image runs it,
+    and the Deployment's startup, readiness and liveness probes as the kubelet runs them."""
+    from tests.deploy.test_deploy import deployment, dockerfile_env, instructions
+
+    probe_port = free_port()
+    served = _serve(tmp_path, pki, mutual, {"POP_PROBE_PORT": str(probe_port)})
+    with served:
+        (health,) = [rest for w, rest in instructions() if w == "HEALTHCHECK"]
+        check = json.loads(health[health.index("CMD") + 3 :].strip())
+        assert check[0] == "python"  # the image's venv python; here, this interpreter
+        check[0] = sys.executable
+        image_env = {k: v for k, v in dockerfile_env().items() if k != "PATH"}
+        env = {**_base_env(), **image_env, "POP_PROBE_PORT": str(probe_port)}
+
+        def healthcheck() -> bool:
+            return subprocess.run(check, env=env, capture_output=True, timeout=10).returncode == 0
+
+        assert wait_until(healthcheck, 90), served.log()
+        (container,) = deployment()["spec"]["template"]["spec"]["containers"]
+        ports = {"http": served.port, "grpc": served.grpc_port, "probe": probe_port}
+        for kind in ("startupProbe", "readinessProbe", "livenessProbe"):
+            assert _kubelet_probe(container[kind], ports), (kind, container[kind])
+        # the probe port serves the probes and nothing else; the TLS ports stay TLS only
+        plain = f"http://127.0.0.1:{probe_port}"
+        assert httpx.get(f"{plain}/readyz", timeout=5).json()["status"] == "ready"
+        assert httpx.get(f"{plain}/metrics", timeout=5).status_code == 404
+        assert httpx.post(f"{plain}/v1/predict", json={}, timeout=5).status_code == 404
+        with pytest.raises(httpx.HTTPError):
+            httpx.get(f"http://127.0.0.1:{served.port}/livez", timeout=5)

@@ -1,5 +1,7 @@
 """``/livez``, ``/readyz`` and ``/metrics``: for the orchestrator and Prometheus, open to
-every caller (no key, no tenant limits: :mod:`pop.service.http.middleware`)."""
+every caller (no key, no tenant limits: :mod:`pop.service.http.middleware`). The two probes
+(``health``) are also served alone on the plain probe port, whatever the TLS settings
+(``POP_PROBE_PORT``: :func:`pop.service.http.app.create_probe_app`)."""
 
 from __future__ import annotations
 
@@ -9,15 +11,16 @@ from prometheus_client import CONTENT_TYPE_LATEST
 
 from pop.service.http.deps import ServiceDep
 
-router = APIRouter()
+health = APIRouter()  # the probes
+router = APIRouter()  # the probes and the metrics
 
 
-@router.get("/livez")
+@health.get("/livez")
 async def livez() -> dict[str, str]:
     return {"status": "alive"}
 
 
-@router.get(
+@health.get(
     "/readyz", responses={503: {"description": "models loading or unusable, or shutting down"}}
 )
 async def readyz(service: ServiceDep) -> JSONResponse:
@@ -36,6 +39,9 @@ async def readyz(service: ServiceDep) -> JSONResponse:
         "track_store": {"kind": store.kind, "reachable": await store.ping()},
     }
     return JSONResponse(body, status_code=200 if status == "ready" else 503)
+
+
+router.include_router(health)
 
 
 @router.get(
