@@ -15,7 +15,10 @@ Outcomes: a call either finished (200 / OK) or was refused retryably before anyt
 (HTTP 503 ``draining`` with ``Retry-After``; gRPC UNAVAILABLE ``draining`` before any header,
 with a pushback), which the SDK sends again. Anything else is a failure: a reset or refused
 connection (ReadError, RemoteProtocolError, ConnectError), another status, a gRPC call ended
-CANCELLED or INTERNAL, a stream that did not end UNAVAILABLE. The table has one row per run
+CANCELLED or INTERNAL, a stream that did not end UNAVAILABLE, an upload refused. One kind
+of INTERNAL is counted apart ("write races"): grpc.aio's own error for a write its client
+began as the stream's status arrived (``WRITE_RACE``), which hides the UNAVAILABLE the
+server sent; the SDK's streams (blocking gRPC) never see it. The table has one row per run
 and the server's drain line (calls in flight at the signal, how long the drain took).
 """
 
@@ -105,7 +108,8 @@ class RunOutcome:
         failed: dict[str, int] = {}
         for kind in ("http", "uploads", "grpc"):
             for outcome, n in getattr(self, kind).items():
-                if outcome not in (OK, REFUSED):
+                # an upload began before the signal: it must finish, not be refused
+                if outcome != OK and (outcome != REFUSED or kind == "uploads"):
                     failed[f"{kind} {outcome}"] = n
         for outcome, n in self.streams.items():
             if outcome != "UNAVAILABLE":

@@ -47,6 +47,10 @@ def test_settings_default_to_a_laptop_and_read_the_environment() -> None:
     assert (s.track_ttl_s, s.max_agents, s.tenant_header) == (2.5, 16, "X-Tenant")
     assert s.redis_cluster and not defaults.redis_cluster
     assert not Settings.from_env({"POP_REDIS_CLUSTER": "0"}).redis_cluster
+    assert (
+        defaults.probe_port is None
+        and Settings.from_env({"POP_PROBE_PORT": "8081"}).probe_port == 8081
+    )
     for bad in (
         {"POP_PORT": "eighty"},
         {"POP_AB_WEIGHTS": "hivt"},
@@ -54,6 +58,8 @@ def test_settings_default_to_a_laptop_and_read_the_environment() -> None:
         {"POP_DEFAULT_MODEL": "best"},
         {"POP_TRACK_TTL_S": "0"},
         {"POP_REDIS_CLUSTER": "maybe"},
+        {"POP_PROBE_PORT": "70000"},
+        {"POP_PROBE_PORT": "8000"},  # POP_PORT's
     ):
         with pytest.raises(SettingsError) as e:
             Settings.from_env(bad)
