@@ -371,7 +371,7 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
     import time
     import zipfile
 
-    from tests.helpers.processes import free_port
+    from tests.helpers.processes import free_ports
 
     context = tmp_path / "context"
     context.mkdir()
@@ -412,7 +412,9 @@ def test_the_image_payload_installs_serves_and_passes_its_healthcheck(tmp_path) 
 
     image_env = {k: v for k, v in dockerfile_env().items() if k != "PATH"}
     env = {**os.environ, **image_env, "PYTHONPATH": str(site)}
-    env.update(POP_HOST="127.0.0.1", POP_PORT=str(free_port()), POP_GRPC_PORT=str(free_port()))
+    # the HEALTHCHECK reads POP_PROBE_PORT, as in the image
+    http, grpc_port, probe = (str(p) for p in free_ports(3))
+    env.update(POP_HOST="127.0.0.1", POP_PORT=http, POP_GRPC_PORT=grpc_port, POP_PROBE_PORT=probe)
     env.pop("REDIS_URL", None)
     probe = subprocess.run(
         [
