@@ -3,15 +3,18 @@ processes (and a real ``redis-server``) with small bounds: the server's RSS (VmR
 process) during a big map, a flood of maps past the tenant's budget and a flood of big
 sessions; a map past its budget refused on both transports, while its body is still
 arriving; ``/livez`` answering during a big PUT; a tenant past its Redis budget degraded
-alone. Timings are ``bench/memory_bounds.py``'s, never asserted here."""
+alone; refused gRPC calls, large (RSS) and small (no garbage left), freeing what they took
+(issue 31, finding 1). Timings are ``bench/memory_bounds.py``'s, never asserted here."""
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import socket
 import sys
 import threading
 import time
+import types
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,7 +26,7 @@ import pytest
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
 from tests.helpers.paths import REPO
-from tests.helpers.processes import ServeProcess, wait_until
+from tests.helpers.processes import ServeProcess, serve, wait_until
 
 sys.path.insert(0, str(REPO / "bench"))
 from servers import rss_mib  # noqa: E402
@@ -276,3 +279,108 @@ def _degrades_alone(redis_server, base: str, budget: int) -> None:
     assert held == 1500 and 64 * held <= budget
     # and a request of acme within what is left is served from its cache
     assert frame("acme", "car-1", 100.0, 1)["cache"] == "hit"
+
+
+# -- refused gRPC calls (issue 31, finding 1) ---------------------------------------------------
+
+PREDICT = "/pop.v1.PredictionService/Predict"
+STREAM = "/pop.v1.PredictionService/StreamPredict"
+BIG_HISTORY = 200_000  # points of one agent: 11 MiB, under POP_MAX_BODY_BYTES, past POP_MAX_POINTS
+OVER_LIMIT = 320_000  # points: 17.5 MiB, past POP_MAX_BODY_BYTES (16 MiB), under the 64 MiB
+# that gRPC receives (POP_MAX_MAP_BYTES): refused by the servicer, RESOURCE_EXHAUSTED
+REFUSED_GROWTH_MIB = 50  # without the fix, 40 refused 11 MiB calls kept 1,150 MiB
+
+
+def one_agent_request(points: int) -> bytes:
+    """A Predict request of one agent with ``points`` points of all six fields, encoded."""
+    history = [pb.Point(t=1.0 + 0.1 * k, x=float(k), y=1.0, heading=0.5, vx=1.0, vy=0.5)
+               for k in range(points)]  # fmt: skip
+    request = pb.PredictRequest(agents=[pb.Agent(id="a", type="vehicle", history=history)])
+    return request.SerializeToString()
+
+
+def test_refused_big_grpc_calls_give_their_memory_back(tmp_path) -> None:
+    """Refused calls free their request and what was parsed from it: before, each abort
+    left a reference cycle (gRPC's call state holds the abort, whose traceback holds the
+    frames that hold the call's context and request) that only a full collection frees,
+    rare after ``gc.freeze()``; and glibc kept what a refused request had taken."""
+    with ServeProcess(tmp_path / "serve.log") as served:
+        served.wait_ready()
+        pid = served.proc.pid
+        options = [("grpc.max_send_message_length", 64 << 20)]
+        with grpc.insecure_channel(served.grpc_target, options=options) as channel:
+            call = channel.unary_unary(PREDICT)  # bytes in, bytes out
+
+            def refused(body: bytes, times: int) -> set[grpc.StatusCode]:
+                codes = set()
+                for _ in range(times):
+                    with pytest.raises(grpc.RpcError) as e:
+                        call(body, timeout=60)
+                    codes.add(e.value.code())
+                return codes
+
+            cases = [
+                (one_agent_request(BIG_HISTORY), 40, grpc.StatusCode.INVALID_ARGUMENT),
+                (one_agent_request(OVER_LIMIT), 25, grpc.StatusCode.RESOURCE_EXHAUSTED),
+            ]
+            for body, times, code in cases:
+                assert refused(body, 2) == {code}  # first-use costs of a call this large
+                before = rss_mib(pid)
+                assert refused(body, times) == {code}
+                # what the last call freed goes back once its task has ended
+                settled = wait_until(lambda: rss_mib(pid) - before < REFUSED_GROWTH_MIB)  # noqa: B023
+                print(f"\n{times} x {len(body) >> 20} MiB refused {code.name}: RSS "
+                      f"{before:.0f} -> {rss_mib(pid):.0f} MiB")  # fmt: skip
+                assert settled, f"RSS {before:.0f} -> {rss_mib(pid):.0f} MiB"
+        assert "Traceback" not in served.log(), served.log()
+
+
+def _alive_aborts() -> int:
+    return sum(isinstance(o, grpc.aio.AbortError) for o in gc.get_objects())
+
+
+def _alive_service_frames() -> int:
+    """Frames of the service's code kept after they ended (each holds its call's locals)."""
+    return sum(
+        isinstance(o, types.FrameType) and "/pop/service/" in o.f_code.co_filename
+        for o in gc.get_objects()
+    )
+
+
+def test_refused_small_grpc_calls_leave_no_garbage_behind(registry) -> None:
+    """With the collector off, refused calls of every kind (invalid fields, bytes that are no
+    message, a missing key, a stream's bad frame) leave nothing behind that holds their
+    frames: refcounting alone frees them. (A stream's own call state is kept by a cycle in
+    gRPC's message receiver, refused or not; it no longer holds the service's frames.)"""
+    with (
+        serve(registry, api_keys="k1=acme") as server,
+        grpc.insecure_channel(server.grpc_target) as channel,
+    ):
+        call = channel.unary_unary(PREDICT)
+        stream = channel.stream_stream(STREAM)
+        keyed = [("authorization", "Bearer k1")]
+        invalid = pb.PredictRequest(agents=[pb.Agent(id="a", type="vehicle")])
+        cases = [
+            (invalid.SerializeToString(), keyed, grpc.StatusCode.INVALID_ARGUMENT),
+            (b"\xff\xff\xff", keyed, grpc.StatusCode.INVALID_ARGUMENT),
+            (invalid.SerializeToString(), [], grpc.StatusCode.UNAUTHENTICATED),
+        ]
+        gc.collect()
+        gc.disable()
+        try:
+            frames = _alive_service_frames()
+            for body, metadata, code in cases:
+                for _ in range(20):
+                    with pytest.raises(grpc.RpcError) as e:
+                        call(body, metadata=metadata, timeout=30)
+                    assert e.value.code() == code, e.value.details()
+            # (gRPC may still hold its last call's state; before, all 60 were kept)
+            assert wait_until(lambda: _alive_aborts() <= 1), f"{_alive_aborts()} aborts kept"
+            for _ in range(20):  # a frame that is no message ends its stream
+                with pytest.raises(grpc.RpcError) as e:
+                    list(stream(iter([b"\xff\xff\xff"]), metadata=keyed, timeout=30))
+                assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value.details()
+            kept = _alive_service_frames
+            assert wait_until(lambda: kept() <= frames), f"{kept() - frames} frames kept"
+        finally:
+            gc.enable()

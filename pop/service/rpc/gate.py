@@ -5,6 +5,13 @@ counted while it runs, or refused while the server drains (:mod:`pop.service.ops
 A refused call is answered by a handler that only aborts, before any header is sent, so the
 servicer never runs and the client may retry it; the health and reflection services pass
 untouched.
+
+Every call that ends with an abort (a refusal here, the servicer's errors) ends it in the
+handlers of this module, which take the abort's exception out of the frames it went through
+(:func:`_settled`): gRPC keeps that exception in its call state, and its traceback holds the
+frames that hold the call's context (and so that state) and its request, a reference cycle
+that only a full collection frees, which ``gc.freeze()`` makes rare (issue 31, finding 1: a
+refused 11 MiB request kept 30 MiB each).
 """
 
 from __future__ import annotations
@@ -72,9 +79,23 @@ def tenant_metadata(pairs: Iterable[Any]) -> dict[str, str]:
     return out
 
 
+def _settled(aborted: grpc.aio.AbortError) -> None:
+    """Forget where the abort was raised: its traceback (the frames of the call, which hold
+    its context, its request and what was parsed from it) and the error it ended (whose
+    traceback holds them too). Called by the outermost handler of a call, which then returns
+    instead of raising: gRPC raises the abort again itself (``raise_for_termination``) and
+    ends the call with the status it sent, and the call's state, which holds the abort, is
+    freed when the call ends, with nothing in it that points back."""
+    aborted.__traceback__ = None
+    aborted.__context__ = aborted.__cause__ = None
+
+
 def _refusing(handler: grpc.RpcMethodHandler, e: ServiceError) -> grpc.RpcMethodHandler:
     async def refuse(request: Any, context: grpc.aio.ServicerContext) -> Any:
-        await abort(context, e)
+        try:
+            await abort(context, e)
+        except grpc.aio.AbortError as aborted:
+            _settled(aborted)
 
     kinds = {
         (False, False): grpc.unary_unary_rpc_method_handler,
@@ -100,9 +121,12 @@ class _Malformed:
     """What the wire carried where a message should have been: bytes that do not parse."""
 
     def __init__(self, message_type: str, error: str) -> None:
-        self.error = MalformedRequest.at(
-            "", f"not a valid {message_type} message ({error or 'wire format corrupt'})"
-        )
+        self.message = f"not a valid {message_type} message ({error or 'wire format corrupt'})"
+
+    def error(self) -> MalformedRequest:
+        # a new error each time, never one kept here: raised, its traceback would hold the
+        # frame that holds this, a cycle through the call's context (see _settled)
+        return MalformedRequest.at("", self.message)
 
 
 def _safe(deserialize: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] | None:
@@ -141,18 +165,26 @@ def _guarded(
     if not handler.request_streaming and not handler.response_streaming:
         unary = handler.unary_unary
 
-        async def checked(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        async def admitted_unary(request: Any, context: grpc.aio.ServicerContext) -> Any:
             try:
                 admission.admit("grpc")
             except Draining as e:
                 await abort(context, e)  # no header sent yet: the client's policy retries it
             try:
                 if isinstance(request, _Malformed):
-                    count(request.error)
-                    await abort(context, request.error)
+                    error = request.error()
+                    count(error)
+                    await abort(context, error)
                 return await unary(request, context)
             finally:
                 admission.release("grpc")
+
+        async def checked(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            try:
+                return await admitted_unary(request, context)
+            except grpc.aio.AbortError as aborted:
+                _settled(aborted)
+                return None
 
         return grpc.unary_unary_rpc_method_handler(checked, **kwargs)
     if handler.request_streaming and handler.response_streaming:
@@ -188,7 +220,15 @@ def _guarded(
             finally:
                 admission.release("grpc")
 
-        return grpc.stream_stream_rpc_method_handler(admitted, **kwargs)
+        async def settled(requests: Any, context: grpc.aio.ServicerContext) -> Any:
+            try:
+                async with contextlib.aclosing(admitted(requests, context)) as results:
+                    async for result in results:
+                        yield result
+            except grpc.aio.AbortError as aborted:
+                _settled(aborted)
+
+        return grpc.stream_stream_rpc_method_handler(settled, **kwargs)
     return handler
 
 
@@ -205,8 +245,8 @@ async def _checked_frames(
     first = True
     async for request in requests:
         if isinstance(request, _Malformed):
-            count(request.error)
-            raise request.error
+            count(request.error())
+            raise request.error()
         if not first:
             await limits.frame_token(tenant)
         first = False

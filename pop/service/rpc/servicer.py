@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 
 import grpc
 
+from pop.model.predictor import release_free_memory
 from pop.service.errors import NotFound, Overloaded, RequestError, ServiceError, TooLarge
 from pop.service.ops import request_ids
 from pop.service.ops.admission import Admission
@@ -49,6 +50,8 @@ log = logging.getLogger(__name__)
 
 SHUTDOWN_MESSAGE = "server shutting down: reconnect (the session's tracks stay in the cache)"
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PredictionService"].full_name
+# a call refused with a request this large gives the memory it took back to the system
+RELEASE_AFTER_BYTES = 1 << 20
 TRACED_CALLS = frozenset({"Predict", "Compare"})  # StreamPredict: a span per frame instead
 
 R = TypeVar("R")
@@ -64,6 +67,7 @@ class _Outcome:
         self.model: str | None = None
         self.agents: int | None = None
         self.stages: StageTimes | None = None
+        self.request_bytes = 0  # of a Predict or Compare request (its size was checked)
 
 
 @contextlib.asynccontextmanager
@@ -98,6 +102,13 @@ async def _call_status(
         await context.abort(outcome.code, "internal error")
     finally:
         servicer._observe(method, outcome.code, time.perf_counter() - started)
+        if outcome.code != grpc.StatusCode.OK and outcome.request_bytes >= RELEASE_AFTER_BYTES:
+            # a large refused request: its message and what was parsed from it are freed
+            # when the call's task ends, and glibc would keep that memory (up to
+            # TRIM_ABOVE of it) resident
+            task = asyncio.current_task()
+            if task is not None:
+                task.add_done_callback(_release_free_memory)
         if traced is not None:
             code = outcome.code
             error = None if code == grpc.StatusCode.OK else code.name
@@ -143,7 +154,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
 
     async def Predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
         async with _call_status(self, "Predict", context) as call:
-            self._check_size(request)
+            self._check_size(request, call=call)
             stages = call.stages = StageTimes("grpc")
             parsed = predict_request(request)
             stages.lap("parse")
@@ -157,7 +168,7 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
 
     async def Compare(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext):
         async with _call_status(self, "Compare", context) as call:
-            self._check_size(request)
+            self._check_size(request, call=call)
             parsed = predict_request(request)
             call.model, call.agents = "compare", len(parsed.agents)
             response = await self.core.compare(parsed, self._tenant(context))
@@ -273,6 +284,10 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
             drained.cancel()
             if next_frame is not None:
                 _abandon(next_frame)
+            # a read that failed holds its error, whose traceback holds this frame: a
+            # cycle through the call's context unless the frame lets go of the read
+            # (pop.service.rpc.gate._settled: issue 31, finding 1)
+            next_frame = None
 
     async def _frame(
         self, frame: pb.StreamFrame, tenant: str, stream: _StreamState, stages: StageTimes
@@ -310,9 +325,13 @@ class PredictionServicer(pb_grpc.PredictionServiceServicer):
             tenant_metadata(context.invocation_metadata() or ()), "metadata"
         )
 
-    def _check_size(self, message: pb.PredictRequest, where: str = "") -> None:
+    def _check_size(
+        self, message: pb.PredictRequest, where: str = "", call: _Outcome | None = None
+    ) -> None:
         limit = self.settings.max_body_bytes
         size = message.ByteSize()
+        if call is not None:
+            call.request_bytes = size
         if size > limit:
             raise TooLarge.at(where, f"{size} bytes, more than POP_MAX_BODY_BYTES={limit}")
 
@@ -363,6 +382,10 @@ class _StreamState:
     def __init__(self) -> None:
         self.session_id: str | None = None
         self.timestamp: float | None = None
+
+
+def _release_free_memory(task: asyncio.Task) -> None:
+    release_free_memory()
 
 
 def _abandon(read: asyncio.Future) -> None:
