@@ -123,7 +123,7 @@ class _Malformed:
     def __init__(self, message_type: str, error: str) -> None:
         self.message = f"not a valid {message_type} message ({error or 'wire format corrupt'})"
 
-    def error(self) -> MalformedRequest:
+    def error(self) -> ServiceError:
         # a new error each time, never one kept here: raised, its traceback would hold the
         # frame that holds this, a cycle through the call's context (see _settled)
         return MalformedRequest.at("", self.message)
