@@ -8,6 +8,9 @@
 - ``map``: one ``PUT /v1/maps/{id}`` of ``--lanes`` lanes × ``--lane-points`` centreline
   points (20,000 × 200: 57 MiB of JSON, under the 64 MiB map body limit), then its
   ``DELETE``. RSS before, at its peak, and 3 s after the DELETE.
+- ``idle`` (issue 31, finding 8): a fresh server ready and idle 3 s: its RSS, anonymous and
+  mapped files, the largest libraries. ``refused`` (finding 1): ``--refused`` gRPC calls of
+  11 MiB refused INVALID_ARGUMENT, RSS before and 3 s after. Neither is in the plot.
 - ``sessions``: ``--sessions`` requests, each a new session of ``--agents`` agents ×
   ``--points`` points (5 ms apart, so the whole history stays in the track window) with
   ``predict: false``, sent evenly over ``--flood-s`` seconds, to the in-process track store.
@@ -177,6 +180,65 @@ def run_sessions(args: argparse.Namespace) -> dict:
     return out
 
 
+def run_idle(args: argparse.Namespace) -> dict:
+    """A fresh server, ready and idle 3 s: its RSS, split into anonymous memory and mapped
+    files (/proc/PID/smaps_rollup), and the largest mapped libraries (issue 31, finding 8)."""
+    with ServerProcess() as server:
+        assert server.proc is not None
+        time.sleep(3)
+        pid = server.proc.pid
+        rollup = {}
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:]:
+            name, value = line.split()[:2]
+            rollup[name.rstrip(":")] = int(value) / 1024
+        files: dict[str, float] = {}
+        current = ""
+        for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+            parts = line.split()
+            if "-" in parts[0] and not parts[0].endswith(":"):
+                current = parts[5] if len(parts) > 5 else ""
+            elif parts[0] == "Rss:" and current.startswith("/"):
+                files[current] = files.get(current, 0.0) + int(parts[1]) / 1024
+        out = {"rss_mib": rss_mib(pid), "anonymous_mib": rollup["Anonymous"]}
+        out["files_mib"] = rollup["Rss"] - rollup["Anonymous"]
+        out["largest_files"] = sorted(files.items(), key=lambda kv: -kv[1])[:5]
+    return out
+
+
+def run_refused(args: argparse.Namespace) -> dict:
+    """``--refused`` gRPC Predict calls of one agent with 200,000 points (11 MiB, past the
+    points limit: INVALID_ARGUMENT) after two of them: RSS before and 3 s after (issue 31,
+    finding 1)."""
+    import grpc
+
+    from pop.v1 import prediction_pb2 as pb
+
+    history = [pb.Point(t=1.0 + 0.1 * k, x=float(k), y=1.0, heading=0.5, vx=1.0, vy=0.5)
+               for k in range(200_000)]  # fmt: skip
+    body = pb.PredictRequest(agents=[pb.Agent(id="a", type="vehicle", history=history)])
+    data = body.SerializeToString()
+    options = [("grpc.max_send_message_length", 64 << 20)]
+    with ServerProcess() as server, grpc.insecure_channel(server.grpc_target, options) as ch:
+        assert server.proc is not None
+        call = ch.unary_unary("/pop.v1.PredictionService/Predict")
+        codes: dict[str, int] = {}
+
+        def send(times: int) -> None:
+            for _ in range(times):
+                try:
+                    call(data, timeout=60)
+                except grpc.RpcError as e:
+                    codes[e.code().name] = codes.get(e.code().name, 0) + 1
+
+        send(2)
+        before = rss_mib(server.proc.pid)
+        send(args.refused)
+        time.sleep(3)
+        after = rss_mib(server.proc.pid)
+    return {"rss_before_mib": before, "rss_after_mib": after, "codes": codes,
+            "calls": args.refused, "body_mib": len(data) / 2**20}  # fmt: skip
+
+
 def _metric(text: str, name: str) -> float | None:
     for line in text.splitlines():
         if line.startswith(name):
@@ -185,6 +247,16 @@ def _metric(text: str, name: str) -> float | None:
 
 
 def report(run: dict, before: dict | None) -> None:
+    if "idle" in run:
+        idle = run["idle"]
+        print(f"\nidle, ready: RSS {idle['rss_mib']:.0f} MiB = {idle['anonymous_mib']:.0f} "
+              f"anonymous + {idle['files_mib']:.0f} mapped files; largest files:")  # fmt: skip
+        for name, mib in idle["largest_files"]:
+            print(f"  {mib:6.0f} MiB  {name}")
+    if "refused" in run:
+        r = run["refused"]
+        print(f"\n{r['calls']} refused gRPC calls of {r['body_mib']:.0f} MiB {r['codes']}: RSS "
+              f"{r['rss_before_mib']:.0f} -> {r['rss_after_mib']:.0f} MiB")  # fmt: skip
     print(f"\n{'flood':<9} {'run':<8} {'RSS before':>11} {'peak':>8} {'after':>8} "
           f"{'/livez max':>11}")  # fmt: skip
     for flood in ("map", "sessions"):
@@ -245,8 +317,9 @@ def main() -> None:
     parser.add_argument("--agents", type=int, default=130)
     parser.add_argument("--points", type=int, default=1000)
     parser.add_argument("--flood-s", type=float, default=20.0)
-    parser.add_argument("--floods", nargs="+", choices=["map", "sessions"],
+    parser.add_argument("--floods", nargs="+", choices=["map", "sessions", "idle", "refused"],
                         default=["map", "sessions"])  # fmt: skip
+    parser.add_argument("--refused", type=int, default=40)
     parser.add_argument("--label", default="after")
     parser.add_argument("--json", type=Path, default=DOCS / "memory_bounds.json")
     parser.add_argument("--plot", type=Path, default=DOCS / "memory_bounds.png")
@@ -261,6 +334,9 @@ def main() -> None:
             run["map"] = run_map(args)
         if "sessions" in args.floods:
             run["sessions"] = run_sessions(args)
+        for flood, measure in (("idle", run_idle), ("refused", run_refused)):
+            if flood in args.floods:
+                run[flood] = measure(args)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(run))
     before = json.loads(args.before.read_text()) if args.before else None

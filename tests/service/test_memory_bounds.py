@@ -384,3 +384,14 @@ def test_refused_small_grpc_calls_leave_no_garbage_behind(registry) -> None:
             assert wait_until(lambda: kept() <= frames), f"{kept() - frames} frames kept"
         finally:
             gc.enable()
+
+
+def test_a_ready_server_has_not_loaded_what_only_the_viewers_upload_needs(bounded) -> None:
+    """pyarrow (the AV2 reader's, 55 MiB of a ready server's RSS) is loaded by the viewer's
+    AV2 upload when one comes, not at start (issue 31, finding 8; the RSS itself is
+    ``bench/memory_bounds.py --floods idle``'s, as it depends on the machine)."""
+    served, base = bounded
+    assert httpx.get(f"{base}/readyz").status_code == 200
+    mapped = Path(f"/proc/{served.proc.pid}/maps").read_text()
+    assert "libtorch_cpu" in mapped  # the models are loaded
+    assert "pyarrow" not in mapped

@@ -68,12 +68,13 @@ spec:
                   name: pop-api-keys
                   key: keys
                   optional: true
-          # measured (docs/operations.md): RSS 320-370 MiB after warm-up with both models;
-          # one inference thread + the event loop
+          # measured (docs/operations.md): RSS 425 MiB ready and idle with both models, 437
+          # MiB after 300 requests; large requests and maps come on top; one inference
+          # thread + the event loop
           resources:
             requests:
               cpu: "1"
-              memory: 512Mi
+              memory: 640Mi
             limits:
               cpu: "2"
               memory: 1Gi

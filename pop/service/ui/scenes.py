@@ -22,11 +22,8 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pop.data.av2 import load_av2_map, load_av2_scenario
 from pop.data.scene import (
     NUM_FUTURE,
     TIME_STEP,
@@ -208,6 +205,13 @@ def upload_document(
     Each broken part is named: 400 when a file cannot be parsed at all, 422 when it parses
     but is not what an AV2 scenario or map holds.
     """
+    # imported on the first upload, not with the server: pyarrow (the AV2 reader's) is
+    # 45 MiB of a ready server's RSS that only this route uses (issue 31, finding 8)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pop.data.av2 import load_av2_map, load_av2_scenario
+
     try:
         pq.read_schema(pa.BufferReader(scenario))
     except (pa.ArrowException, OSError) as e:
