@@ -288,7 +288,11 @@ STREAM = "/pop.v1.PredictionService/StreamPredict"
 BIG_HISTORY = 200_000  # points of one agent: 11 MiB, under POP_MAX_BODY_BYTES, past POP_MAX_POINTS
 OVER_LIMIT = 320_000  # points: 17.5 MiB, past POP_MAX_BODY_BYTES (16 MiB), under the 64 MiB
 # that gRPC receives (POP_MAX_MAP_BYTES): refused by the servicer, RESOURCE_EXHAUSTED
-REFUSED_GROWTH_MIB = 50  # without the fix, 40 refused 11 MiB calls kept 1,150 MiB
+# without the fix, 40 refused 11 MiB calls kept 1,150 MiB; with it 25-50 MiB stay: freed
+# blocks at the top of gRPC's thread arenas, which malloc_trim cannot give back (glibc trims
+# only the main heap's top) and the allocator settings keep (pop/model/predictor.py
+# TRIM_ABOVE); MALLOC_ARENA_MAX=1 leaves 9 MiB
+REFUSED_GROWTH_MIB = 100
 
 
 def one_agent_request(points: int) -> bytes:
