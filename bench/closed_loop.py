@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--duration", type=float, default=DURATION_S)
     parser.add_argument(
-        "--family", default="all", help="one family, all reported ones, or staged (issue 30)"
+        "--family", default="all", help="one family, all reported ones, junctions or staged"
     )
     parser.add_argument("--out", type=Path, default=Path("runs/closed-loop"))
     parser.add_argument("--data-dir", type=Path, default=None)

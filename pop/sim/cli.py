@@ -12,7 +12,13 @@ from pathlib import Path
 
 from pop.client.grpc import DEFAULT_TARGET
 from pop.data.sumo.networks import CITY_NETWORKS, WALKABLE
-from pop.sim.families import DEFAULT_FAMILY, FAMILIES, REPORTED_FAMILIES, STAGED_FAMILIES
+from pop.sim.families import (
+    DEFAULT_FAMILY,
+    FAMILIES,
+    JUNCTION_FAMILIES,
+    REPORTED_FAMILIES,
+    STAGED_FAMILIES,
+)
 from pop.sim.planner import DEFAULT_PLANNER, PREDICTIONS_ONLY
 from pop.sim.protocol import ConstantVelocityPredictor, PredictorFactory
 from pop.sim.report import families_in, load_runs, paired_table, plot_metrics
@@ -62,10 +68,10 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     )
     parser.add_argument(
         "--family",
-        choices=[*FAMILIES, "all", "staged"],
+        choices=[*FAMILIES, "all", "junctions", "staged"],
         default=DEFAULT_FAMILY,
         help="scenario family (pop/sim/README.md); all: the reported families in turn; "
-        "staged: the staged appearances in turn",
+        "junctions, staged: issue 17's five, the staged appearances",
     )
     parser.add_argument(
         "--networks",
@@ -108,8 +114,10 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 
 def families_of(name: str) -> tuple[str, ...]:
-    """``all``: the reported families; ``staged``: the staged appearances (issue 30)."""
-    return {"all": REPORTED_FAMILIES, "staged": STAGED_FAMILIES}.get(name, (name,))
+    """``all``: the reported families; ``junctions``: issue 17's five; ``staged``: the staged
+    appearances (issue 30)."""
+    groups = {"all": REPORTED_FAMILIES, "junctions": JUNCTION_FAMILIES, "staged": STAGED_FAMILIES}
+    return groups.get(name, (name,))
 
 
 def run_sim(args: argparse.Namespace, predictor_factory: PredictorFactory) -> int:

@@ -159,10 +159,9 @@ FAMILIES: dict[str, Family] = {
 }
 # the families of the reported results (``traffic`` is the old loop, kept for comparison);
 # the staged ones make the appearance itself the conflict (issue 30)
+JUNCTION_FAMILIES: tuple[str, ...] = ("crossing", "merge", "turn", "pedestrian", "cyclist")
 STAGED_FAMILIES: tuple[str, ...] = ("jaywalker", "cyclist-out", "driveway", "behind-bus")
-REPORTED_FAMILIES: tuple[str, ...] = (
-    "crossing", "merge", "turn", "pedestrian", "cyclist", *STAGED_FAMILIES,
-)  # fmt: skip
+REPORTED_FAMILIES: tuple[str, ...] = (*JUNCTION_FAMILIES, *STAGED_FAMILIES)
 
 
 def family(name: str) -> Family:
