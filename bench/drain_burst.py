@@ -45,7 +45,7 @@ from servers import ServerProcess  # noqa: E402
 
 from pop.v1 import prediction_pb2 as pb  # noqa: E402
 from pop.v1 import prediction_pb2_grpc as pb_grpc  # noqa: E402
-from tests.helpers.messages import request_message  # noqa: E402
+from tests.helpers.messages import burst_body, request_message  # noqa: E402
 
 STREAM_PERIOD_S = 0.05  # each stream's frame period
 UPLOAD_S = 1.5  # how long each slow upload's body takes to arrive
@@ -60,23 +60,6 @@ OK, REFUSED = "ok", "refused"  # the outcomes that are no failure
 # stream's status arrived (grpc/grpc#36066): the client's own failed write, which hides
 # the status the server sent. The SDK's streams (blocking gRPC) do not see it.
 WRITE_RACE = "SendMessageOperation"
-
-
-def burst_body(agents: int, points: int = 50) -> dict:
-    """A request heavy enough that a few dozen of them keep the server busy for a while."""
-    return {
-        "agents": [
-            {
-                "id": f"a{a}",
-                "type": "vehicle",
-                "history": [
-                    {"t": round(0.1 * k, 3), "x": 3.0 * a + k, "y": 4.0 * a, "vx": 10.0, "vy": 0.0}
-                    for k in range(points)
-                ],
-            }
-            for a in range(agents)
-        ]
-    }
 
 
 @dataclass

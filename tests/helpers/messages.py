@@ -74,3 +74,21 @@ def request_message(body: dict) -> pb.PredictRequest:
             ]
         )
     return pb.PredictRequest(agents=agents, **fields)
+
+
+def burst_body(agents: int = 48, points: int = 50) -> dict:
+    """A predict request heavy enough that a few dozen of them keep the server busy for a
+    while (the drain tests' and bench/drain_burst.py's burst)."""
+    return {
+        "agents": [
+            {
+                "id": f"a{a}",
+                "type": "vehicle",
+                "history": [
+                    {"t": round(0.1 * k, 3), "x": 3.0 * a + k, "y": 4.0 * a, "vx": 10.0, "vy": 0.0}
+                    for k in range(points)
+                ],
+            }
+            for a in range(agents)
+        ]
+    }

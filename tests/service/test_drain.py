@@ -24,7 +24,7 @@ from pop.client import Agent, GrpcPredictionClient, Point, PredictionClient, Una
 from pop.client.http import RetryPolicy
 from pop.v1 import prediction_pb2 as pb
 from pop.v1 import prediction_pb2_grpc as pb_grpc
-from tests.helpers.messages import request_message
+from tests.helpers.messages import burst_body, request_message
 from tests.helpers.paths import REPO
 from tests.helpers.processes import ServeProcess, wait_until
 
@@ -32,23 +32,6 @@ NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
 SERVING = health_pb2.HealthCheckResponse.SERVING
 DRAINING = "draining"  # the error code of a call refused because the server drains
 NO_RETRIES = [("grpc.enable_retries", 0)]  # the server's own answer, not the client's retry
-
-
-def burst_body(agents: int = 48, points: int = 50) -> dict:
-    """A request heavy enough that a few dozen of them keep the server busy for a while."""
-    return {
-        "agents": [
-            {
-                "id": f"a{a}",
-                "type": "vehicle",
-                "history": [
-                    {"t": round(0.1 * k, 3), "x": 3.0 * a + k, "y": 4.0 * a, "vx": 10.0, "vy": 0.0}
-                    for k in range(points)
-                ],
-            }
-            for a in range(agents)
-        ]
-    }
 
 
 def health(target: str) -> int:
