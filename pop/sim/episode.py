@@ -279,12 +279,8 @@ class _Loop:
         self.speeds = [sumo.vehicle.getSpeed(EGO_ID)]
         if self.stage_name is None:
             return
-        lane = sumo.vehicle.getLaneID(EGO_ID)
-        path = self.geometry.path(
-            list(self.ego_fronts), sumo.vehicle.getAngle(EGO_ID), lane,
-            sumo.vehicle.getLanePosition(EGO_ID), sumo.vehicle.getRouteIndex(EGO_ID),
-        )  # fmt: skip
-        right = sumo.lane.getWidth(lane) / 2  # the ego's lane's right edge
+        path = self._path_ahead(sumo.vehicle.getAngle(EGO_ID))
+        right = sumo.lane.getWidth(sumo.vehicle.getLaneID(EGO_ID)) / 2  # its lane's right edge
         rng = np.random.default_rng([self.scenario.seed, self.scenario.index, 4])
         self.staging = plan_staging(self.stage_name, path.front, right, rng)
         if self.staging is None:
@@ -293,6 +289,14 @@ class _Loop:
                 f"{self.stage_name}'s point (the same for every model)"
             )
         self.sizes.update(self.staging.sizes())
+
+    def _path_ahead(self, angle_deg: float) -> RoutePath:
+        """The ego's front path now: the part it drove, then its route's lanes ahead."""
+        vehicle = self.sumo.vehicle
+        return self.geometry.path(
+            list(self.ego_fronts), angle_deg, vehicle.getLaneID(EGO_ID),
+            vehicle.getLanePosition(EGO_ID), vehicle.getRouteIndex(EGO_ID),
+        )  # fmt: skip
 
     def _ignore_priority(self, context: dict) -> None:
         """Decide once per vehicle near the ego whether it ignores right of way: a seeded
@@ -326,16 +330,16 @@ class _Loop:
             self.staged = self.staging.bodies(step)
             for body in self.staged:
                 poses[body.id] = (body.x, body.y, body.heading)
-        staged_ids = [b.id for b in self.staged]
+        present = [*context, *(b.id for b in self.staged)]  # SUMO's road users, then staged
         if scoring:
             self._near_misses(step, poses, context)
 
         self.new_this_step = []
-        bodies = [Body(vid, *poses[vid], *self.sizes[vid][:2]) for vid in [*context, *staged_ids]]
+        bodies = [Body(vid, *poses[vid], *self.sizes[vid][:2]) for vid in present]
         visible = sensed((ex, ey), bodies, self.occlusion, buildings=self.buildings)
         self.tracker.forget_except(visible)
         seen: list[SeenAgent] = []
-        for vid in [*context, *staged_ids]:
+        for vid in present:
             if vid == EGO_ID or vid not in visible:
                 continue
             kind = self.sizes[vid][2]
@@ -379,13 +383,7 @@ class _Loop:
             obstacles.append(Obstacle(agent.id, agent.x, agent.y, agent.heading, length, width,
                                       np.stack([m.trajectory for m in kept])))  # fmt: skip
 
-        path = self.geometry.path(
-            list(self.ego_fronts),
-            ego_var[tc.VAR_ANGLE],
-            sumo.vehicle.getLaneID(EGO_ID),
-            sumo.vehicle.getLanePosition(EGO_ID),
-            sumo.vehicle.getRouteIndex(EGO_ID),
-        )
+        path = self._path_ahead(ego_var[tc.VAR_ANGLE])
         speed = ego_var[tc.VAR_SPEED]
         plan = plan_speed(
             EgoState(speed, EGO_LENGTH, EGO_WIDTH), path, obstacles,

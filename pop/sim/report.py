@@ -140,6 +140,11 @@ def _p(p_value: float) -> str:
     return f"{p_value:.3f}" if p_value >= 0.001 else f"{p_value:.1e}"
 
 
+def both_ran(runs: dict[Run, list[dict]], a: str, b: str) -> list[int]:
+    """The K values at which both ``a`` and ``b`` have a run, ascending."""
+    return sorted(k for m, k in runs if m == a and (b, k) in runs)
+
+
 def paired_table(
     runs: dict[Run, list[dict]], families: Sequence[str], a: str = "pop", b: str = "hivt"
 ) -> str:
@@ -149,9 +154,7 @@ def paired_table(
         f"CT {a} / {b} | collided: only {a} | only {b} | both | McNemar p |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for k in sorted({k for _, k in runs}):
-        if (a, k) not in runs or (b, k) not in runs:
-            continue
+    for k in both_ran(runs, a, b):
         for name in ["all", *families]:
             by_id = [
                 {e["scenario"]["id"]: e for e in runs[(m, k)]
@@ -181,9 +184,7 @@ def power_table(runs: dict[Run, list[dict]], a: str = "pop", b: str = "hivt") ->
         f"{1 - CLAIMED_REDUCTION:.2f}× {b} | scenarios for {TARGET_POWER:.0%} power |",
         "|---:|---:|---:|---:|---:|---:|",
     ]
-    for k in sorted({k for _, k in runs}):
-        if (a, k) not in runs or (b, k) not in runs:
-            continue
+    for k in both_ran(runs, a, b):
         by_id = [{e["scenario"]["id"]: e for e in runs[(m, k)]} for m in (a, b)]
         common = sorted(set(by_id[0]) & set(by_id[1]))
         if not common:

@@ -3,13 +3,14 @@ that enters the ego's path soon after it is first seen, the conflict POP is abou
 
 Each staging is the Euro NCAP "obstructed nearside" test on a city street: at a conflict
 point 25-45 m ahead of where the scored part begins, an occluder (a van, or a bus) stands
-beside the ego's road on its right, and just beyond it, behind it as the ego sees it, waits a
-road user that crosses the road from right to left: a walker outside any crossing (a
-jaywalker), a cyclist leaving the bike path, a car pulling out of a driveway, a car crossing
-from behind a bus without yielding. It starts when the ego, holding its speed, would reach the
-conflict point ``lead_s`` after the crosser reached the middle of the ego's lane (so that an
-ego that ignores it hits it), and becomes visible when it passes the occluder's inner side:
-``seen_before_path_s`` (0.5-2 s) before it enters the ego's path.
+beside the ego's road on its right, and just beyond it, out of sight (a doorway, a driveway,
+a side road), is a road user that comes out and crosses the road from right to left: a walker
+outside any crossing (a jaywalker), a cyclist leaving the bike path, a car pulling out of a
+driveway, a car crossing from behind a bus without yielding. It starts when the ego, holding
+its speed, would reach the conflict point ``lead_s`` after the crosser reached the middle of
+the ego's lane (so that an ego that ignores it hits it), and becomes visible when it passes
+the occluder's inner side: at least ``MIN_SEEN_S`` and at most ``start_to_path_s`` (about
+1.4 s) before it enters the ego's path.
 
 The staged road users are the loop's own (SUMO's traffic does not see them: they exist
 for the ego's sensor, its predictor and its collision check), identical for every model:
